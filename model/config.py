@@ -1,0 +1,142 @@
+"""Model configurations: EquiGQNet, the ablations (a)-(h) of the paper's Table II, and the two
+external baselines, all built by one module (`model.network.build_network`).
+
+A configuration is a frozen dataclass saved inside every checkpoint and rebuilt from it, so a
+checkpoint always knows which network it holds.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+from typing import Literal
+
+__all__ = ["ModelConfig", "CONFIGS", "ALIASES", "get_config"]
+
+Encoder = Literal["gvn", "vn", "dgcnn"]
+RotFusion = Literal["canon", "global", "maf"]
+TransFusion = Literal["maf", "global", "canon"]
+Kind = Literal["gq", "pointnetgpd", "graspgen"]
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    name: str = "equigqnet"
+    #: "gq" = the paper's configurable grasp-quality network; the other two are external baselines.
+    kind: Kind = "gq"
+    #: GVN-DGCNN (paper), VN-DGCNN (ablation e) or a scalar DGCNN (ablations a-d, h).
+    encoder: Encoder = "gvn"
+    #: how grasp rotation meets scene features: explicit alignment F R_j ("canon"), late
+    #: concatenation after pooling ("global"), or as MAF input ("maf", ablation h).
+    rot_fusion: RotFusion = "canon"
+    #: how grasp translation meets scene features: MAF (paper), late ("global") or by shifting
+    #: the crop into the grasp frame before encoding ("canon", ablation d).
+    trans_fusion: TransFusion = "maf"
+    #: crop radius r_c in metres (paper 0.1 m).
+    crop_radius: float = 0.1
+    #: points per crop after FPS / resampling (paper 1,024).
+    n_points: int = 1024
+    #: neighbours of the dynamic kNN graph (paper k = 20).
+    k: int = 20
+    #: retained equivariant channels per level; paper: one per level, 4 levels.
+    equiv_widths: tuple[int, ...] = (1, 1, 1, 1)
+    #: propagated vector widths between levels (paper [10, 10, 21]); len = levels - 1.
+    prop_widths: tuple[int, ...] = (10, 10, 21)
+    #: MixConv output widths per level (paper [30, 30, 63, 126]).
+    maf_widths: tuple[int, ...] = (30, 30, 63, 126)
+    #: point-wise projection before max+mean pooling (paper 512).
+    proj_dim: int = 512
+    #: MLP head widths (paper 512-256), followed by the 2 logits (q, c).
+    head_widths: tuple[int, ...] = (512, 256)
+    #: negative slope of the scalar LeakyReLUs (DGCNN's choice).
+    leaky_slope: float = 0.2
+    #: PointNetGPD-style baseline: closing-region box in the grasp frame, metres
+    #: (x = closing axis +-, y +-, z from, z to) and the fixed number of region points.
+    gpd_region: tuple[float, float, float, float] = (0.055, 0.025, -0.07, 0.01)
+    gpd_points: int = 256
+    #: PointNet widths (PointNetGPD encoder and the GraspGen-style object embedding).
+    pointnet_widths: tuple[int, ...] = (64, 128, 256)
+    #: the initial learning rate the paper used for this model (GraspGen: 1e-4 for stability).
+    lr: float = 1e-3
+    description: str = "EquiGQNet: canon. rotation + MAF translation, GVN-DGCNN, shared encoding"
+
+    def __post_init__(self) -> None:
+        levels = len(self.equiv_widths)
+        if levels < 1:
+            raise ValueError("equiv_widths: need at least one level")
+        if len(self.prop_widths) != levels - 1:
+            raise ValueError(f"prop_widths: expected {levels - 1} values (levels - 1), got {len(self.prop_widths)}")
+        if len(self.maf_widths) != levels:
+            raise ValueError(f"maf_widths: expected {levels} values (one per level), got {len(self.maf_widths)}")
+        if self.crop_radius <= 0 or self.n_points < 1 or self.k < 1:
+            raise ValueError("crop_radius, n_points and k must be positive")
+        if self.k > self.n_points:
+            raise ValueError(f"k: {self.k} neighbours need at least as many points (n_points={self.n_points})")
+
+    @property
+    def equivariant(self) -> bool:
+        return self.kind == "gq" and self.encoder in ("gvn", "vn")
+
+    @property
+    def shared_encoding(self) -> bool:
+        """True when one encoding per crop serves every grasp (no per-candidate re-encode)."""
+        if self.kind == "pointnetgpd":
+            return False
+        if self.kind == "graspgen":
+            return True
+        if self.trans_fusion == "canon":
+            return False
+        if self.rot_fusion == "canon":
+            return self.equivariant
+        return True
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        known = {f for f in cls.__dataclass_fields__}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"config: unknown fields {sorted(unknown)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+_DGCNN = dict(encoder="dgcnn")
+CONFIGS: dict[str, ModelConfig] = {
+    c.name: c
+    for c in [
+        ModelConfig(),
+        ModelConfig(name="a_global_dgcnn", rot_fusion="global", trans_fusion="global", **_DGCNN,
+                    description="(a) global rotation + global translation, DGCNN, shared encoding"),
+        ModelConfig(name="b_canon_global_dgcnn", rot_fusion="canon", trans_fusion="global", **_DGCNN,
+                    description="(b) canon. rotation + global translation, DGCNN, re-encode per candidate"),
+        ModelConfig(name="early_fusion_c", rot_fusion="canon", trans_fusion="maf", **_DGCNN,
+                    description="(c) canon. rotation + MAF translation, DGCNN, re-encode per candidate (early fusion)"),
+        ModelConfig(name="d_canon_canon_dgcnn", rot_fusion="canon", trans_fusion="canon", **_DGCNN,
+                    description="(d) canon. rotation + canon. translation, DGCNN, re-encode per candidate"),
+        ModelConfig(name="e_vn_dgcnn", encoder="vn",
+                    description="(e) canon. rotation + MAF translation, VN-DGCNN, shared encoding"),
+        ModelConfig(name="f_global_gvn", rot_fusion="global", trans_fusion="global",
+                    description="(f) global rotation + global translation, GVN-DGCNN, shared encoding"),
+        ModelConfig(name="g_canon_global_gvn", rot_fusion="canon", trans_fusion="global",
+                    description="(g) canon. rotation + global translation, GVN-DGCNN, shared encoding"),
+        ModelConfig(name="h_rotmaf_dgcnn", rot_fusion="maf", trans_fusion="maf", **_DGCNN,
+                    description="(h) MAF rotation (9-D pose) + MAF translation, DGCNN, shared encoding"),
+        ModelConfig(name="pointnetgpd", kind="pointnetgpd", encoder="dgcnn",
+                    description="PointNetGPD-style early fusion: PointNet on the points in the gripper closing region"),
+        ModelConfig(name="graspgen", kind="graspgen", encoder="dgcnn", lr=1e-4,
+                    description="GraspGen-style late-fusion discriminator: shared PointNet object embedding + pose MLP"),
+    ]
+}
+ALIASES = {"a": "a_global_dgcnn", "b": "b_canon_global_dgcnn", "c": "early_fusion_c", "d": "d_canon_canon_dgcnn",
+           "e": "e_vn_dgcnn", "f": "f_global_gvn", "g": "g_canon_global_gvn", "h": "h_rotmaf_dgcnn",
+           "late_fusion": "graspgen", "early_fusion": "early_fusion_c"}
+
+
+def get_config(name: str | ModelConfig, **overrides) -> ModelConfig:
+    """A named configuration (or alias), optionally with fields overridden (e.g. ``n_points=256``)."""
+    if isinstance(name, ModelConfig):
+        return replace(name, **overrides) if overrides else name
+    key = ALIASES.get(name, name)
+    if key not in CONFIGS:
+        raise ValueError(f"config: unknown model {name!r}; choose from {sorted(CONFIGS) + sorted(ALIASES)}")
+    return replace(CONFIGS[key], **overrides) if overrides else CONFIGS[key]

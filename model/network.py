@@ -1,0 +1,179 @@
+"""The grasp-quality networks. Every network offers the same three calls:
+
+* ``encode(points)``: (K, N, 3) centred crops -> per-crop cache (list of tensors; empty when the
+  model cannot share an encoding across grasps);
+* ``forward_cached(cache, R, t_rel)``: cache already gathered per grasp (leading dim M), grasp
+  rotations R (M, 3, 3) and ``t_rel = t - c`` (M, 3) -> (M, 2) logits (q, c);
+* ``forward_points(points, R, t_rel)``: the early-fusion computation -- transform each grasp's crop
+  (M, N, 3) into the grasp frame and encode it again -> (M, 2) logits.
+
+Coordinates enter divided by r_c (a uniform scale keeps every equivariance and puts inputs in
+[-1, 1]).
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from model.config import ModelConfig
+from model.encoder import build_encoder
+from model.fusion import MidLevelActionFusion, QualityHead, align_features, aligned_translation, pose9d
+
+__all__ = ["GraspQualityNet", "PointNetGPDNet", "GraspGenNet", "PointNet", "build_network"]
+
+
+class GraspQualityNet(nn.Module):
+    """EquiGQNet and the ablations (a)-(h): encoder x rotation fusion x translation fusion."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = build_encoder(cfg)
+        dims = [3 * c for c in cfg.equiv_widths]
+        self.d_action = self._pose_inputs(torch.eye(3)[None], torch.zeros(1, 3))[0].shape[-1]
+        self.d_late = self._pose_inputs(torch.eye(3)[None], torch.zeros(1, 3))[1].shape[-1]
+        self.maf = MidLevelActionFusion(dims, self.d_action, cfg.maf_widths, cfg.proj_dim, cfg.leaky_slope)
+        self.head = QualityHead(2 * cfg.proj_dim + self.d_late, cfg.head_widths, cfg.leaky_slope)
+
+    def _pose_inputs(self, R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Split the grasp pose into what enters before pooling (MAF, broadcast per point) and what
+        is concatenated after pooling (late fusion), per the config's fusion choices. Both (M, D),
+        D possibly 0. t = (t_j - c_i) / r_c."""
+        cfg = self.cfg
+        rot6 = torch.cat([R[:, :, 0], R[:, :, 1]], dim=-1)
+        trans = aligned_translation(R, t) if cfg.rot_fusion == "canon" else t  # a_ij, or t in crop axes
+        mid, late = [], []
+        if cfg.rot_fusion == "maf":
+            mid.append(rot6)
+        elif cfg.rot_fusion == "global":
+            late.append(rot6)
+        if cfg.trans_fusion == "maf":
+            mid.append(trans)
+        elif cfg.trans_fusion == "global":
+            late.append(trans)
+        empty = t.new_zeros(len(t), 0)
+        return (torch.cat(mid, -1) if mid else empty), (torch.cat(late, -1) if late else empty)
+
+    # -- shared computation ---------------------------------------------------------------------
+    def encode(self, points: torch.Tensor) -> list[torch.Tensor]:
+        """(K, N, 3) centred crops in metres -> L retained features (K, N, C_equiv, 3) (or (K, N, 3C))."""
+        if not self.cfg.shared_encoding:
+            return []
+        return self.encoder(points / self.cfg.crop_radius)
+
+    def _fuse(self, feats: list[torch.Tensor], R: torch.Tensor, t_rel: torch.Tensor, canonical: bool) -> torch.Tensor:
+        """feats per grasp (M, N, ...) -> logits. ``canonical``: feats are already in the grasp frame."""
+        cfg = self.cfg
+        if cfg.rot_fusion == "canon" and not canonical:
+            if not cfg.equivariant:
+                raise RuntimeError("aligning cached features to the grasp frame needs an equivariant encoder")
+            feats = [align_features(f, R) for f in feats]
+        mid, late = self._pose_inputs(R, t_rel / cfg.crop_radius)
+        h = self.maf([f.flatten(2) for f in feats], mid if self.d_action else None)  # (M, 2 proj)
+        if self.d_late:
+            h = torch.cat([h, late], dim=-1)
+        return self.head(h)
+
+    def forward_cached(self, cache: list[torch.Tensor], R: torch.Tensor, t_rel: torch.Tensor) -> torch.Tensor:
+        return self._fuse(cache, R, t_rel, canonical=False)
+
+    def forward_points(self, points: torch.Tensor, R: torch.Tensor, t_rel: torch.Tensor) -> torch.Tensor:
+        """Re-encode each grasp's crop in its own frame: rows ``p_bar R_j`` (= R_j^T p_bar), plus
+        ``a_ij`` when translation is canonicalised too (ablation d). points (M, N, 3)."""
+        cfg = self.cfg
+        if cfg.rot_fusion != "canon":
+            return self._fuse(self.encoder(points / cfg.crop_radius), R, t_rel, canonical=False)
+        x = torch.matmul(points, R)  # (M, N, 3): crop rotated into the grasp frame
+        if cfg.trans_fusion == "canon":
+            x = x + aligned_translation(R, t_rel).unsqueeze(1)
+        feats = self.encoder(x / cfg.crop_radius)
+        return self._fuse(feats, R, t_rel, canonical=True)
+
+
+class PointNet(nn.Module):
+    """Shared point-wise MLP (Linear-BN-ReLU) + max pool: (M, N, 3) -> (M, widths[-1])."""
+
+    def __init__(self, widths: tuple[int, ...]) -> None:
+        super().__init__()
+        self.layers = nn.ModuleList()
+        self.bns = nn.ModuleList()
+        d = 3
+        for w in widths:
+            self.layers.append(nn.Linear(d, w))
+            self.bns.append(nn.BatchNorm1d(w))
+            d = w
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for lin, bn in zip(self.layers, self.bns):
+            y = lin(x)
+            x = torch.relu(bn(y.reshape(-1, y.shape[-1])).view(y.shape))
+        return x.amax(dim=1)
+
+
+class PointNetGPDNet(nn.Module):
+    """PointNetGPD-style early fusion (Liang et al. 2019): the crop points inside the gripper's
+    closing region, expressed in the grasp frame, encoded by a PointNet for every candidate."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.pointnet = PointNet(cfg.pointnet_widths)
+        self.head = QualityHead(cfg.pointnet_widths[-1] + 1, cfg.head_widths, cfg.leaky_slope)
+
+    def encode(self, points: torch.Tensor) -> list[torch.Tensor]:
+        return []
+
+    def closing_region(self, points: torch.Tensor, R: torch.Tensor, t_rel: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Crop points (M, N, 3) -> (M, gpd_points, 3) grasp-frame points inside the closing-region
+        box (deterministic: in-region points in crop order, repeated cyclically) and the in-region
+        fraction (M,). A region with no points gives zeros and fraction 0."""
+        cfg = self.cfg
+        hx, hy, z0, z1 = cfg.gpd_region
+        p = torch.matmul(points - t_rel.unsqueeze(1), R)  # (M, N, 3) rows: R^T (p - t)
+        inside = (p[..., 0].abs() <= hx) & (p[..., 1].abs() <= hy) & (p[..., 2] >= z0) & (p[..., 2] <= z1)
+        n_in = inside.sum(1)  # (M,)
+        order = torch.argsort((~inside).to(torch.int8), dim=1, stable=True)  # in-region first
+        j = torch.arange(cfg.gpd_points, device=points.device).unsqueeze(0) % n_in.clamp(min=1).unsqueeze(1)
+        sel = torch.gather(order, 1, j)
+        region = torch.gather(p, 1, sel.unsqueeze(-1).expand(-1, -1, 3))
+        region = region * (n_in > 0).to(p.dtype).view(-1, 1, 1)
+        return region, n_in.to(p.dtype) / points.shape[1]
+
+    def forward_points(self, points: torch.Tensor, R: torch.Tensor, t_rel: torch.Tensor) -> torch.Tensor:
+        region, frac = self.closing_region(points, R, t_rel)
+        h = self.pointnet(region / self.cfg.crop_radius)
+        return self.head(torch.cat([h, frac.unsqueeze(-1)], dim=-1))
+
+    def forward_cached(self, cache, R, t_rel):  # pragma: no cover - never shared
+        raise RuntimeError("PointNetGPD re-encodes every candidate; use forward_points")
+
+
+class GraspGenNet(nn.Module):
+    """GraspGen-style late-fusion discriminator (Murali et al. 2025): one shared object embedding
+    of the crop (PointNet, max-pooled) concatenated with an MLP embedding of the 9-D pose."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.pointnet = PointNet(cfg.pointnet_widths)
+        d = cfg.pointnet_widths[-1]
+        self.pose_mlp = nn.Sequential(nn.Linear(9, 128), nn.LeakyReLU(cfg.leaky_slope), nn.Linear(128, d))
+        self.head = QualityHead(2 * d, cfg.head_widths, cfg.leaky_slope)
+
+    def encode(self, points: torch.Tensor) -> list[torch.Tensor]:
+        return [self.pointnet(points / self.cfg.crop_radius)]  # (K, D)
+
+    def forward_cached(self, cache: list[torch.Tensor], R: torch.Tensor, t_rel: torch.Tensor) -> torch.Tensor:
+        pose = self.pose_mlp(pose9d(R, t_rel / self.cfg.crop_radius))
+        return self.head(torch.cat([cache[0], pose], dim=-1))
+
+    def forward_points(self, points: torch.Tensor, R: torch.Tensor, t_rel: torch.Tensor) -> torch.Tensor:
+        return self.forward_cached(self.encode(points), R, t_rel)
+
+
+def build_network(cfg: ModelConfig) -> nn.Module:
+    if cfg.kind == "pointnetgpd":
+        return PointNetGPDNet(cfg)
+    if cfg.kind == "graspgen":
+        return GraspGenNet(cfg)
+    return GraspQualityNet(cfg)
