@@ -1,0 +1,314 @@
+"""Continuous grasp refinement with the Cross-Entropy Method (paper, "Grasp Planning Pipelines").
+
+Search space: the 9-D pose x = [t, r1, r2] (translation and the first two columns of R),
+standardised per crop by the seeds' mean and spread so that metres and unit vectors share one
+scale; samples are projected back to SO(3) by Gram-Schmidt. Per crop: score the seeds, fit a
+diagonal Gaussian to the top ``elite_frac``, then ``iterations`` x (sample ``samples``, score,
+refit on the elites). All crops move in lock-step so that each round is ONE batched scoring call
+(the encoded crops are shared, which is the whole point of encode-once-then-rotate).
+
+:func:`cem_search` is generic over a scoring callable (tests drive it with an analytic objective);
+:func:`plan_cem` binds it to a :class:`model.GraspEvaluator` with the paper's constraints
+(approach angle <= 45 deg from -up, ||t - c_k|| <= r_c, violations get zero quality).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+from typing import Callable
+
+import numpy as np
+
+from model.pose import approach_angle, gram_schmidt
+from planners.result import Grasp, PlanResult, grasps_from_arrays
+from planners.seeds import sample_seeds
+
+__all__ = ["CEMParams", "CEMTrace", "cem_search", "plan_cem", "admissible", "estimate_widths"]
+
+#: Floors of the per-dimension spread used to standardise (metres for t, unit-vector components
+#: for r1, r2): when all seeds agree on a coordinate (e.g. exactly top-down r2 before noise) the
+#: standardisation must not divide by ~0 and freeze that coordinate.
+STD_FLOOR = np.array([2e-3] * 3 + [2e-2] * 6)
+#: Floor of the sampling std in standardised units, so the elites never collapse to a point
+#: before the last iteration (1 % of the seeds' spread).
+MIN_STD = 1e-2
+
+ScoreFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class CEMParams:
+    """Paper defaults: 256 seeds + 10 x 128 samples = up to 1,536 evaluations per crop."""
+
+    iterations: int = 10  # refinement rounds after scoring the seeds
+    samples: int = 128  # candidates per crop per round
+    elite_frac: float = 0.25  # top quarter refits the Gaussian
+    seeds_per_crop: int = 256  # antipodal top-down seeds per crop
+    seed_noise_deg: float = 15.0  # per-axis std of the seeds' local axis-angle perturbation
+
+    def __post_init__(self) -> None:
+        def is_int(v) -> bool:
+            return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+        if not is_int(self.iterations) or self.iterations < 0:
+            raise ValueError(f"iterations: expected an integer >= 0, got {self.iterations!r}")
+        if not is_int(self.samples) or self.samples < 2:
+            raise ValueError(f"samples: expected an integer >= 2 (a Gaussian needs 2 elites' worth), got {self.samples!r}")
+        if not is_int(self.seeds_per_crop) or self.seeds_per_crop < 1:
+            raise ValueError(f"seeds_per_crop: expected an integer >= 1, got {self.seeds_per_crop!r}")
+        ef = self.elite_frac
+        if isinstance(ef, bool) or not isinstance(ef, (int, float, np.floating)) or not (0 < ef <= 1):
+            raise ValueError(f"elite_frac: expected a fraction in (0, 1], got {ef!r}")
+        nd = self.seed_noise_deg
+        if isinstance(nd, bool) or not isinstance(nd, (int, float, np.floating)) or not (np.isfinite(nd) and 0 <= nd <= 90):
+            raise ValueError(f"seed_noise_deg: expected a standard deviation in [0, 90] degrees, got {nd!r}")
+
+    def n_elites(self, population: int) -> int:
+        return max(1, math.ceil(self.elite_frac * population))
+
+    @property
+    def max_evaluations_per_crop(self) -> int:
+        return self.seeds_per_crop + self.iterations * self.samples
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class CEMTrace:
+    """Every candidate cem_search evaluated, in evaluation order.
+
+    rotations (E, 3, 3), translations (E, 3), group (E,) crop index, score (E,), round (E,)
+    (-1 = seeds, i = CEM iteration i); mean (G, 9) the final Gaussian means in pose units;
+    timings: "cem_seeds", "cem_iter_<i>", "cem" seconds.
+    """
+
+    rotations: np.ndarray
+    translations: np.ndarray
+    group: np.ndarray
+    score: np.ndarray
+    round: np.ndarray
+    mean: np.ndarray
+    timings: dict[str, float]
+
+
+def _to9(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(..., 3, 3), (..., 3) -> (..., 9) = [t, R[:, 0], R[:, 1]]."""
+    return np.concatenate([t, R[..., :, 0], R[..., :, 1]], axis=-1)
+
+
+def _from9(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(..., 9) -> (R (..., 3, 3) by Gram-Schmidt, t (..., 3))."""
+    shape = x.shape[:-1]
+    f = x.reshape(-1, 9)
+    R = gram_schmidt(f[:, 3:6], f[:, 6:9])
+    return R.reshape(*shape, 3, 3), f[:, :3].reshape(*shape, 3).copy()
+
+
+def _elite_stats(z: np.ndarray, s: np.ndarray, n_el: int) -> tuple[np.ndarray, np.ndarray]:
+    """z (G, N, 9) standardised candidates, s (G, N) scores -> mean, std (G, 9) of the top n_el.
+    Stable sort so ties (e.g. a crop where everything scores 0) resolve the same way every run."""
+    idx = np.argsort(-s, axis=1, kind="stable")[:, :n_el]
+    el = np.take_along_axis(z, idx[:, :, None], axis=1)
+    return el.mean(1), np.maximum(el.std(1), MIN_STD)
+
+
+def cem_search(
+    score_fn: ScoreFn,
+    seed_rotations: np.ndarray,
+    seed_translations: np.ndarray,
+    *,
+    params: CEMParams = CEMParams(),
+    rng: np.random.Generator | None = None,
+) -> CEMTrace:
+    """CEM over G independent groups (crops) at once.
+
+    score_fn(R (B, 3, 3), t (B, 3), group (B,) int) -> (B,) scores, higher is better; called once
+    for the seeds and once per iteration with all groups concatenated (group-major order).
+    seed_rotations (G, S, 3, 3), seed_translations (G, S, 3): the starting population per group
+    (``params.seeds_per_crop`` is not used here: S is whatever is passed).
+    """
+    rng = rng if rng is not None else np.random.default_rng(0)
+    R0 = np.asarray(seed_rotations, dtype=np.float64)
+    t0 = np.asarray(seed_translations, dtype=np.float64)
+    if R0.ndim != 4 or R0.shape[2:] != (3, 3):
+        raise ValueError(f"seed_rotations: expected shape (G, S, 3, 3), got {R0.shape}")
+    if t0.shape != R0.shape[:2] + (3,):
+        raise ValueError(f"seed_translations: expected shape {R0.shape[:2] + (3,)}, got {t0.shape}")
+    G, S = R0.shape[:2]
+    if S < 1:
+        raise ValueError("seed_rotations: expected at least one seed per group, got 0")
+    timings: dict[str, float] = {}
+    Rs, ts, gs, ss, rs = [], [], [], [], []
+
+    def evaluate(R: np.ndarray, t: np.ndarray, rnd: int) -> np.ndarray:
+        g = np.repeat(np.arange(G), R.shape[1])
+        s = np.asarray(score_fn(R.reshape(-1, 3, 3), t.reshape(-1, 3), g), dtype=np.float64)
+        if s.shape != (len(g),):
+            raise ValueError(f"score_fn: returned shape {s.shape}, expected ({len(g)},)")
+        if not np.all(np.isfinite(s)):
+            raise ValueError("score_fn: returned NaN or inf")
+        Rs.append(R.reshape(-1, 3, 3)), ts.append(t.reshape(-1, 3)), gs.append(g), ss.append(s)
+        rs.append(np.full(len(g), rnd))
+        return s.reshape(G, -1)
+
+    t_cem = time.perf_counter()
+    x0 = _to9(R0, t0)  # (G, S, 9)
+    mu = x0.mean(1, keepdims=True)
+    sd = np.maximum(x0.std(1, keepdims=True), STD_FLOOR)
+    s0 = evaluate(R0, t0, -1)
+    m, s = _elite_stats((x0 - mu) / sd, s0, params.n_elites(S))
+    timings["cem_seeds"] = time.perf_counter() - t_cem
+    for it in range(params.iterations):
+        t_it = time.perf_counter()
+        z = m[:, None, :] + s[:, None, :] * rng.standard_normal((G, params.samples, 9))
+        R, t = _from9(z * sd + mu)
+        sc = evaluate(R, t, it)
+        # Refit on the projected (valid) poses, not on the raw samples, so the Gaussian tracks
+        # what was actually scored.
+        m, s = _elite_stats((_to9(R, t) - mu) / sd, sc, params.n_elites(params.samples))
+        timings[f"cem_iter_{it}"] = time.perf_counter() - t_it
+    timings["cem"] = time.perf_counter() - t_cem
+    return CEMTrace(
+        np.concatenate(Rs), np.concatenate(ts), np.concatenate(gs), np.concatenate(ss), np.concatenate(rs),
+        m * sd[:, 0] + mu[:, 0], timings,
+    )
+
+
+def admissible(
+    R: np.ndarray, t: np.ndarray, centers: np.ndarray, crop: np.ndarray, *, up, max_approach_deg: float, crop_radius: float
+) -> np.ndarray:
+    """(M,) bool: approach within ``max_approach_deg`` of -up and TCP within r_c of its crop centre.
+    A float32 slack of 1e-6 rad / 1e-6 m keeps the boundary itself admissible."""
+    ok = approach_angle(R, up) <= np.deg2rad(max_approach_deg) + 1e-6
+    ok &= np.linalg.norm(t - centers[crop], axis=1) <= crop_radius + 1e-6
+    return ok
+
+
+def estimate_widths(R: np.ndarray, t: np.ndarray, crop_points: np.ndarray, crop: np.ndarray) -> np.ndarray:
+    """Opening (m) needed to close on the crop points between the fingers, NaN where none.
+
+    R (M,3,3), t (M,3), crop_points (K, P, 3) world frame, crop (M,). The closing region is the box
+    |x| <= 0.04 (max opening / 2), |y| <= 0.01 (half a Panda finger pad), z in [-0.05, 0.005]
+    (finger depth behind the TCP, plus 5 mm for points the fingertips touch).
+    """
+    out = np.full(len(R), np.nan)
+    for i in range(len(R)):
+        pg = (crop_points[crop[i]] - t[i]) @ R[i]  # (P, 3) in the grasp frame: R^T (p - t)
+        inside = (np.abs(pg[:, 0]) <= 0.04) & (np.abs(pg[:, 1]) <= 0.01) & (pg[:, 2] >= -0.05) & (pg[:, 2] <= 0.005)
+        if inside.any():
+            xs = pg[inside, 0]
+            out[i] = float(xs.max() - xs.min())
+    return out
+
+
+def _check_common(up, max_approach_deg, top_k, allow_none_top_k: bool) -> np.ndarray:
+    u = np.asarray(up, dtype=np.float64)
+    if u.shape != (3,) or not np.all(np.isfinite(u)) or np.linalg.norm(u) < 1e-9:
+        raise ValueError(f"up: expected a finite non-zero 3-vector, got {np.asarray(up).tolist()}")
+    a = max_approach_deg
+    if isinstance(a, bool) or not isinstance(a, (int, float, np.floating)) or not (np.isfinite(a) and 0 <= a <= 180):
+        raise ValueError(f"max_approach_deg: expected degrees in [0, 180], got {a!r}")
+    if top_k is None and allow_none_top_k:
+        return u / np.linalg.norm(u)
+    if isinstance(top_k, bool) or not isinstance(top_k, (int, np.integer)) or top_k < 1:
+        raise ValueError(f"top_k: expected an integer >= 1{' or None' if allow_none_top_k else ''}, got {top_k!r}")
+    return u / np.linalg.norm(u)
+
+
+def _check_seed(seed) -> None:
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
+        raise ValueError(f"seed: expected an integer or None, got {seed!r}")
+
+
+def top_per_crop(order_score: np.ndarray, crop: np.ndarray, K: int, top_k: int | None) -> list[np.ndarray]:
+    """Indices of the best ``top_k`` candidates of each crop (best first; stable on ties)."""
+    out = []
+    for k in range(K):
+        idx = np.flatnonzero(crop == k)
+        idx = idx[np.argsort(-order_score[idx], kind="stable")]
+        out.append(idx if top_k is None else idx[:top_k])
+    return out
+
+
+def plan_cem(
+    ev,
+    enc,
+    *,
+    up=(0.0, 0.0, 1.0),
+    params: CEMParams = CEMParams(),
+    max_approach_deg: float = 45.0,
+    top_k: int = 5,
+    seed: int | None = 0,
+) -> PlanResult:
+    """Refine grasps on every encoded crop with CEM, scored by ``ev``.
+
+    ev: a ``model.GraspEvaluator``; enc: its ``EncodedCrops`` (K crops, world frame centres).
+    Seeds come from the encoded crop points themselves (enc.points + enc.centers), so no raw
+    cloud is needed. Returns the best ``top_k`` admissible grasps per crop and overall; candidates
+    breaking the approach or radius limit get quality 0 (and are never returned). One
+    ``np.random.default_rng(seed)`` drives seeds and CEM: same inputs + seed -> same plan.
+    Timings: "sample", "cem_seeds", "cem_iter_<i>", "cem", "select", "total" (seconds).
+    """
+    t_start = time.perf_counter()
+    if not isinstance(params, CEMParams):
+        raise ValueError(f"params: expected CEMParams, got {type(params).__name__}")
+    u = _check_common(up, max_approach_deg, top_k, allow_none_top_k=False)
+    _check_seed(seed)
+    K = len(enc)
+    if K == 0:
+        return PlanResult(reason="no crops to plan on (0 crop centres)", per_crop=[],
+                          timings={"total": time.perf_counter() - t_start})
+    rng = np.random.default_rng(seed)
+    centers = np.asarray(enc.centers, dtype=np.float64)
+    crop_points = np.asarray(enc.points, dtype=np.float64) + centers[:, None, :]  # (K, P, 3) world
+    r_c = float(ev.crop_radius)
+
+    t0 = time.perf_counter()
+    seeds = sample_seeds(crop_points, n=params.seeds_per_crop, up=u, noise_deg=params.seed_noise_deg, rng=rng)
+    t_sample = time.perf_counter() - t0
+
+    qs, cs, n_eval = [], [], [0]
+
+    def score_fn(R: np.ndarray, t: np.ndarray, g: np.ndarray) -> np.ndarray:
+        q = np.zeros(len(R), dtype=np.float32)
+        c = np.zeros(len(R), dtype=np.float32)
+        sc = np.zeros(len(R), dtype=np.float32)
+        ok = admissible(R, t, centers, g, up=u, max_approach_deg=max_approach_deg, crop_radius=r_c)
+        if ok.any():
+            out = ev.score(enc, R[ok].astype(np.float32), t[ok].astype(np.float32), crop=g[ok])
+            q[ok], c[ok], sc[ok] = out.quality, out.collision, out.score
+            n_eval[0] += int(ok.sum())
+        qs.append(q), cs.append(c)
+        return sc
+
+    trace = cem_search(score_fn, seeds.rotations, seeds.translations, params=params, rng=rng)
+
+    t0 = time.perf_counter()
+    q_all, c_all = np.concatenate(qs), np.concatenate(cs)
+    s_all = trace.score
+    ok = admissible(trace.rotations, trace.translations, centers, trace.group, up=u,
+                    max_approach_deg=max_approach_deg, crop_radius=r_c)
+    # Inadmissible candidates rank below every admissible one, even one scoring exactly 0.
+    rank = np.where(ok, s_all, -1.0)
+    picks = top_per_crop(rank, trace.group, K, top_k)
+    picks = [p[ok[p]] for p in picks]
+    flat = np.concatenate(picks) if picks else np.zeros(0, dtype=np.int64)
+    widths = estimate_widths(trace.rotations[flat], trace.translations[flat], crop_points, trace.group[flat])
+    all_grasps = grasps_from_arrays(trace.rotations[flat], trace.translations[flat], q_all[flat], c_all[flat],
+                                    s_all[flat], trace.group[flat], widths)
+    per_crop: list[list[Grasp]] = []
+    pos = 0
+    for p in picks:
+        per_crop.append(all_grasps[pos:pos + len(p)])
+        pos += len(p)
+    overall = sorted(all_grasps, key=lambda gr: -gr.score)[:top_k]  # sorted() is stable: crop order on ties
+
+    reasons = [r for r in [seeds.reason] if r]
+    empty = [k for k, gk in enumerate(per_crop) if not gk]
+    if empty:
+        reasons.append(f"no admissible grasp found in crop(s) {empty}")
+    timings = {"sample": t_sample, **trace.timings, "select": time.perf_counter() - t0,
+               "total": time.perf_counter() - t_start}
+    return PlanResult(overall, per_crop, n_eval[0], len(s_all), timings, "; ".join(reasons) or None)
