@@ -27,6 +27,9 @@ PLANE_DIST = 0.01
 #: A plane whose normal is within this angle of ``up`` may be the table; anything steeper is a
 #: box side or a wall, not a support surface.
 PLANE_MAX_TILT_DEG = 10.0
+#: The table must hold at least this share of the (voxelised, so density-evened) cloud: a stray
+#: horizontal slab through objects or a tilted table must not pass for it.
+PLANE_MIN_FRAC = 0.1
 #: Voxel size (m) before clustering: bounds DBSCAN's cost and makes centroids independent of how
 #: densely the camera saw each surface.
 VOXEL = 0.004
@@ -68,6 +71,7 @@ def fit_table_plane(
     dist: float = PLANE_DIST,
     max_tilt_deg: float = PLANE_MAX_TILT_DEG,
     hypotheses: int = 256,
+    min_frac: float = PLANE_MIN_FRAC,
 ) -> tuple[np.ndarray, float, np.ndarray] | None:
     """RANSAC for the table: the plane with the most inliers among those whose normal is within
     ``max_tilt_deg`` of unit ``up``. Hypotheses that are too steep are discarded before counting,
@@ -75,7 +79,7 @@ def fit_table_plane(
     any orientation (a box side in clutter) and is not seeded by our rng.
 
     points (N, 3) world frame -> (normal (3,) with normal . up > 0, offset d with n.p = d on the
-    plane, inlier mask (N,)) or None when no admissible plane has 3+ inliers.
+    plane, inlier mask (N,)) or None when no admissible plane holds ``min_frac`` of the points.
     """
     n_pts = len(points)
     if n_pts < 3:
@@ -99,7 +103,7 @@ def fit_table_plane(
     counts = (np.abs(sub @ nrm.T - d) <= dist).sum(0)
     best = int(np.argmax(counts))
     inl = np.abs(p @ nrm[best] - d[best]) <= dist
-    if inl.sum() < 3:
+    if inl.sum() < max(3, min_frac * n_pts):
         return None
     # Least-squares refinement on the inliers (smallest principal axis), keeping it the "up" side.
     q = p[inl]
@@ -109,7 +113,10 @@ def fit_table_plane(
     if n @ up < np.cos(np.deg2rad(max_tilt_deg)):
         n = nrm[best]
     d0 = float(n @ mu)
-    return n, d0, np.abs(p @ n - d0) <= dist
+    inl = np.abs(p @ n - d0) <= dist
+    if inl.sum() < max(3, min_frac * n_pts):
+        return None
+    return n, d0, inl
 
 
 def _check_max_crops(max_crops) -> int:
@@ -222,7 +229,7 @@ def find_crop_centers(
     sums = np.zeros((len(ids), 3))
     np.add.at(sums, inv, objs[ok])
     groups = [objs[ok][inv == i] for i in range(len(ids))]
-    reason_plane = None if plane is not None else "no table plane found (no plane within 10 deg of up)"
+    reason_plane = None if plane is not None else f"no table plane found (none within {PLANE_MAX_TILT_DEG:g} deg of up holding {PLANE_MIN_FRAC:.0%} of the points)"
     res = _select(sums / counts[:, None], counts, groups, crop_radius, max_crops, min_points, "clusters", "cluster", done)
     if reason_plane:
         res.reason = reason_plane if res.reason is None else f"{res.reason}; {reason_plane}"

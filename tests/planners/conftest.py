@@ -49,3 +49,17 @@ def tabletop_scene(seed: int = 0, noise: float = 0.001):
 @pytest.fixture(scope="session")
 def scene():
     return tabletop_scene()
+
+
+@pytest.fixture(scope="session")
+def ev():
+    """The real EquiGQNet evaluator (shipped weights when present, else seeded random init)."""
+    from model import GraspEvaluator
+
+    return GraspEvaluator.load(None, config="equigqnet", seed=0)
+
+
+@pytest.fixture(scope="session")
+def enc(ev, scene):
+    pts, _, true = scene
+    return ev.encode(pts, true.astype(np.float32))

@@ -1,0 +1,168 @@
+"""CEM: the generic core on an analytic objective, and plan_cem on the real network."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from model.evaluator import EncodedCrops
+from model.pose import approach_angle, quat_to_matrix
+from planners import CEMParams, cem_search, plan_cem
+from planners.seeds import perturb_rotations, top_down_frames
+
+SMALL = CEMParams(iterations=3, samples=24, seeds_per_crop=48)
+
+
+def geodesic(Ra, Rb):
+    return np.arccos(np.clip((np.einsum("...ij,...ij->...", Ra, Rb) - 1) / 2, -1, 1))
+
+
+@pytest.mark.parametrize("trial", [0, 1])
+def test_cem_converges_to_a_known_optimum_and_beats_its_seeds(trial):
+    rng = np.random.default_rng(trial)
+    G, S = 3, 256
+    t_star = rng.uniform(-0.03, 0.03, size=(G, 3))
+    R_star = perturb_rotations(top_down_frames(rng.normal(size=(G, 3)), np.array([0, 0, 1.0])), 0.2, rng)
+
+    def objective(R, t, g):  # peak 1 at (R*_g, t*_g); 1 cm and 0.3 rad length scales
+        return np.exp(-(np.linalg.norm(t - t_star[g], axis=1) / 0.01) ** 2 - (geodesic(R, R_star[g]) / 0.3) ** 2)
+
+    R0 = perturb_rotations(np.repeat(R_star[:, None], S, 1), np.deg2rad(25), rng)
+    t0 = t_star[:, None] + rng.normal(scale=0.02, size=(G, S, 3))
+    tr = cem_search(objective, R0, t0, params=CEMParams(), rng=np.random.default_rng(0))
+    assert len(tr.score) == G * (S + 10 * 128)
+    for g in range(G):
+        mine = tr.group == g
+        best = np.flatnonzero(mine)[tr.score[mine].argmax()]
+        seed_best = tr.score[mine & (tr.round == -1)].max()
+        assert seed_best < 0.8 and tr.score[best] > 0.99
+        assert np.linalg.norm(tr.translations[best] - t_star[g]) < 1e-3
+        assert np.degrees(geodesic(tr.rotations[best], R_star[g])) < 2.0
+        # The final Gaussian mean sits at the optimum too, not just one lucky sample.
+        assert np.linalg.norm(tr.mean[g, :3] - t_star[g]) < 2e-3
+        # Later rounds are better on average than the first.
+        assert tr.score[mine & (tr.round == 9)].mean() > tr.score[mine & (tr.round == 0)].mean() + 0.2
+
+
+def test_cem_calls_the_objective_once_per_round_with_all_groups():
+    calls = []
+
+    def objective(R, t, g):
+        calls.append(np.bincount(g, minlength=4))
+        return -np.linalg.norm(t, axis=1)
+
+    rng = np.random.default_rng(0)
+    R0 = np.tile(np.eye(3), (4, 10, 1, 1))
+    cem_search(objective, R0, rng.normal(size=(4, 10, 3)), params=CEMParams(iterations=5, samples=8), rng=rng)
+    assert len(calls) == 6
+    np.testing.assert_array_equal(calls[0], [10] * 4)
+    for c in calls[1:]:
+        np.testing.assert_array_equal(c, [8] * 4)
+
+
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        ({"iterations": -1}, "iterations"),
+        ({"iterations": 2.5}, "iterations"),
+        ({"samples": 1}, "samples"),
+        ({"samples": True}, "samples"),
+        ({"elite_frac": 0.0}, "elite_frac"),
+        ({"elite_frac": 1.5}, "elite_frac"),
+        ({"seeds_per_crop": 0}, "seeds_per_crop"),
+        ({"seed_noise_deg": -5}, "seed_noise_deg"),
+        ({"seed_noise_deg": float("nan")}, "seed_noise_deg"),
+    ],
+)
+def test_cem_params_reject_bad_values(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        CEMParams(**kwargs)
+
+
+def test_paper_budget():
+    assert CEMParams().max_evaluations_per_crop == 1536
+
+
+class CountingEvaluator:
+    """Delegates to the real evaluator and records each score() call's crop indices."""
+
+    def __init__(self, ev):
+        self.ev, self.calls = ev, []
+        self.crop_radius = ev.crop_radius
+
+    def score(self, enc, R, t, crop=None):
+        self.calls.append(np.asarray(crop))
+        return self.ev.score(enc, R, t, crop=crop)
+
+
+def test_plan_cem_one_batched_call_per_round_and_limits_hold(ev, enc):
+    spy = CountingEvaluator(ev)
+    res = plan_cem(spy, enc, params=SMALL, max_approach_deg=30.0, top_k=4, seed=0)
+    assert len(spy.calls) == SMALL.iterations + 1  # seeds + each iteration
+    assert all(set(np.unique(c)) == {0, 1} for c in spy.calls)  # both crops in every call
+    assert res.evaluations == sum(len(c) for c in spy.calls) <= 2 * SMALL.max_evaluations_per_crop
+    assert res.candidates == 2 * SMALL.max_evaluations_per_crop
+    assert {"sample", "cem_seeds", "cem_iter_0", "cem_iter_2", "cem", "total"} <= set(res.timings)
+    assert len(res.per_crop) == 2 and all(1 <= len(p) <= 4 for p in res.per_crop)
+    assert len(res.grasps) == 4
+    allg = res.grasps + [g for p in res.per_crop for g in p]
+    for g in allg:
+        assert np.degrees(approach_angle(g.matrix[:3, :3])[0]) <= 30.0 + 1e-4
+        assert np.linalg.norm(g.position - enc.centers[g.crop]) <= ev.crop_radius + 1e-6
+        np.testing.assert_allclose(quat_to_matrix(g.quaternion)[0], g.matrix[:3, :3], atol=1e-6)
+        assert g.score == pytest.approx(g.quality * (1 - g.collision), rel=1e-5)
+    s = [g.score for g in res.grasps]
+    assert s == sorted(s, reverse=True)
+    assert max(g.score for g in allg) == s[0]
+    for k, p in enumerate(res.per_crop):
+        assert all(g.crop == k for g in p)
+    # The returned numbers are the network's numbers for those poses.
+    g = res.grasps[0]
+    again = ev.score(enc, g.matrix[None, :3, :3], g.position[None], crop=g.crop)
+    assert again.score[0] == pytest.approx(g.score, rel=1e-5)
+
+
+def test_plan_cem_limits_relative_to_a_tilted_up(ev, scene):
+    pts, _, true = scene
+    Rw = quat_to_matrix([0.2, -0.3, 0.1, 0.9])[0]
+    up = Rw @ [0, 0, 1]
+    enc_t = ev.encode((pts @ Rw.T).astype(np.float32), (true @ Rw.T).astype(np.float32))
+    res = plan_cem(ev, enc_t, up=up, params=SMALL, max_approach_deg=20.0, top_k=3, seed=2)
+    assert res.grasps
+    for g in res.grasps + [g for p in res.per_crop for g in p]:
+        assert np.degrees(approach_angle(g.matrix[:3, :3], up)[0]) <= 20.0 + 1e-4
+    # Against +z those grasps are tilted by the world rotation (~40 deg), so the limit really
+    # used `up`, not a hard-coded z.
+    assert min(np.degrees(approach_angle(g.matrix[:3, :3])[0]) for g in res.grasps) > 15.0
+
+
+def test_same_seed_same_plan_other_seed_other_plan(ev, enc):
+    a = plan_cem(ev, enc, params=SMALL, seed=7)
+    b = plan_cem(ev, enc, params=SMALL, seed=7)
+    c = plan_cem(ev, enc, params=SMALL, seed=8)
+    da, db = a.to_dict(), b.to_dict()
+    da.pop("timings"), db.pop("timings")
+    assert da == db
+    assert [g.position.tolist() for g in a.grasps] != [g.position.tolist() for g in c.grasps]
+
+
+def test_no_crops_gives_an_empty_plan_with_a_reason(ev):
+    empty = EncodedCrops(np.zeros((0, 3), np.float32), np.zeros((0, 1024, 3), np.float32), np.zeros(0, np.int64),
+                         [], ev.name)
+    res = plan_cem(ev, empty, params=SMALL)
+    assert res.grasps == [] and res.per_crop == [] and res.evaluations == 0 and "0 crop" in res.reason
+    assert res.to_dict()["reason"] == res.reason
+
+
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        ({"up": (0, 0, 0)}, "up"),
+        ({"max_approach_deg": -1.0}, "max_approach_deg"),
+        ({"top_k": 0}, "top_k"),
+        ({"params": {"iterations": 2}}, "params"),
+        ({"seed": 1.5}, "seed"),
+    ],
+)
+def test_plan_cem_bad_arguments(ev, enc, kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        plan_cem(ev, enc, **kwargs)
