@@ -1,0 +1,100 @@
+"""What runs *on* the inference worker (crop finding, encoding, planning) and the async helpers
+the routers await. Nothing here touches torch directly; the evaluator does, on the worker thread."""
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from service.errors import InvalidInput, NoCrops
+from service.schemas import CropPublic, PlanRequest, Timings, ObservationFields
+from service.sessions import Session, SessionStore
+from service.settings import Settings
+from service.worker import InferenceWorker, JobStats
+
+__all__ = ["encode_observation", "check_crop", "crops_public", "timings", "warmup"]
+
+
+def timings(t0: float, stats: JobStats | None, **extra: float) -> Timings:
+    """Response timings in ms; ``t0`` is when the handler started (after the body was parsed)."""
+    d: dict[str, Any] = {"total_ms": 1e3 * (time.perf_counter() - t0)}
+    if stats is not None:
+        d.update(queue_wait_ms=stats.queue_wait_ms, compute_ms=stats.compute_ms)
+        if stats.batch_poses:
+            d.update(batch_requests=stats.batch_requests, batch_poses=stats.batch_poses)
+    d.update({k: float(v) for k, v in extra.items()})
+    return Timings(**d)
+
+
+def crops_public(s: Session) -> list[CropPublic]:
+    return [CropPublic(index=i, center=tuple(float(x) for x in c), n_points=int(n))
+            for i, (c, n) in enumerate(zip(s.centers, s.n_raw))]
+
+
+def check_crop(crop: int | np.ndarray | None, n_crops: int, field: str = "crop") -> None:
+    """Out-of-range crop indices are the client's mistake (422), never an internal error."""
+    if crop is None:
+        return
+    idx = np.atleast_1d(np.asarray(crop))
+    bad = np.flatnonzero((idx < 0) | (idx >= n_crops))
+    if bad.size:
+        where = f"{field}[{int(bad[0])}]" if np.ndim(crop) else field
+        raise InvalidInput(f"{where}: index {int(idx[bad[0]])} out of range for {n_crops} crop(s) "
+                           f"(valid: 0..{n_crops - 1})", field=field)
+
+
+def _encode_on_worker(ev: Any, req: ObservationFields) -> tuple[Any, Any, dict[str, float]]:
+    from planners import find_crop_centers
+
+    t0 = time.perf_counter()
+    cc = find_crop_centers(req.points, labels=req.labels, centers=req.centers, up=req.up,
+                           crop_radius=ev.crop_radius, max_crops=req.max_crops)
+    t1 = time.perf_counter()
+    if len(cc) == 0:
+        raise NoCrops(f"points: no crop to encode ({cc.reason or 'no points near any centre'})", field="points")
+    enc = ev.encode(req.points, cc.centers)
+    return cc, enc, {"crops_ms": 1e3 * (t1 - t0), "encode_ms": 1e3 * (time.perf_counter() - t1)}
+
+
+async def encode_observation(req: ObservationFields, store: SessionStore, worker: InferenceWorker,
+                             settings: Settings) -> tuple[Session, JobStats, dict[str, float]]:
+    """Crop + encode on the worker, store as a new session (may evict least-recently-used ones)."""
+    ev = worker.evaluator
+    if req.crop_radius is not None and abs(req.crop_radius - ev.crop_radius) > 1e-9:
+        raise InvalidInput(f"crop_radius: this model was trained on r_c = {ev.crop_radius:g} m; crops of "
+                           f"{req.crop_radius:g} m would give wrong scores", field="crop_radius")
+    (cc, enc, phases), stats = await worker.call(lambda e: _encode_on_worker(e, req), label="encode")
+    up = np.asarray(req.up, dtype=np.float64)
+    session = Session(encoded=enc, centers=np.asarray(enc.centers, np.float32), n_raw=np.asarray(enc.n_raw),
+                      crop_source=cc.source, up=up / np.linalg.norm(up), weights_id=ev.weights_id,
+                      nbytes=int(enc.nbytes))
+    store.add(session)
+    return session, stats, phases
+
+
+def plan_on_worker(ev: Any, enc: Any, req: PlanRequest, up: np.ndarray) -> Any:
+    """``plan_cem`` or ``rank_candidates`` with the request's parameters (runs on the worker)."""
+    from planners import CEMParams, plan_cem, rank_candidates
+
+    p = req.cem
+    if req.method == "cem":
+        params = CEMParams(iterations=p.iterations, samples=p.samples, elite_frac=p.elite_frac,
+                           seeds_per_crop=p.seeds_per_crop, seed_noise_deg=p.seed_noise_deg)
+        return plan_cem(ev, enc, up=up, params=params, max_approach_deg=req.max_approach_deg,
+                        top_k=req.top_k or 5, seed=req.seed)
+    return rank_candidates(ev, enc, req._R, req._t, crop=req.crop, up=up, max_approach_deg=req.max_approach_deg,
+                           top_k=req.top_k, seed=req.seed, n_per_crop=p.seeds_per_crop, noise_deg=p.seed_noise_deg)
+
+
+def warmup(ev: Any) -> None:
+    """One small encode + score + planner import, so the first client does not pay for lazy
+    initialisation (open3d import, torch kernels, allocator growth)."""
+    import planners  # noqa: F401  (imports open3d lazily on first use of crops/seeds)
+    from model.pose import random_rotations
+
+    rng = np.random.default_rng(0)
+    pts = (rng.normal(size=(2048, 3)) * 0.03).astype(np.float32)
+    enc = ev.encode(pts, np.zeros((1, 3), np.float32))
+    ev.score(enc, random_rotations(4, rng), np.zeros((4, 3), np.float32))
+    planners.find_crop_centers(pts, centers=np.zeros((1, 3), np.float32))

@@ -1,0 +1,92 @@
+"""Prometheus metrics, one registry per app (several apps live in one test process).
+
+The request middleware is plain ASGI (no ``BaseHTTPMiddleware``: it would copy every body and
+add per-request tasks). Route labels use the path template (``/sessions/{session_id}``) so that
+session ids never explode the label set.
+"""
+from __future__ import annotations
+
+import time
+from typing import Any, Callable
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+
+from service.worker import JobStats
+
+__all__ = ["Metrics", "MetricsMiddleware"]
+
+_LATENCY = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30)
+
+
+class Metrics:
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        r = self.registry
+        self.requests = Counter("equigq_requests_total", "HTTP requests", ["method", "route", "status"], registry=r)
+        self.latency = Histogram("equigq_request_seconds", "HTTP request latency", ["route"], buckets=_LATENCY,
+                                 registry=r)
+        self.queue_wait = Histogram("equigq_queue_wait_seconds", "time a job waited for the inference worker",
+                                    ["kind"], buckets=_LATENCY, registry=r)
+        self.compute = Histogram("equigq_compute_seconds", "worker time per job", ["kind"], buckets=_LATENCY,
+                                 registry=r)
+        self.batch_requests = Histogram("equigq_batch_requests", "/score requests fused into one forward pass",
+                                        buckets=(1, 2, 3, 4, 6, 8, 12, 16, 32, 64), registry=r)
+        self.batch_poses = Histogram("equigq_batch_poses", "poses per fused forward pass",
+                                     buckets=(1, 16, 64, 256, 1024, 1536, 4096, 10_000, 20_000, 50_000), registry=r)
+        self.poses = Counter("equigq_poses_scored_total", "poses scored by /score", registry=r)
+        self.sessions = Gauge("equigq_sessions", "sessions held", registry=r)
+        self.session_bytes = Gauge("equigq_session_bytes", "bytes of encoded crops held", registry=r)
+        self.evictions = Gauge("equigq_session_evictions", "sessions evicted by the byte budget so far", registry=r)
+        self.expirations = Gauge("equigq_session_expirations", "sessions expired by the idle TTL so far", registry=r)
+        self.queue_depth = Gauge("equigq_queue_depth", "jobs queued or running on the inference worker", registry=r)
+        self.rejected = Counter("equigq_rejected_total", "requests refused with 503 (queue full / timeout)",
+                                registry=r)
+
+    def bind(self, store: Any, worker: Any) -> None:
+        """Gauges read live state at scrape time (no bookkeeping on the hot path)."""
+        self.sessions.set_function(lambda: len(store))
+        self.session_bytes.set_function(lambda: store.bytes_held)
+        self.evictions.set_function(lambda: store.evicted)
+        self.expirations.set_function(lambda: store.expired)
+        self.queue_depth.set_function(lambda: worker.depth)
+
+    # WorkerObserver ---------------------------------------------------------------------------
+    def observe_job(self, kind: str, stats: JobStats) -> None:
+        self.queue_wait.labels(kind).observe(stats.queue_wait_ms / 1e3)
+        self.compute.labels(kind).observe(stats.compute_ms / 1e3)
+
+    def observe_batch(self, n_requests: int, n_poses: int, seconds: float) -> None:
+        self.batch_requests.observe(n_requests)
+        self.batch_poses.observe(n_poses)
+        self.poses.inc(n_poses)
+
+    def render(self) -> bytes:
+        return generate_latest(self.registry)
+
+
+class MetricsMiddleware:
+    """Counts and times every HTTP request by method, route template and status."""
+
+    def __init__(self, app: Callable, metrics: Metrics) -> None:
+        self.app = app
+        self.metrics = metrics
+
+    async def __call__(self, scope: dict, receive: Callable, send: Callable) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        start = time.perf_counter()
+        status = {"code": 500}
+
+        async def _send(message: dict) -> None:
+            if message["type"] == "http.response.start":
+                status["code"] = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, _send)
+        finally:
+            route = scope.get("route")
+            template = getattr(route, "path", None) or "unmatched"
+            self.metrics.requests.labels(scope["method"], template, str(status["code"])).inc()
+            self.metrics.latency.labels(template).observe(time.perf_counter() - start)

@@ -1,0 +1,19 @@
+"""OpenAPI ``responses=`` entries for the error codes each route can answer."""
+from __future__ import annotations
+
+from typing import Any
+
+from service.schemas import ErrorResponse
+
+_DESC = {
+    401: "X-API-Key missing or wrong (code unauthorized)",
+    404: "unknown, expired or evicted session (code session_not_found)",
+    413: "body over the size limit, or crops over the session budget (code payload_too_large)",
+    415: "Content-Type neither JSON nor msgpack (code unsupported_media_type)",
+    422: "invalid input; `field` names it (codes invalid_input, no_crops)",
+    503: "queue full, queue wait too long, or not ready (codes overloaded, not_ready); Retry-After set",
+}
+
+
+def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
+    return {c: {"model": ErrorResponse, "description": _DESC[c]} for c in codes}

@@ -1,0 +1,66 @@
+"""Grasps: ``POST /score`` (micro-batched across sessions) and ``POST /plan`` (CEM or ranking)."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from fastapi import APIRouter, Request, Response
+
+from service.deps import ApiKey, SettingsDep, StoreDep, WorkerDep
+from service.errors import InvalidInput
+from service.jobs import check_crop, encode_observation, plan_on_worker, timings
+from service.routers._responses import errors
+from service.schemas import GraspPublic, PlanRequest, PlanResponse, ScoreRequest, ScoreResponse
+from service.transport import body_openapi, parse_body, respond
+
+router = APIRouter(tags=["grasps"], dependencies=[ApiKey])
+
+
+@router.post("/score", operation_id="score", response_model=ScoreResponse,
+             responses=errors(401, 404, 413, 415, 422, 503), openapi_extra=body_openapi(ScoreRequest))
+async def score(request: Request, settings: SettingsDep, store: StoreDep, worker: WorkerDep) -> Response:
+    """Quality q, collision c and score q(1-c) for every pose, in request order. Concurrent
+    requests (any sessions) are fused into one forward pass on the inference worker."""
+    req = await parse_body(request, ScoreRequest, settings)
+    t0 = time.perf_counter()
+    s = store.get(req.session_id)
+    check_crop(req.crop, s.n_crops)
+    out, stats = await worker.score(s.encoded, req.rotations, req.translations, req.crop)
+    body = ScoreResponse(session_id=s.id, quality=out.quality, collision=out.collision, score=out.score,
+                         timings=timings(t0, stats))
+    return await respond(request, body, large=len(out.quality) > 4096)
+
+
+@router.post("/plan", operation_id="plan", response_model=PlanResponse,
+             responses=errors(401, 404, 413, 415, 422, 503), openapi_extra=body_openapi(PlanRequest))
+async def plan(request: Request, settings: SettingsDep, store: StoreDep, worker: WorkerDep) -> Response:
+    """Best grasps first. `cem`: antipodal seeds refined by CEM on every crop (paper defaults:
+    256 seeds + 10 x 128 samples per crop). `rank`: score the given candidates (or antipodal seeds)
+    and sort. An inline observation is encoded first and returned as a new session."""
+    req = await parse_body(request, PlanRequest, settings)
+    t0 = time.perf_counter()
+    extra: dict[str, float] = {}
+    if req.session_id is not None:
+        s = store.get(req.session_id)
+    else:
+        s, enc_stats, phases = await encode_observation(req, store, worker, settings)
+        extra = {**phases, "encode_queue_wait_ms": enc_stats.queue_wait_ms}
+    if req.method == "cem":
+        n = s.n_crops * (req.cem.seeds_per_crop + req.cem.iterations * req.cem.samples)
+        if n > settings.max_cem_evaluations:
+            raise InvalidInput(f"cem: {s.n_crops} crop(s) x (seeds_per_crop + iterations x samples) = {n} "
+                               f"evaluations exceed the limit of {settings.max_cem_evaluations}", field="cem")
+    elif req._R is None and s.n_crops * req.cem.seeds_per_crop > settings.max_poses:
+        raise InvalidInput(f"cem: {s.n_crops} crop(s) x seeds_per_crop exceed max_poses ({settings.max_poses})",
+                           field="cem")
+    check_crop(req.crop, s.n_crops)
+    up = np.asarray(req.up, np.float64) if "up" in req.model_fields_set else s.up
+    res, stats = await worker.call(lambda ev: plan_on_worker(ev, s.encoded, req, up), label=f"plan_{req.method}")
+    grasps = [GraspPublic(matrix=g.matrix, position=g.position, quaternion=g.quaternion, quality=g.quality,
+                          collision=g.collision, score=g.score, crop=g.crop, width=g.width, index=g.index)
+              for g in res.grasps]
+    planner_ms = {f"planner_{k}_ms": 1e3 * v for k, v in res.timings.items() if k in ("sample", "cem", "score", "total")}
+    body = PlanResponse(session_id=s.id, method=req.method, grasps=grasps, evaluations=int(res.evaluations),
+                        candidates=int(res.candidates), reason=res.reason,
+                        timings=timings(t0, stats, **extra, **planner_ms))
+    return await respond(request, body)

@@ -1,0 +1,77 @@
+"""Operations: ``/health`` (live), ``/ready`` (loaded + warmed up), ``/info``, ``/metrics``.
+Health and readiness stay open when auth is on: orchestrators probe them without keys."""
+from __future__ import annotations
+
+from importlib import metadata
+
+from fastapi import APIRouter, Depends, Response
+from fastapi.responses import JSONResponse
+
+from clients import wire
+from service.deps import ApiKey, EvaluatorDep, MetricsDep, SettingsDep, WorkerDep
+from service.routers._responses import errors
+from service.schemas import HealthResponse, InfoResponse, ReadyResponse
+
+router = APIRouter(tags=["operations"])
+
+#: CONVENTIONS.md, "The gripper".
+GRIPPER = {
+    "type": "parallel_jaw",
+    "max_opening_m": 0.08,
+    "finger_depth_m": 0.05,
+    "model": "Franka Panda hand",
+    "frame": "T_world_grasp: x = closing axis, z = approach (hand -> object), y = z x x; t = TCP between fingertips",
+    "quaternion_order": "xyzw",
+}
+RANDOM_INIT_WARNING = "random-init model: scores are meaningless until trained weights are served"
+
+
+def _version() -> str:
+    try:
+        return metadata.version("equigq")
+    except metadata.PackageNotFoundError:
+        return "0+unknown"
+
+
+@router.get("/health", operation_id="health", response_model=HealthResponse)
+async def health() -> HealthResponse:
+    """Liveness: the process answers. Says nothing about the model (see /ready)."""
+    return HealthResponse()
+
+
+@router.get("/ready", operation_id="ready", response_model=ReadyResponse, responses={503: {"model": ReadyResponse}})
+async def ready(worker: WorkerDep) -> JSONResponse:
+    """Readiness: weights loaded and warmed up, and not draining; 503 otherwise."""
+    ev = worker.evaluator
+    if not worker.ready or ev is None:
+        detail = "draining" if ev is not None else "loading model"
+        return JSONResponse(ReadyResponse(ready=False, detail=detail).model_dump(), status_code=503)
+    detail = f"serving {ev.name} weights {ev.weights_id}"
+    if ev.is_random_init:
+        detail += f" -- {RANDOM_INIT_WARNING}"
+    return JSONResponse(ReadyResponse(ready=True, detail=detail, random_init=ev.is_random_init).model_dump())
+
+
+@router.get("/info", operation_id="info", response_model=InfoResponse, dependencies=[ApiKey], responses=errors(401, 503))
+async def info(ev: EvaluatorDep, settings: SettingsDep) -> InfoResponse:
+    """Model name, version, weights, configuration, gripper, limits and transports."""
+    return InfoResponse(
+        name=ev.name, version=_version(), weights_id=ev.weights_id, random_init=ev.is_random_init,
+        warning=RANDOM_INIT_WARNING if ev.is_random_init else None, config=ev.config.to_dict(),
+        crop_radius=ev.crop_radius, n_points=ev.n_points, gripper=GRIPPER,
+        limits={
+            "max_points": settings.max_points, "max_poses": settings.max_poses, "max_crops": settings.max_crops,
+            "max_body_bytes": settings.max_body_bytes, "max_cem_evaluations": settings.max_cem_evaluations,
+            "session_ttl_s": settings.session_ttl_s, "session_budget_bytes": settings.session_budget_bytes,
+            "queue_size": settings.queue_size, "max_batch_poses": settings.max_batch_poses,
+        },
+        transports={"json": wire.JSON, "binary": wire.MSGPACK},
+        auth=settings.auth_enabled,
+    )
+
+
+@router.get("/metrics", operation_id="metrics", dependencies=[ApiKey], responses=errors(401),
+            response_class=Response)
+async def metrics(m: MetricsDep) -> Response:
+    """Prometheus text format: requests, latencies, queue wait, batch sizes, sessions and bytes held."""
+    return Response(m.render(), media_type="text/plain; version=0.0.4; charset=utf-8")

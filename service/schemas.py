@@ -1,0 +1,370 @@
+"""Request and response schemas, named by role. Array fields are numpy arrays inside the service.
+
+Arrays arrive as nested JSON lists or as msgpack ndarray maps (``clients/wire.py``); both go
+straight to numpy (no per-element pydantic validation, which would cost more than scoring). The
+per-deployment limits (points per cloud, poses per request) come from the validation context
+``{"settings": Settings}`` so one schema serves every configuration.
+"""
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import (BaseModel, ConfigDict, Field, PlainSerializer, PlainValidator, PrivateAttr,
+                      ValidationInfo, WithJsonSchema, model_validator)
+
+from model.pose import as_points, check_translations, poses_to_rt, quat_to_matrix
+
+__all__ = [
+    "EncodeRequest", "EncodeResponse", "CropPublic", "SessionPublic", "ScoreRequest", "ScoreResponse",
+    "CEMParamsPublic", "PlanRequest", "PlanResponse", "GraspPublic", "InfoResponse", "HealthResponse",
+    "ReadyResponse", "ErrorResponse", "Timings",
+]
+
+
+def _limit(info: ValidationInfo, name: str, default: int) -> int:
+    s = (info.context or {}).get("settings")
+    return int(getattr(s, name, default)) if s is not None else default
+
+
+def _as_float_array(v: Any, field: str) -> np.ndarray:
+    if isinstance(v, np.ndarray):
+        if v.dtype.kind not in "fiu":
+            raise ValueError(f"{field}: expected numbers, got dtype {v.dtype}")
+        return v.astype(np.float64, copy=False)
+    try:
+        return np.asarray(v, dtype=np.float64)
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"{field}: expected a rectangular array of numbers ({e})") from None
+
+
+def _points(v: Any, info: ValidationInfo) -> np.ndarray:
+    a = _as_float_array(v, info.field_name)
+    limit = _limit(info, "max_points", 200_000)
+    if a.ndim == 2 and len(a) > limit:
+        raise ValueError(f"{info.field_name}: {len(a)} points exceed the limit of {limit}")
+    return as_points(a, info.field_name, min_count=1)
+
+
+def _centers(v: Any, info: ValidationInfo) -> np.ndarray:
+    a = _as_float_array(v, info.field_name)
+    limit = _limit(info, "max_crops", 32)
+    if a.ndim == 2 and len(a) > limit:
+        raise ValueError(f"{info.field_name}: {len(a)} centres exceed the limit of {limit} crops")
+    return as_points(a, info.field_name, min_count=1)
+
+
+def _labels(v: Any, info: ValidationInfo) -> np.ndarray:
+    a = np.asarray(v)
+    if a.ndim != 1:
+        raise ValueError(f"{info.field_name}: expected shape (N,), got {a.shape}")
+    if a.size and a.dtype.kind == "f":
+        if not np.all(np.isfinite(a)) or np.any(a != np.round(a)):
+            raise ValueError(f"{info.field_name}: instance ids must be integers")
+    elif a.size and a.dtype.kind not in "iu":
+        raise ValueError(f"{info.field_name}: instance ids must be integers, got dtype {a.dtype}")
+    return a.astype(np.int64)
+
+
+def _pose_rows(v: Any, info: ValidationInfo, width: tuple[int, ...]) -> np.ndarray:
+    a = _as_float_array(v, info.field_name)
+    limit = _limit(info, "max_poses", 20_000)
+    if a.ndim >= 1 and len(a) > limit:
+        raise ValueError(f"{info.field_name}: {len(a)} poses exceed the limit of {limit}")
+    if a.ndim != 1 + len(width) or a.shape[1:] != width:
+        raise ValueError(f"{info.field_name}: expected shape (M, {', '.join(map(str, width))}), got {a.shape}")
+    if len(a) == 0:
+        raise ValueError(f"{info.field_name}: expected at least one pose, got 0")
+    if not np.all(np.isfinite(a)):
+        i = int(np.flatnonzero(~np.isfinite(a.reshape(len(a), -1)).all(axis=1))[0])
+        raise ValueError(f"{info.field_name}[{i}]: contains NaN or inf")
+    return a
+
+
+def _serialise(a: np.ndarray) -> list:
+    return np.asarray(a).tolist()
+
+
+def _array_type(validator, schema: dict[str, Any]):
+    return Annotated[np.ndarray, PlainValidator(validator), PlainSerializer(_serialise, when_used="json"),
+                     WithJsonSchema(schema)]
+
+
+def _nested(depth: int, inner: dict[str, Any]) -> dict[str, Any]:
+    s = inner
+    for _ in range(depth):
+        s = {"type": "array", "items": s}
+    return s
+
+
+_NUM = {"type": "number"}
+Points = _array_type(_points, _nested(2, _NUM))
+Centers = _array_type(_centers, _nested(2, _NUM))
+Labels = _array_type(_labels, _nested(1, {"type": "integer"}))
+Poses = _array_type(lambda v, i: _pose_rows(v, i, (4, 4)), _nested(3, _NUM))
+Positions = _array_type(lambda v, i: _pose_rows(v, i, (3,)), _nested(2, _NUM))
+Quaternions = _array_type(lambda v, i: _pose_rows(v, i, (4,)), _nested(2, _NUM))
+FloatArray = _array_type(lambda v, i: np.asarray(v, np.float32), _nested(1, _NUM))
+Matrix = _array_type(lambda v, i: np.asarray(v, np.float64), _nested(2, _NUM))
+Vector = _array_type(lambda v, i: np.asarray(v, np.float64), _nested(1, _NUM))
+
+
+def _crop_sel(v: Any, info: ValidationInfo) -> int | np.ndarray | None:
+    if v is None:
+        return None
+    if isinstance(v, bool):
+        raise ValueError(f"{info.field_name}: expected an integer crop index or a list of them")
+    if isinstance(v, (int, np.integer)):
+        return int(v)
+    a = np.asarray(v)
+    if a.ndim != 1 or (a.size and a.dtype.kind not in "iu"):
+        raise ValueError(f"{info.field_name}: expected an integer crop index or a list of them, got {a.shape} {a.dtype}")
+    return a.astype(np.int64)
+
+
+CropSel = Annotated[int | np.ndarray | None, PlainValidator(_crop_sel),
+                    PlainSerializer(lambda v: v.tolist() if isinstance(v, np.ndarray) else v, when_used="json"),
+                    WithJsonSchema({"anyOf": [{"type": "integer"}, {"type": "array", "items": {"type": "integer"}},
+                                              {"type": "null"}]})]
+Vec3 = Annotated[tuple[float, float, float], Field(description="3-vector")]
+
+
+class _Schema(BaseModel):
+    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
+
+
+def _check_up(up: tuple[float, float, float]) -> np.ndarray:
+    u = np.asarray(up, dtype=np.float64)
+    n = float(np.linalg.norm(u))
+    if not np.isfinite(n) or n < 1e-9:
+        raise ValueError("up: must be a finite non-zero 3-vector")
+    return u / n
+
+
+def _rt_from(poses, positions, quaternions, names: tuple[str, str, str]) -> tuple[np.ndarray, np.ndarray] | None:
+    """Either (M,4,4) ``poses`` or ``positions`` + ``quaternions``; None when neither is given."""
+    p, pos, quat = names
+    if poses is not None:
+        if positions is not None or quaternions is not None:
+            raise ValueError(f"{p}: give either {p} or {pos} + {quat}, not both")
+        return poses_to_rt(poses, p)
+    if positions is None and quaternions is None:
+        return None
+    if positions is None or quaternions is None:
+        missing = pos if positions is None else quat
+        raise ValueError(f"{missing}: required together with {quat if missing == pos else pos}")
+    if len(positions) != len(quaternions):
+        raise ValueError(f"{quat}: {len(quaternions)} rows, but {pos} has {len(positions)}")
+    return quat_to_matrix(quaternions, quat).astype(np.float32), check_translations(positions, pos)
+
+
+class ObservationFields(_Schema):
+    """Fields that describe one observation to crop and encode."""
+
+    points: Points | None = Field(None, description="(N, 3) float32 points in metres, world frame; "
+                                                    "N <= max_points (GET /info)")
+    labels: Labels | None = Field(None, description="(N,) integer instance id per point (crops centred on instances); "
+                                                    "optional")
+    centers: Centers | None = Field(None, description="(K, 3) explicit crop centres in metres; K <= max_crops; optional")
+    up: Vec3 = Field((0.0, 0.0, 1.0), description="world up vector (approach constraint, top-down seeds)")
+    crop_radius: float | None = Field(None, gt=0, le=1.0, description="crop radius r_c in metres; must equal "
+                                      "the model's r_c (GET /info), which is what the network was trained on")
+    max_crops: int = Field(16, ge=1, le=1024, description="most crops chosen from clusters/labels")
+
+    @model_validator(mode="after")
+    def _check_observation(self, info: ValidationInfo) -> "ObservationFields":
+        _check_up(self.up)
+        if self.points is not None and self.labels is not None and len(self.labels) != len(self.points):
+            raise ValueError(f"labels: {len(self.labels)} labels for {len(self.points)} points")
+        limit = _limit(info, "max_crops", 32)
+        if self.max_crops > limit:
+            raise ValueError(f"max_crops: {self.max_crops} exceeds the limit of {limit}")
+        return self
+
+
+class EncodeRequest(ObservationFields):
+    """``POST /encode``: crop an observation, encode every crop once, keep the features in a session."""
+
+    points: Points = Field(..., description="(N, 3) float32 points in metres, world frame; 1 <= N <= max_points")
+
+
+class Timings(BaseModel):
+    """Wall-clock milliseconds per stage plus the micro-batch this request rode in."""
+
+    model_config = ConfigDict(extra="allow")
+
+    total_ms: float = 0.0
+    queue_wait_ms: float = 0.0
+    compute_ms: float = 0.0
+
+
+class CropPublic(_Schema):
+    index: int = Field(..., description="crop index used by `crop` in /score and /plan")
+    center: tuple[float, float, float] = Field(..., description="crop centre in metres, world frame")
+    n_points: int = Field(..., description="raw points within r_c of the centre (before resampling to n_points)")
+
+
+class EncodeResponse(_Schema):
+    session_id: str
+    crops: list[CropPublic]
+    crop_source: str = Field(..., description="how centres were chosen: labels | explicit | clusters")
+    expires_in_s: float = Field(..., description="idle seconds left before the session expires")
+    weights_id: str
+    timings: Timings
+
+
+class SessionPublic(_Schema):
+    session_id: str
+    crops: list[CropPublic]
+    crop_source: str
+    up: tuple[float, float, float]
+    bytes: int = Field(..., description="memory held by the cached crops")
+    age_s: float
+    idle_s: float
+    expires_in_s: float
+    weights_id: str
+
+
+class ScoreRequest(_Schema):
+    """``POST /score``: score poses against a session's cached crops."""
+
+    session_id: str = Field(..., min_length=1, max_length=128)
+    poses: Poses | None = Field(None, description="(M, 4, 4) grasp poses T_world_grasp, row-major, metres; "
+                                                  "M <= max_poses")
+    positions: Positions | None = Field(None, description="(M, 3) tool-centre positions in metres (with quaternions)")
+    quaternions: Quaternions | None = Field(None, description="(M, 4) orientations, (x, y, z, w); normalised, "
+                                                              "zero norm rejected")
+    crop: CropSel = Field(None, description="crop index for all poses, or (M,) one per pose; "
+                                                           "default: the crop with the nearest centre")
+    _R: np.ndarray = PrivateAttr()
+    _t: np.ndarray = PrivateAttr()
+
+    @model_validator(mode="after")
+    def _to_rt(self) -> "ScoreRequest":
+        rt = _rt_from(self.poses, self.positions, self.quaternions, ("poses", "positions", "quaternions"))
+        if rt is None:
+            raise ValueError("poses: give poses (M, 4, 4) or positions (M, 3) + quaternions (M, 4)")
+        self._R, self._t = rt
+        if isinstance(self.crop, np.ndarray) and len(self.crop) != len(self._R):
+            raise ValueError(f"crop: {len(self.crop)} indices for {len(self._R)} poses")
+        return self
+
+    @property
+    def rotations(self) -> np.ndarray:
+        return self._R
+
+    @property
+    def translations(self) -> np.ndarray:
+        return self._t
+
+
+class ScoreResponse(_Schema):
+    session_id: str
+    quality: FloatArray = Field(..., description="(M,) robustness q in [0, 1], request order")
+    collision: FloatArray = Field(..., description="(M,) collision probability c in [0, 1]")
+    score: FloatArray = Field(..., description="(M,) ranking score q * (1 - c)")
+    timings: Timings
+
+
+class CEMParamsPublic(_Schema):
+    """CEM over a 9-D pose (paper defaults; at most iterations x samples evaluations per crop)."""
+
+    iterations: int = Field(10, ge=0, le=100)
+    samples: int = Field(128, ge=2, le=4096)
+    elite_frac: float = Field(0.25, gt=0, le=1)
+    seeds_per_crop: int = Field(256, ge=1, le=4096)
+    seed_noise_deg: float = Field(15.0, ge=0, le=90)
+
+
+class PlanRequest(ObservationFields):
+    """``POST /plan``: best grasps by CEM, or by ranking given candidates. Either a ``session_id`` or
+    an inline observation (``points`` ...), which is encoded first and kept as a new session."""
+
+    session_id: str | None = Field(None, min_length=1, max_length=128)
+    method: Literal["cem", "rank"] = "cem"
+    cem: CEMParamsPublic = Field(default_factory=CEMParamsPublic)
+    candidates: Poses | None = Field(None, description="rank: (M, 4, 4) candidate poses T_world_grasp; M <= "
+                                     "max_poses; none = rank cem.seeds_per_crop antipodal seeds per crop")
+    candidate_positions: Positions | None = Field(None, description="rank: (M, 3) positions in metres")
+    candidate_quaternions: Quaternions | None = Field(None, description="rank: (M, 4) xyzw orientations")
+    crop: CropSel = Field(None, description="rank: crop for all or each candidate; default nearest")
+    max_approach_deg: float = Field(45.0, ge=0, le=180, description="angle limit between approach axis and -up")
+    top_k: int | None = Field(None, ge=1, le=20_000, description="grasps returned; default 5 (cem), all (rank)")
+    seed: int | None = Field(0, description="CEM seed (same seed + session -> same grasps)")
+    _R: np.ndarray | None = PrivateAttr(None)
+    _t: np.ndarray | None = PrivateAttr(None)
+
+    @model_validator(mode="after")
+    def _check_plan(self) -> "PlanRequest":
+        if (self.session_id is None) == (self.points is None):
+            raise ValueError("session_id: give either session_id or an inline observation (points), exactly one")
+        if self.session_id is not None and (self.labels is not None or self.centers is not None):
+            raise ValueError("labels: labels/centers describe an inline observation; not allowed with session_id")
+        rt = _rt_from(self.candidates, self.candidate_positions, self.candidate_quaternions,
+                      ("candidates", "candidate_positions", "candidate_quaternions"))
+        if self.method == "rank":
+            if rt is None:
+                if self.crop is not None:
+                    raise ValueError("crop: only meaningful with given candidates (seeds are drawn per crop)")
+            else:
+                self._R, self._t = rt
+                if isinstance(self.crop, np.ndarray) and len(self.crop) != len(self._R):
+                    raise ValueError(f"crop: {len(self.crop)} indices for {len(self._R)} candidates")
+        elif rt is not None or self.crop is not None:
+            raise ValueError("candidates: candidates/crop are for method 'rank'; CEM samples its own")
+        return self
+
+
+class GraspPublic(_Schema):
+    matrix: Matrix = Field(..., description="(4, 4) T_world_grasp, row-major, metres")
+    position: Vector = Field(..., description="(3,) tool-centre point in metres")
+    quaternion: Vector = Field(..., description="(4,) orientation (x, y, z, w)")
+    quality: float
+    collision: float
+    score: float = Field(..., description="q * (1 - c)")
+    crop: int
+    width: float | None = Field(None, description="estimated jaw opening in metres (null: no crop point between "
+                                                  "the fingers)")
+    index: int | None = Field(None, description="rank: the candidate's row in the request")
+
+
+class PlanResponse(_Schema):
+    session_id: str
+    method: str
+    grasps: list[GraspPublic] = Field(..., description="best first")
+    evaluations: int = Field(..., description="candidates the network scored (inadmissible ones are not)")
+    candidates: int = Field(..., description="candidates generated or given")
+    reason: str | None = Field(None, description="why fewer grasps than asked (e.g. all over the tilt limit)")
+    timings: Timings
+
+
+class HealthResponse(_Schema):
+    status: Literal["ok"] = "ok"
+
+
+class ReadyResponse(_Schema):
+    ready: bool
+    detail: str
+    random_init: bool | None = None
+
+
+class InfoResponse(_Schema):
+    name: str
+    version: str
+    weights_id: str
+    random_init: bool
+    warning: str | None
+    config: dict[str, Any]
+    crop_radius: float
+    n_points: int
+    gripper: dict[str, Any]
+    limits: dict[str, Any]
+    transports: dict[str, str]
+    auth: bool
+
+
+class ErrorResponse(_Schema):
+    code: str = Field(..., description="machine-readable: invalid_input, no_crops, session_not_found, overloaded, "
+                                       "not_ready, payload_too_large, unauthorized, not_found, internal_error")
+    detail: str
+    field: str | None = Field(None, description="the request field at fault, when one is")

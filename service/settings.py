@@ -1,0 +1,103 @@
+"""Service settings: one ``Settings`` class, environment prefix ``EQUIGQ_``, validated at start-up.
+
+Every value has a default that runs on a laptop; production overrides via environment variables
+(``EQUIGQ_API_KEYS=key1,key2``, ``EQUIGQ_SESSION_TTL_S=300`` ...). Tests build ``Settings(...)``
+directly and pass it to ``create_app``; everything else calls the cached ``get_settings()``.
+"""
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+__all__ = ["Settings", "get_settings"]
+
+
+class Settings(BaseSettings):
+    """Validated service configuration (see ``service/README.md`` for the table)."""
+
+    model_config = SettingsConfigDict(env_prefix="EQUIGQ_", extra="ignore", frozen=True)
+
+    # --- model -------------------------------------------------------------------------------
+    weights: Path | None = Field(None, description="checkpoint to serve; None = shipped default weights, "
+                                                    "or a seeded random-init model when none ship")
+    model_name: str = Field("equigqnet", description="model config name used when no checkpoint is loaded")
+    seed: int = Field(0, description="seed of the random-init model (reproducible scores in tests)")
+    torch_threads: int | None = Field(None, ge=1, le=256, description="intra-op threads of the inference worker; None = torch default")
+    warmup: bool = Field(True, description="run one encode + score before reporting ready (first-call latency)")
+
+    # --- sessions ----------------------------------------------------------------------------
+    session_ttl_s: float = Field(600.0, gt=0, description="idle time after which a session expires")
+    session_budget_mb: float = Field(1024.0, gt=0, description="bytes of cached crops held before LRU eviction")
+
+    # --- inference worker --------------------------------------------------------------------
+    queue_size: int = Field(64, ge=1, le=100_000, description="jobs waiting for the worker; beyond -> 503")
+    max_batch_poses: int = Field(20_000, ge=1, description="poses fused into one forward pass across /score requests")
+    batch_window_ms: float = Field(0.0, ge=0, le=1000, description="wait this long for more /score jobs before a "
+                                   "pass; 0 = fuse only what is already queued (under load jobs pile up anyway)")
+    queue_timeout_s: float = Field(30.0, gt=0, description="longest a job may wait in the queue before 503 "
+                                   "(a job that has started always runs to the end)")
+    retry_after_s: float = Field(1.0, gt=0, description="Retry-After sent with 503 answers")
+
+    # --- request limits ----------------------------------------------------------------------
+    max_points: int = Field(200_000, ge=16, description="points per uploaded cloud")
+    max_poses: int = Field(20_000, ge=10_000, description="poses per /score or rank request (the card asks >= 10,000)")
+    max_crops: int = Field(32, ge=1, le=1024, description="crops per session")
+    max_body_mb: float = Field(64.0, gt=0, description="request body limit, counted while streaming")
+    max_cem_evaluations: int = Field(200_000, ge=1, description="CEM iterations x samples x crops per /plan")
+
+    # --- security / ops ----------------------------------------------------------------------
+    api_keys: Annotated[tuple[SecretStr, ...], NoDecode] = Field(
+        (), description="accepted X-API-Key values (comma-separated in the env); empty = auth off")
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
+    shutdown_grace_s: float = Field(30.0, ge=0, description="time in-flight requests get to finish on SIGTERM")
+
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _split_keys(cls, v: Any) -> Any:
+        if isinstance(v, str):
+            v = [k.strip() for k in v.split(",")]
+            v = [k for k in v if k]
+        return v
+
+    @field_validator("api_keys")
+    @classmethod
+    def _keys_not_trivial(cls, v: tuple[SecretStr, ...]) -> tuple[SecretStr, ...]:
+        for k in v:
+            if len(k.get_secret_value()) < 8:
+                raise ValueError("each API key needs at least 8 characters")
+        return v
+
+    @field_validator("weights")
+    @classmethod
+    def _weights_exist(cls, v: Path | None) -> Path | None:
+        if v is not None and not v.is_file():
+            raise ValueError(f"no checkpoint file at {v}")
+        return v
+
+    @property
+    def auth_enabled(self) -> bool:
+        return bool(self.api_keys)
+
+    @property
+    def max_body_bytes(self) -> int:
+        return int(self.max_body_mb * 2**20)
+
+    @property
+    def session_budget_bytes(self) -> int:
+        return int(self.session_budget_mb * 2**20)
+
+    def public_dict(self) -> dict[str, Any]:
+        """All settings with secrets masked (for the start-up log and ``equigq serve``)."""
+        d = self.model_dump(mode="json")
+        d["api_keys"] = ["***"] * len(self.api_keys)
+        return d
+
+
+@functools.lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """Settings from the environment, read once per process."""
+    return Settings()

@@ -1,0 +1,292 @@
+"""The one inference thread: every torch call of the service happens here.
+
+Requests submit jobs from the event loop and await an ``asyncio.Future``; the thread resolves it
+with ``loop.call_soon_threadsafe``. The queue is bounded by a counter (not ``Queue(maxsize)``) so
+that the stop sentinel can always be enqueued behind the jobs it must drain.
+
+Micro-batching: when the thread picks a ``/score`` job it also takes every other score job that is
+already waiting (optionally waiting ``batch_window_ms`` for more), up to ``max_batch_poses`` poses,
+and runs them as one ``GraspEvaluator.score_many`` forward pass. Under load this happens on its
+own: jobs pile up while the previous pass runs. Encode and plan jobs run one at a time, in arrival
+order relative to each other. A failing fused pass is retried job by job so that one bad request
+cannot fail the others it was batched with.
+"""
+from __future__ import annotations
+
+import asyncio
+import logging
+import queue
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from service.errors import EquiGQError, InvalidInput, NotReady, Overloaded
+
+__all__ = ["InferenceWorker", "JobStats", "WorkerObserver"]
+
+log = logging.getLogger("equigq.service")
+_STOP = object()
+
+
+@dataclass(frozen=True)
+class JobStats:
+    """How a job went through the worker (copied into the response ``timings``)."""
+
+    queue_wait_ms: float
+    compute_ms: float
+    batch_requests: int = 1
+    batch_poses: int = 0
+
+
+class WorkerObserver(Protocol):
+    def observe_job(self, kind: str, stats: JobStats) -> None: ...
+    def observe_batch(self, n_requests: int, n_poses: int, seconds: float) -> None: ...
+
+
+@dataclass
+class _Job:
+    kind: str  # "score" | "call"
+    loop: asyncio.AbstractEventLoop
+    future: asyncio.Future
+    fn: Callable[[Any], Any] | None = None  # "call": fn(evaluator) -> result
+    args: tuple | None = None  # "score": (encoded, R, t, crop)
+    n_poses: int = 0
+    label: str = "call"
+    enqueued: float = field(default_factory=time.perf_counter)
+    started: bool = False  # set by the worker thread; read by the waiting request
+
+
+def _as_service_error(e: BaseException) -> BaseException:
+    if isinstance(e, EquiGQError):
+        return e
+    if isinstance(e, ValueError):
+        msg = str(e)
+        head = msg.split(":", 1)[0] if ":" in msg else ""
+        field_name = head.split("[", 1)[0].strip() if head and " " not in head.strip() else None
+        return InvalidInput(msg, field=field_name)
+    return e
+
+
+def _resolve(fut: asyncio.Future, value: Any, exc: BaseException | None) -> None:
+    if fut.done():  # the request timed out or was cancelled meanwhile
+        return
+    if exc is not None:
+        fut.set_exception(exc)
+    else:
+        fut.set_result(value)
+
+
+class InferenceWorker:
+    """Owns the evaluator; ``start`` loads it on the worker thread (torch never leaves it)."""
+
+    def __init__(self, loader: Callable[[], Any], *, queue_size: int, max_batch_poses: int,
+                 batch_window_ms: float = 0.0, queue_timeout_s: float = 30.0, retry_after_s: float = 1.0,
+                 warmup: Callable[[Any], None] | None = None, torch_threads: int | None = None,
+                 observer: WorkerObserver | None = None) -> None:
+        self._loader = loader
+        self._warmup = warmup
+        self._torch_threads = torch_threads
+        self.queue_size = queue_size
+        self.max_batch_poses = max_batch_poses
+        self.batch_window_s = batch_window_ms / 1000.0
+        self.queue_timeout_s = queue_timeout_s
+        self.retry_after_s = retry_after_s
+        self._observer = observer
+        self._q: queue.Queue = queue.Queue()
+        self._deferred: deque = deque()
+        self._pending = 0
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._loaded = threading.Event()
+        self.evaluator: Any = None
+        self.load_error: BaseException | None = None
+        self.accepting = False
+        self.ready = False
+        self.busy = False
+        self.batches = 0
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="equigq-inference", daemon=True)
+        self._thread.start()
+
+    async def wait_loaded(self, timeout: float | None = None) -> None:
+        """Await model load + warm-up; re-raises a load failure (fail fast at start-up)."""
+        ok = await asyncio.to_thread(self._loaded.wait, timeout)
+        if not ok:
+            raise TimeoutError("model did not load in time")
+        if self.load_error is not None:
+            raise self.load_error
+
+    def stop(self, timeout: float | None = 30.0) -> bool:
+        """Refuse new jobs, finish the queued ones, join. Returns True when the thread ended."""
+        self.accepting = False
+        self.ready = False
+        if self._thread is None:
+            return True
+        self._q.put(_STOP)
+        self._thread.join(timeout)
+        return not self._thread.is_alive()
+
+    @property
+    def depth(self) -> int:
+        """Jobs submitted and not yet finished (queued + running)."""
+        return self._pending
+
+    # -- submission (event loop) -----------------------------------------------------------------
+    async def call(self, fn: Callable[[Any], Any], label: str = "call") -> tuple[Any, JobStats]:
+        """Run ``fn(evaluator)`` on the worker thread."""
+        loop = asyncio.get_running_loop()
+        return await self._submit(_Job("call", loop, loop.create_future(), fn=fn, label=label))
+
+    async def score(self, encoded: Any, rotations: np.ndarray, translations: np.ndarray,
+                    crop: Any = None) -> tuple[Any, JobStats]:
+        """Score poses; may be fused with other sessions' concurrent requests."""
+        loop = asyncio.get_running_loop()
+        job = _Job("score", loop, loop.create_future(), args=(encoded, rotations, translations, crop),
+                   n_poses=len(rotations), label="score")
+        return await self._submit(job)
+
+    async def _submit(self, job: _Job) -> tuple[Any, JobStats]:
+        if not self.accepting:
+            raise NotReady("the service is starting up or shutting down; retry", retry_after_s=self.retry_after_s)
+        with self._lock:
+            if self._pending >= self.queue_size:
+                raise Overloaded(f"inference queue full ({self.queue_size} jobs waiting); retry later",
+                                 retry_after_s=self.retry_after_s)
+            self._pending += 1
+        self._q.put(job)
+        try:
+            return await asyncio.wait_for(asyncio.shield(job.future), self.queue_timeout_s)
+        except asyncio.TimeoutError:
+            if job.started:  # a long plan is not an overload: let it finish
+                return await job.future
+            job.future.cancel()  # the worker skips it (or discards the result if it just began)
+            raise Overloaded(f"waited {self.queue_timeout_s:g} s in the inference queue; retry later",
+                             retry_after_s=self.retry_after_s) from None
+
+    # -- the thread ------------------------------------------------------------------------------
+    def _run(self) -> None:
+        try:
+            if self._torch_threads:
+                import torch
+
+                torch.set_num_threads(self._torch_threads)
+            self.evaluator = self._loader()
+            if self._warmup is not None:
+                t0 = time.perf_counter()
+                self._warmup(self.evaluator)
+                log.info("warm-up took %.0f ms", 1e3 * (time.perf_counter() - t0))
+        except BaseException as e:  # reported to the lifespan, which fails start-up
+            log.exception("model load failed")
+            self.load_error = e
+            self._loaded.set()
+            return
+        self.accepting = self.ready = True
+        self._loaded.set()
+        while True:
+            job = self._next(block=True)
+            if job is _STOP:
+                # Jobs deferred behind the sentinel were submitted before stop(); finish them.
+                while self._deferred:
+                    j = self._deferred.popleft()
+                    if j is not _STOP:
+                        self._execute([j])
+                break
+            batch = [job]
+            if job.kind == "score":
+                batch += self._gather(job.n_poses)
+            self._execute(batch)
+
+    def _next(self, block: bool, timeout: float | None = None) -> Any:
+        if self._deferred:
+            return self._deferred.popleft()
+        if not block:
+            return self._q.get_nowait()
+        return self._q.get(timeout=timeout)
+
+    def _gather(self, poses: int) -> list[_Job]:
+        """More score jobs already waiting (or arriving within the window), up to the pose cap."""
+        extra: list[_Job] = []
+        keep: deque = deque()
+        deadline = time.perf_counter() + self.batch_window_s
+        # Score jobs found among the deferred ones join first, preserving arrival order.
+        while self._deferred:
+            j = self._deferred.popleft()
+            if j is not _STOP and j.kind == "score" and poses + j.n_poses <= self.max_batch_poses:
+                extra.append(j)
+                poses += j.n_poses
+            else:
+                keep.append(j)
+        self._deferred = keep
+        while poses < self.max_batch_poses:
+            wait = deadline - time.perf_counter()
+            try:
+                j = self._q.get(timeout=wait) if wait > 0 else self._q.get_nowait()
+            except queue.Empty:
+                break
+            if j is not _STOP and j.kind == "score" and poses + j.n_poses <= self.max_batch_poses:
+                extra.append(j)
+                poses += j.n_poses
+            else:
+                self._deferred.append(j)
+                if j is _STOP:
+                    break
+        return extra
+
+    def _execute(self, batch: list[_Job]) -> None:
+        live = [j for j in batch if not j.future.cancelled()]
+        with self._lock:
+            self._pending -= len(batch) - len(live)
+        if not live:
+            return
+        self.busy = True
+        for j in live:
+            j.started = True
+        start = time.perf_counter()
+        try:
+            if live[0].kind == "call":
+                outcomes = [self._guard(lambda j=live[0]: j.fn(self.evaluator))]
+            else:
+                outcomes = self._score(live)
+        finally:
+            self.busy = False
+        seconds = time.perf_counter() - start
+        n_poses = sum(j.n_poses for j in live)
+        self.batches += 1
+        if self._observer is not None and live[0].kind == "score":
+            self._observer.observe_batch(len(live), n_poses, seconds)
+        for j, (value, exc) in zip(live, outcomes):
+            stats = JobStats(queue_wait_ms=1e3 * (start - j.enqueued), compute_ms=1e3 * seconds,
+                             batch_requests=len(live), batch_poses=n_poses)
+            if self._observer is not None:
+                self._observer.observe_job(j.label, stats)
+            with self._lock:
+                self._pending -= 1
+            try:
+                j.loop.call_soon_threadsafe(_resolve, j.future, (value, stats), exc)
+            except RuntimeError:  # loop already closed: nobody is waiting any more
+                pass
+
+    @staticmethod
+    def _guard(fn: Callable[[], Any]) -> tuple[Any, BaseException | None]:
+        try:
+            return fn(), None
+        except Exception as e:
+            if not isinstance(e, (ValueError, EquiGQError)):
+                log.exception("inference job failed")
+            return None, _as_service_error(e)
+
+    def _score(self, jobs: list[_Job]) -> list[tuple[Any, BaseException | None]]:
+        if len(jobs) == 1:
+            enc, R, t, crop = jobs[0].args
+            return [self._guard(lambda: self.evaluator.score(enc, R, t, crop=crop))]
+        value, exc = self._guard(lambda: self.evaluator.score_many([j.args for j in jobs]))
+        if exc is None:
+            return [(v, None) for v in value]
+        # Isolate the culprit: rerun one by one (rare; only after a fused pass failed).
+        return [self._score([j])[0] for j in jobs]
