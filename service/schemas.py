@@ -330,6 +330,10 @@ class GraspPublic(_Schema):
 
 class PlanResponse(_Schema):
     session_id: str
+    crops: list[CropPublic] = Field(..., description="the session's crops (an inline observation made a new session)")
+    crop_source: str
+    expires_in_s: float
+    weights_id: str
     method: str
     grasps: list[GraspPublic] = Field(..., description="best first")
     evaluations: int = Field(..., description="candidates the network scored (inadmissible ones are not)")

@@ -8,7 +8,7 @@ from fastapi import APIRouter, Request, Response
 
 from service.deps import ApiKey, SettingsDep, StoreDep, WorkerDep
 from service.errors import InvalidInput
-from service.jobs import check_crop, encode_observation, plan_on_worker, timings
+from service.jobs import check_crop, crops_public, encode_observation, plan_on_worker, timings
 from service.routers._responses import errors
 from service.schemas import GraspPublic, PlanRequest, PlanResponse, ScoreRequest, ScoreResponse
 from service.transport import body_openapi, parse_body, respond
@@ -60,7 +60,8 @@ async def plan(request: Request, settings: SettingsDep, store: StoreDep, worker:
                           collision=g.collision, score=g.score, crop=g.crop, width=g.width, index=g.index)
               for g in res.grasps]
     planner_ms = {f"planner_{k}_ms": 1e3 * v for k, v in res.timings.items() if k in ("sample", "cem", "score", "total")}
-    body = PlanResponse(session_id=s.id, method=req.method, grasps=grasps, evaluations=int(res.evaluations),
+    body = PlanResponse(session_id=s.id, crops=crops_public(s), crop_source=s.crop_source,
+                        expires_in_s=store.expires_in(s), weights_id=s.weights_id, method=req.method, grasps=grasps, evaluations=int(res.evaluations),
                         candidates=int(res.candidates), reason=res.reason,
                         timings=timings(t0, stats, **extra, **planner_ms))
     return await respond(request, body)

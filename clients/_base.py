@@ -1,0 +1,239 @@
+"""What the sync and async clients share: building requests, parsing responses, the retry policy.
+
+Only I/O (send, sleep) is written twice, in ``clients/client.py`` and ``clients/async_client.py``.
+"""
+from __future__ import annotations
+
+import json
+import random
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping, Sequence
+
+import httpx
+import numpy as np
+
+from clients import wire
+from clients.errors import ServerError, error_for
+from clients.types import CropInfo, Grasp, Plan, Scores, ServerInfo, Session, SessionInfo
+
+__all__ = ["BaseGraspClient", "Call", "DEFAULT_TIMEOUT"]
+
+#: Connecting should be quick; answers may not be (a CEM plan on CPU takes tens of seconds).
+DEFAULT_TIMEOUT = httpx.Timeout(300.0, connect=5.0)
+_SESSION_FIELDS = ("points", "labels", "centers", "up", "crop_radius", "max_crops")
+
+
+@dataclass(frozen=True)
+class Call:
+    """One HTTP exchange: what to send, what status means success, how to read the answer."""
+
+    method: str
+    path: str
+    body: dict[str, Any] | None
+    parse: Callable[[Any], Any]
+    ok: int = 200
+
+
+def _poses(poses: Any, name: str) -> np.ndarray:
+    """(M, 4, 4) array-like or a sequence of ``model.pose.Pose`` -> float64 (M, 4, 4)."""
+    if isinstance(poses, Sequence) and poses and hasattr(poses[0], "matrix"):
+        poses = [p.matrix for p in poses]
+    a = np.asarray(poses, dtype=np.float64)
+    if a.shape == (4, 4):
+        a = a[None]
+    return a
+
+
+def _drop_none(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in d.items() if v is not None}
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    return v
+
+
+def _session_from(d: Mapping[str, Any], observation: dict[str, Any] | None) -> Session:
+    return Session(session_id=d["session_id"], crops=[CropInfo.from_wire(c) for c in d.get("crops", [])],
+                   crop_source=d.get("crop_source", ""), expires_in_s=float(d.get("expires_in_s", 0.0)),
+                   weights_id=d.get("weights_id", ""), timings=dict(d.get("timings", {})), _observation=observation)
+
+
+class BaseGraspClient:
+    """Request building, response parsing and retry policy; no I/O."""
+
+    def __init__(self, base_url: str = "http://127.0.0.1:8000", *, api_key: str | None = None, binary: bool = True,
+                 timeout: float | httpx.Timeout | None = DEFAULT_TIMEOUT, max_retries: int = 3,
+                 backoff_s: float = 0.25, max_backoff_s: float = 8.0, reencode: bool = True) -> None:
+        """binary: send and accept ``application/msgpack`` (raw float32 arrays) instead of JSON.
+        max_retries: extra attempts after a 503 or a connection error, with exponential back-off
+        (``Retry-After`` when the server sends it, jittered). reencode: when a ``Session`` handle
+        meets ``session_not_found``, upload its observation again and retry once."""
+        if max_retries < 0:
+            raise ValueError("max_retries: must be >= 0")
+        self.base_url = base_url.rstrip("/")
+        self.api_key = api_key
+        self.binary = binary
+        self.timeout = timeout if isinstance(timeout, httpx.Timeout) else httpx.Timeout(timeout)
+        self.max_retries = max_retries
+        self.backoff_s = backoff_s
+        self.max_backoff_s = max_backoff_s
+        self.reencode = reencode
+        self._rng = random.Random()
+
+    # -- wire -------------------------------------------------------------------------------------
+    def _headers(self, has_body: bool) -> dict[str, str]:
+        h = {"Accept": wire.MSGPACK if self.binary else wire.JSON}
+        if has_body:
+            h["Content-Type"] = wire.MSGPACK if self.binary else wire.JSON
+        if self.api_key:
+            h["X-API-Key"] = self.api_key
+        return h
+
+    def _content(self, body: dict[str, Any] | None) -> bytes | None:
+        if body is None:
+            return None
+        if self.binary:
+            return wire.pack(body)
+        return json.dumps(_jsonable(body), separators=(",", ":")).encode()
+
+    @staticmethod
+    def _payload(response: httpx.Response) -> Any:
+        ctype = response.headers.get("content-type", "")
+        if wire.is_msgpack(ctype):
+            return wire.unpack(response.content)
+        if "json" in ctype:
+            return response.json()
+        return response.text
+
+    def _parse(self, call: Call, response: httpx.Response) -> Any:
+        if response.status_code == call.ok:
+            return call.parse(self._payload(response) if response.content else None)
+        try:
+            err = self._payload(response)
+        except Exception:
+            err = None
+        if isinstance(err, dict) and "code" in err:
+            cls = error_for(err.get("code"))
+            raise cls(str(err.get("detail", "")), field=err.get("field"), status_code=response.status_code,
+                      request=response.request, response=response)
+        raise ServerError(f"HTTP {response.status_code}: {response.text[:500]}", status_code=response.status_code,
+                          request=response.request, response=response)
+
+    def _delay(self, attempt: int, response: httpx.Response | None) -> float | None:
+        """Seconds to wait before attempt ``attempt + 1``, or None to give up."""
+        if attempt >= self.max_retries:
+            return None
+        base = min(self.max_backoff_s, self.backoff_s * 2**attempt)
+        if response is not None:
+            ra = response.headers.get("retry-after")
+            try:
+                base = min(self.max_backoff_s, max(base, float(ra))) if ra is not None else base
+            except ValueError:
+                pass
+        # Full jitter on the upper half: concurrent clients refused together do not return together.
+        return base * (0.5 + 0.5 * self._rng.random())
+
+    # -- calls ----------------------------------------------------------------------------------------
+    @staticmethod
+    def _observation(points: Any, labels: Any, centers: Any, up: Any, crop_radius: float | None,
+                     max_crops: int | None) -> dict[str, Any]:
+        return _drop_none({
+            "points": np.asarray(points, dtype=np.float32),
+            "labels": None if labels is None else np.asarray(labels, dtype=np.int64),
+            "centers": None if centers is None else np.asarray(centers, dtype=np.float32),
+            "up": None if up is None else [float(x) for x in up],
+            "crop_radius": crop_radius,
+            "max_crops": max_crops,
+        })
+
+    def _encode_call(self, observation: dict[str, Any]) -> Call:
+        return Call("POST", "/encode", observation, lambda d: _session_from(d, observation))
+
+    def _score_call(self, session_id: str, poses: Any, positions: Any, quaternions: Any, crop: Any) -> Call:
+        body = _drop_none({
+            "session_id": session_id,
+            "poses": None if poses is None else _poses(poses, "poses"),
+            "positions": None if positions is None else np.asarray(positions, dtype=np.float64),
+            "quaternions": None if quaternions is None else np.asarray(quaternions, dtype=np.float64),
+            "crop": None if crop is None else (int(crop) if np.ndim(crop) == 0 else np.asarray(crop, np.int64)),
+        })
+
+        def parse(d: dict) -> Scores:
+            return Scores(np.asarray(d["quality"], np.float32), np.asarray(d["collision"], np.float32),
+                          np.asarray(d["score"], np.float32), dict(d.get("timings", {})), d["session_id"])
+
+        return Call("POST", "/score", body, parse)
+
+    def _plan_call(self, session_id: str | None, observation: dict[str, Any] | None, session: Session | str | None,
+                   options: dict[str, Any]) -> Call:
+        body: dict[str, Any] = dict(observation or {})
+        if session_id is not None:
+            body["session_id"] = session_id
+        for k in ("candidates", "candidate_positions", "candidate_quaternions"):
+            if options.get(k) is not None:
+                options[k] = _poses(options[k], k) if k == "candidates" else np.asarray(options[k], np.float64)
+        if options.get("crop") is not None and np.ndim(options["crop"]):
+            options["crop"] = np.asarray(options["crop"], np.int64)
+        body.update(_drop_none(options))
+
+        def parse(d: dict) -> Plan:
+            handle: Session | str
+            if observation is not None:
+                handle = _session_from(d, observation)
+            elif isinstance(session, Session):
+                handle = session
+            else:
+                handle = d["session_id"]
+            return Plan([Grasp.from_wire(g) for g in d["grasps"]], d["method"], int(d["evaluations"]),
+                        int(d.get("candidates", 0)), d.get("reason"), dict(d.get("timings", {})), handle)
+
+        return Call("POST", "/plan", body, parse)
+
+    @staticmethod
+    def _get_session_call(session_id: str) -> Call:
+        def parse(d: dict) -> SessionInfo:
+            return SessionInfo(d["session_id"], [CropInfo.from_wire(c) for c in d["crops"]], d["crop_source"],
+                               np.asarray(d["up"], np.float64), int(d["bytes"]), float(d["age_s"]),
+                               float(d["idle_s"]), float(d["expires_in_s"]), d["weights_id"])
+
+        return Call("GET", f"/sessions/{session_id}", None, parse)
+
+    @staticmethod
+    def _delete_call(session_id: str) -> Call:
+        return Call("DELETE", f"/sessions/{session_id}", None, lambda d: None, ok=204)
+
+    @staticmethod
+    def _info_call() -> Call:
+        return Call("GET", "/info", None, lambda d: ServerInfo(**{k: d[k] for k in ServerInfo.__dataclass_fields__}))
+
+    @staticmethod
+    def _health_call(path: str) -> Call:
+        return Call("GET", path, None, lambda d: d)
+
+    @staticmethod
+    def _metrics_call() -> Call:
+        return Call("GET", "/metrics", None, lambda d: d)
+
+    @staticmethod
+    def _session_id(session: Session | str) -> str:
+        return session.session_id if isinstance(session, Session) else str(session)
+
+    def _can_reencode(self, session: Session | str | None) -> bool:
+        return self.reencode and isinstance(session, Session) and session._observation is not None
+
+    @staticmethod
+    def _plan_options(method: str, candidates: Any, candidate_positions: Any, candidate_quaternions: Any, crop: Any,
+                      cem: Mapping[str, Any] | None, max_approach_deg: float, top_k: int | None, seed: int | None,
+                      up: Any) -> dict[str, Any]:
+        return {"method": method, "candidates": candidates, "candidate_positions": candidate_positions,
+                "candidate_quaternions": candidate_quaternions, "crop": crop,
+                "cem": dict(cem) if cem is not None else None, "max_approach_deg": float(max_approach_deg),
+                "top_k": top_k, "seed": seed, "up": None if up is None else [float(x) for x in up]}

@@ -1,0 +1,116 @@
+"""``GraspClient``: the synchronous SDK (I/O only; everything else is in ``clients/_base.py``)."""
+from __future__ import annotations
+
+import time
+from typing import Any, Mapping
+
+import httpx
+
+from clients._base import DEFAULT_TIMEOUT, BaseGraspClient, Call
+from clients.errors import ConnectionFailed, SessionNotFound, Timeout
+from clients.types import Plan, Scores, ServerInfo, Session, SessionInfo
+
+__all__ = ["GraspClient"]
+
+
+class GraspClient(BaseGraspClient):
+    """Blocking client. ``transport=`` replaces the network (tests: the app's ASGI/TestClient
+    transport)::
+
+        with GraspClient("http://robot-cell-gpu:8000", api_key=...) as c:
+            s = c.encode(points)                  # Session handle (keeps the cloud for re-encoding)
+            out = c.score(s, poses)               # Scores: quality, collision, score (M,)
+            plan = c.plan(s, method="cem")        # Plan: grasps best first
+    """
+
+    def __init__(self, base_url: str = "http://127.0.0.1:8000", *, transport: httpx.BaseTransport | None = None,
+                 timeout: float | httpx.Timeout | None = DEFAULT_TIMEOUT, **kwargs: Any) -> None:
+        super().__init__(base_url, timeout=timeout, **kwargs)
+        self._http = httpx.Client(base_url=self.base_url, transport=transport, timeout=self.timeout)
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> "GraspClient":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- I/O ----------------------------------------------------------------------------------------
+    def _request(self, call: Call) -> Any:
+        content = self._content(call.body)
+        headers = self._headers(content is not None)
+        attempt = 0
+        while True:
+            try:
+                response = self._http.request(call.method, call.path, content=content, headers=headers)
+            except httpx.ConnectTimeout as e:
+                delay, err = self._delay(attempt, None), e
+            except httpx.TimeoutException as e:
+                raise Timeout(f"no answer from {self.base_url}{call.path} in time ({e})", request=e.request) from e
+            except httpx.TransportError as e:
+                delay, err = self._delay(attempt, None), e
+            else:
+                if response.status_code != 503 or (delay := self._delay(attempt, response)) is None:
+                    return self._parse(call, response)
+                err = None
+            if delay is None:
+                raise ConnectionFailed(f"{call.method} {self.base_url}{call.path}: {err!r} after {attempt + 1} "
+                                       f"attempt(s)", request=getattr(err, "request", None)) from err
+            time.sleep(delay)
+            attempt += 1
+
+    def _with_session(self, session: Session | str, make: Any) -> Any:
+        try:
+            return self._request(make(self._session_id(session)))
+        except SessionNotFound:
+            if not self._can_reencode(session):
+                raise
+            assert isinstance(session, Session)
+            session._update(self._request(self._encode_call(session._observation)))
+            session.reencodes += 1
+            return self._request(make(session.session_id))
+
+    # -- API ----------------------------------------------------------------------------------------
+    def encode(self, points: Any, *, labels: Any = None, centers: Any = None, up: Any = None,
+               crop_radius: float | None = None, max_crops: int | None = None) -> Session:
+        """Upload a cloud ((N, 3) metres, world frame) and encode its crops once."""
+        return self._request(self._encode_call(self._observation(points, labels, centers, up, crop_radius, max_crops)))
+
+    def score(self, session: Session | str, poses: Any = None, *, positions: Any = None, quaternions: Any = None,
+              crop: Any = None) -> Scores:
+        """Score (M, 4, 4) ``poses`` (or ``positions`` + xyzw ``quaternions``) against a session."""
+        return self._with_session(session, lambda sid: self._score_call(sid, poses, positions, quaternions, crop))
+
+    def plan(self, session: Session | str | None = None, *, points: Any = None, labels: Any = None,
+             centers: Any = None, up: Any = None, method: str = "cem", candidates: Any = None,
+             candidate_positions: Any = None, candidate_quaternions: Any = None, crop: Any = None,
+             cem: Mapping[str, Any] | None = None, max_approach_deg: float = 45.0, top_k: int | None = None,
+             seed: int | None = 0) -> Plan:
+        """Plan on a session, or on an inline cloud (``points``; the returned ``plan.session`` is a
+        handle for further calls)."""
+        opts = self._plan_options(method, candidates, candidate_positions, candidate_quaternions, crop, cem,
+                                  max_approach_deg, top_k, seed, up if session is not None else None)
+        if session is None:
+            obs = self._observation(points, labels, centers, up, None, None)
+            return self._request(self._plan_call(None, obs, None, opts))
+        return self._with_session(session, lambda sid: self._plan_call(sid, None, session, dict(opts)))
+
+    def get_session(self, session: Session | str) -> SessionInfo:
+        return self._request(self._get_session_call(self._session_id(session)))
+
+    def delete_session(self, session: Session | str) -> None:
+        self._request(self._delete_call(self._session_id(session)))
+
+    def info(self) -> ServerInfo:
+        return self._request(self._info_call())
+
+    def health(self) -> dict:
+        return self._request(self._health_call("/health"))
+
+    def ready(self) -> dict:
+        return self._request(self._health_call("/ready"))
+
+    def metrics(self) -> str:
+        return self._request(self._metrics_call())
