@@ -44,12 +44,12 @@ def check_crop(crop: int | np.ndarray | None, n_crops: int, field: str = "crop")
                            f"(valid: 0..{n_crops - 1})", field=field)
 
 
-def _encode_on_worker(ev: Any, req: ObservationFields) -> tuple[Any, Any, dict[str, float]]:
+def _encode_on_worker(ev: Any, req: ObservationFields, max_crops: int) -> tuple[Any, Any, dict[str, float]]:
     from planners import find_crop_centers
 
     t0 = time.perf_counter()
     cc = find_crop_centers(req.points, labels=req.labels, centers=req.centers, up=req.up,
-                           crop_radius=ev.crop_radius, max_crops=req.max_crops)
+                           crop_radius=ev.crop_radius, max_crops=max_crops)
     t1 = time.perf_counter()
     if len(cc) == 0:
         raise NoCrops(f"points: no crop to encode ({cc.reason or 'no points near any centre'})", field="points")
@@ -64,7 +64,8 @@ async def encode_observation(req: ObservationFields, store: SessionStore, worker
     if req.crop_radius is not None and abs(req.crop_radius - ev.crop_radius) > 1e-9:
         raise InvalidInput(f"crop_radius: this model was trained on r_c = {ev.crop_radius:g} m; crops of "
                            f"{req.crop_radius:g} m would give wrong scores", field="crop_radius")
-    (cc, enc, phases), stats = await worker.call(lambda e: _encode_on_worker(e, req), label="encode")
+    max_crops = req.max_crops or min(16, settings.max_crops)
+    (cc, enc, phases), stats = await worker.call(lambda e: _encode_on_worker(e, req, max_crops), label="encode")
     up = np.asarray(req.up, dtype=np.float64)
     session = Session(encoded=enc, centers=np.asarray(enc.centers, np.float32), n_raw=np.asarray(enc.n_raw),
                       crop_source=cc.source, up=up / np.linalg.norm(up), weights_id=ev.weights_id,

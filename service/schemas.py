@@ -169,7 +169,8 @@ class ObservationFields(_Schema):
     up: Vec3 = Field((0.0, 0.0, 1.0), description="world up vector (approach constraint, top-down seeds)")
     crop_radius: float | None = Field(None, gt=0, le=1.0, description="crop radius r_c in metres; must equal "
                                       "the model's r_c (GET /info), which is what the network was trained on")
-    max_crops: int = Field(16, ge=1, le=1024, description="most crops chosen from clusters/labels")
+    max_crops: int | None = Field(None, ge=1, le=1024, description="most crops chosen from clusters/labels; "
+                                  "default min(16, the server's max_crops)")
 
     @model_validator(mode="after")
     def _check_observation(self, info: ValidationInfo) -> "ObservationFields":
@@ -177,7 +178,7 @@ class ObservationFields(_Schema):
         if self.points is not None and self.labels is not None and len(self.labels) != len(self.points):
             raise ValueError(f"labels: {len(self.labels)} labels for {len(self.points)} points")
         limit = _limit(info, "max_crops", 32)
-        if self.max_crops > limit:
+        if self.max_crops is not None and self.max_crops > limit:
             raise ValueError(f"max_crops: {self.max_crops} exceeds the limit of {limit}")
         return self
 
