@@ -1,0 +1,336 @@
+"""Planning latency, like the paper's planning-time figure (experiment.tex, Fig. "Planning latency").
+
+(a) CEM planning time versus the number of crops N_q (local scene queries) per observation:
+    encode the N_q crops + antipodal seeds + CEM (paper budget: 256 seeds + 10 x 128 samples per
+    crop), all crops refined together. Crop centres come from instance labels, so segmentation is
+    excluded, as in the paper.
+(b) Latency per query point versus the number of grasps N_g scored at one crop, including the
+    per-query preprocessing (crop + encode): rank N_g given candidates.
+
+Models: EquiGQNet (encode once, rotate features), the re-encoding early-fusion ablation (c)
+(re-encodes the crop in every candidate's frame) and GraspGen-style late fusion.
+
+Re-encoding is slow on a CPU (a full encoder pass per candidate), so configurations listed in
+``slow`` are timed on fewer candidates (``slow_seeds`` + ``slow_iterations`` x ``slow_samples``
+per crop in (a), at most ``slow_ng`` grasps in (b)) and extrapolated at their measured cost per
+evaluation to the SAME number of evaluations the first fully timed model did (EquiGQNet by
+default). Such rows are marked "extrap." in the table and drawn hollow and dashed in the plot.
+
+Run: ``equigq bench plan`` (the CLI calls :func:`main`).
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from dataclasses import dataclass, asdict
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["main", "bench_scene"]
+
+DEFAULT_CONFIGS = ("equigqnet", "early_fusion_c", "graspgen")
+PAPER = "paper (N_q = 5, GPU): EquiGQNet 0.478 s, PointNetGPD 3.308 s (6.9x), ablation (c) 7.222 s (15x), late fusion 0.254 s"
+
+
+def bench_scene(n_objects: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A table (z = 0) with ``n_objects`` boxes and cylinders 8-12 cm apart on a grid.
+
+    Returns (points (N, 3) float32 world frame, labels (N,) int with -1 = table,
+    centroids (n_objects, 3) of each object's points)."""
+    rng = np.random.default_rng(seed)
+    side = int(np.ceil(np.sqrt(n_objects)))
+    pitch = 0.16
+    parts, labels = [], []
+    half = pitch * side / 2 + 0.1
+    n_tab = 6000 * side * side
+    parts.append(np.c_[rng.uniform(-half, half, size=(n_tab, 2)), np.zeros(n_tab)])
+    labels.append(np.full(n_tab, -1))
+    for i in range(n_objects):
+        cx, cy = (i % side - (side - 1) / 2) * pitch, (i // side - (side - 1) / 2) * pitch
+        h = rng.uniform(0.05, 0.12)
+        n = 3000
+        if i % 2 == 0:
+            sx, sy = rng.uniform(0.03, 0.07, size=2)
+            u = rng.uniform(-0.5, 0.5, size=(n, 3)) * [sx, sy, h]
+            face = rng.integers(0, 5, n)  # top, -x, +x, -y, +y
+            u[face == 0, 2] = h / 2
+            u[face == 1, 0], u[face == 2, 0] = -sx / 2, sx / 2
+            u[face == 3, 1], u[face == 4, 1] = -sy / 2, sy / 2
+            pts = u + [cx, cy, h / 2]
+        else:
+            r = rng.uniform(0.02, 0.035)
+            a = rng.uniform(0, 2 * np.pi, n)
+            pts = np.c_[cx + r * np.cos(a), cy + r * np.sin(a), rng.uniform(0, h, n)]
+            top = rng.random(n) < 0.2
+            rr = r * np.sqrt(rng.random(top.sum()))
+            b = rng.uniform(0, 2 * np.pi, top.sum())
+            pts[top] = np.c_[cx + rr * np.cos(b), cy + rr * np.sin(b), np.full(top.sum(), h)]
+        parts.append(pts)
+        labels.append(np.full(n, i))
+    pts = np.concatenate(parts) + rng.normal(scale=0.001, size=(sum(len(p) for p in parts), 3))
+    lab = np.concatenate(labels)
+    cents = np.stack([pts[lab == i].mean(0) for i in range(n_objects)]) if n_objects else np.zeros((0, 3))
+    return pts.astype(np.float32), lab, cents.astype(np.float32)
+
+
+@dataclass
+class Row:
+    part: str  # "a" (vs N_q) or "b" (vs N_g)
+    config: str
+    x: int  # N_q or N_g
+    mode: str  # "measured" or "extrap."
+    evaluations: int  # network evaluations the time stands for
+    measured_evaluations: int  # evaluations actually run
+    encode_s: float
+    sample_s: float
+    score_s: float  # CEM rounds (a) or ranking (b); extrapolated for "extrap." rows
+    total_p50: float
+    total_p95: float
+    per_eval_ms: float
+
+    @property
+    def per_query(self) -> float:
+        return self.total_p50 / (self.x if self.part == "a" else 1)
+
+
+def _machine(ev) -> dict:
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
+    except OSError:
+        pass
+    dev = str(ev.device)
+    if ev.device.type == "cuda":
+        dev += f" ({torch.cuda.get_device_name(ev.device)})"
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__,
+            "threads": torch.get_num_threads(), "device": dev, "dtype": {"fp32": "float32", "bf16": "bfloat16"}[ev.precision],
+            "host": platform.node()}
+
+
+def _pcts(xs: list[float]) -> tuple[float, float]:
+    a = np.asarray(xs)
+    return float(np.percentile(a, 50)), float(np.percentile(a, 95))
+
+
+def _time_cem(ev, pts, centers, params, seed, repeats) -> tuple[list[float], object, float]:
+    """(totals per repeat, last PlanResult, encode seconds of the last repeat)."""
+    from planners import plan_cem
+
+    totals, res, t_enc = [], None, 0.0
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        enc = ev.encode(pts, centers)
+        t_enc = time.perf_counter() - t0
+        res = plan_cem(ev, enc, params=params, seed=seed + r)
+        totals.append(time.perf_counter() - t0)
+    return totals, res, t_enc
+
+
+def main(
+    *,
+    configs: Sequence[str] = DEFAULT_CONFIGS,
+    n_q: Sequence[int] = (1, 2, 5, 10),
+    n_g: Sequence[int] = (64, 128, 256, 512, 1024, 2048),
+    iterations: int = 10,
+    samples: int = 128,
+    seeds_per_crop: int = 256,
+    slow: Sequence[str] = ("early_fusion_c",),
+    slow_seeds: int = 16,
+    slow_iterations: int = 1,
+    slow_samples: int = 16,
+    slow_ng: int = 32,
+    repeats: int = 1,
+    threads: int | None = None,
+    device: str | None = None,
+    seed: int = 0,
+    out: str | Path = "bench/out/plan_latency",
+    quiet: bool = False,
+) -> dict:
+    """Run both sweeps, print the table, write ``<out>.png``, ``<out>.json`` and ``<out>.md``.
+
+    configs: model configs to compare (the first one fully timed is the reference for
+    extrapolation and speed-ups); n_q / n_g: sweep values; iterations, samples, seeds_per_crop:
+    the CEM budget (paper 10, 128, 256); slow: configs timed on a reduced budget and extrapolated
+    per evaluation (see module docstring); repeats: timed runs per point (p50/p95 over them);
+    threads: torch intra-op threads (None = torch's default); device: "cpu"/"cuda" (None = the
+    evaluator's default). Returns the JSON-able results dict.
+    """
+    import torch
+
+    from model import GraspEvaluator
+    from model.config import get_config
+    from planners import CEMParams, rank_candidates, sample_seeds
+
+    if not configs:
+        raise ValueError("configs: give at least one model config")
+    for c in configs:
+        get_config(c)  # ValueError naming the unknown config
+    for name, vals in (("n_q", n_q), ("n_g", n_g)):
+        if any(int(v) < 1 for v in vals):
+            raise ValueError(f"{name}: values must be >= 1, got {list(vals)}")
+    if isinstance(repeats, bool) or repeats < 1:
+        raise ValueError(f"repeats: expected an integer >= 1, got {repeats!r}")
+    if threads is not None:
+        if threads < 1:
+            raise ValueError(f"threads: expected an integer >= 1, got {threads!r}")
+        torch.set_num_threads(threads)
+    full = CEMParams(iterations=iterations, samples=samples, seeds_per_crop=seeds_per_crop)
+    reduced = CEMParams(iterations=slow_iterations, samples=slow_samples, seeds_per_crop=slow_seeds)
+    slow = set(slow)
+    say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
+
+    max_q = max(n_q) if n_q else 1
+    pts, _, centers = bench_scene(max_q, seed)
+    rows: list[Row] = []
+    ref_evals: dict[tuple[str, int], int] = {}  # (part, x) -> evaluations of the reference model
+    ref_name = next((c for c in configs if c not in slow), None)
+    machine = None
+
+    for cfg in configs:
+        ev = GraspEvaluator.load(None, config=cfg, seed=seed, device=device)
+        machine = machine or _machine(ev)
+        is_slow = cfg in slow
+        params = reduced if is_slow else full
+        # Warm-up: first calls pay for allocator growth and kernel selection.
+        _time_cem(ev, pts, centers[:1], CEMParams(iterations=1, samples=8, seeds_per_crop=8), seed, 1)
+        say(f"[{cfg}] random_init={ev.is_random_init} weights={ev.weights_id} "
+            f"{'reduced budget ' + str(asdict(reduced)) + ', extrapolated' if is_slow else 'full budget'}")
+        for q in n_q:
+            totals, res, t_enc = _time_cem(ev, pts, centers[:q], params, seed, 1 if is_slow else repeats)
+            score_s = res.timings["cem"]
+            per_eval = score_s / max(res.evaluations, 1)
+            if is_slow:
+                target = ref_evals.get(("a", q), q * full.max_evaluations_per_crop)
+                t_est = t_enc + res.timings["sample"] + per_eval * target + res.timings["select"]
+                rows.append(Row("a", cfg, q, "extrap.", target, res.evaluations, t_enc, res.timings["sample"],
+                                per_eval * target, t_est, t_est, 1e3 * per_eval))
+            else:
+                if cfg == ref_name:
+                    ref_evals[("a", q)] = res.evaluations
+                p50, p95 = _pcts(totals)
+                rows.append(Row("a", cfg, q, "measured", res.evaluations, res.evaluations, t_enc,
+                                res.timings["sample"], score_s, p50, p95, 1e3 * per_eval))
+            say(f"  (a) N_q={q:>2}: {rows[-1].total_p50:8.3f} s  ({rows[-1].mode}, {rows[-1].evaluations} evals, "
+                f"{rows[-1].per_eval_ms:.3f} ms/eval)")
+        # (b): one crop, N_g top-down antipodal candidates drawn once (outside the timing).
+        enc0 = ev.encode(pts, centers[:1])
+        sd = sample_seeds(enc0.points + enc0.centers[:, None], n=max(n_g), seed=seed)
+        R_all, t_all = sd.rotations[0].astype(np.float32), sd.translations[0].astype(np.float32)
+        for g in n_g:
+            m = min(g, slow_ng) if is_slow else g
+            totals = []
+            for _ in range(1 if is_slow else repeats):
+                t0 = time.perf_counter()
+                enc = ev.encode(pts, centers[:1])
+                t_enc = time.perf_counter() - t0
+                res = rank_candidates(ev, enc, R_all[:m], t_all[:m], crop=0, top_k=1)
+                totals.append(time.perf_counter() - t0)
+            score_s = res.timings.get("score", 0.0)
+            per_eval = score_s / max(res.evaluations, 1)
+            if is_slow:
+                target = ref_evals.get(("b", g), int(round(res.evaluations * g / m)))
+                t_est = totals[-1] - score_s + per_eval * target
+                rows.append(Row("b", cfg, g, "extrap.", target, res.evaluations, t_enc, 0.0, per_eval * target,
+                                t_est, t_est, 1e3 * per_eval))
+            else:
+                if cfg == ref_name:
+                    ref_evals[("b", g)] = res.evaluations
+                p50, p95 = _pcts(totals)
+                rows.append(Row("b", cfg, g, "measured", res.evaluations, res.evaluations, t_enc, 0.0, score_s,
+                                p50, p95, 1e3 * per_eval))
+            say(f"  (b) N_g={g:>4}: {rows[-1].total_p50:8.3f} s  ({rows[-1].mode}, {rows[-1].evaluations} evals)")
+        del ev
+
+    result = _report(rows, configs, machine, full, reduced, slow, repeats, ref_name, n_q, say)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    _plot(rows, configs, out.with_suffix(".png"), machine)
+    out.with_suffix(".json").write_text(json.dumps(result, indent=1))
+    out.with_suffix(".md").write_text(result["markdown"])
+    say(f"wrote {out.with_suffix('.png')}, {out.with_suffix('.json')}, {out.with_suffix('.md')}")
+    return result
+
+
+def _report(rows, configs, machine, full, reduced, slow, repeats, ref_name, n_q, say) -> dict:
+    hdr = ("| part | model | N | mode | evals (run) | encode s | sample s | score s | total p50 s | total p95 s "
+           "| ms/eval | x vs ref |")
+    lines = [hdr, "|" + "---|" * 12]
+    ref = {(r.part, r.x): r.total_p50 for r in rows if r.config == ref_name}
+    for r in rows:
+        sp = ref.get((r.part, r.x))
+        ratio = f"{r.total_p50 / sp:.1f}" if sp else "-"
+        lines.append(f"| {r.part} | {r.config} | {'N_q' if r.part == 'a' else 'N_g'}={r.x} | {r.mode} | "
+                     f"{r.evaluations} ({r.measured_evaluations}) | {r.encode_s:.3f} | {r.sample_s:.3f} | "
+                     f"{r.score_s:.3f} | {r.total_p50:.3f} | {r.total_p95:.3f} | {r.per_eval_ms:.3f} | {ratio} |")
+    head = [
+        f"machine: {machine['cpu']} ({machine['cores']} cores), device {machine['device']}, torch {machine['torch']}, "
+        f"threads {machine['threads']}, dtype {machine['dtype']}, python {machine['python']}",
+        f"CEM budget per crop: {full.seeds_per_crop} seeds + {full.iterations} x {full.samples} "
+        f"(max {full.max_evaluations_per_crop} evals); repeats per point: {repeats} (p50/p95 over them)",
+    ]
+    if slow & set(configs):
+        head.append(f"{', '.join(sorted(slow & set(configs)))}: timed on {reduced.seeds_per_crop} seeds + "
+                    f"{reduced.iterations} x {reduced.samples} per crop in (a) and a capped N_g in (b), then "
+                    f"EXTRAPOLATED at the measured cost per evaluation to the evaluations {ref_name} ran "
+                    f"('evals (run)' = extrapolated-to (actually run)). 'x vs ref' = total / {ref_name}.")
+    head.append("(a) total = encode N_q crops + seeds + CEM; (b) total = crop + encode 1 crop + rank N_g (top-1).")
+    head.append(PAPER)
+    speed = {}
+    q5 = 5 if 5 in n_q else (max(n_q) if n_q else None)
+    if ref_name and q5 is not None:
+        base = ref.get(("a", q5))
+        for c in configs:
+            r = next((r for r in rows if r.part == "a" and r.config == c and r.x == q5), None)
+            if r and base and c != ref_name:
+                speed[c] = r.total_p50 / base
+                verdict = (f"{ref_name} is {speed[c]:.1f}x faster" if speed[c] >= 1
+                           else f"{ref_name} is {1 / speed[c]:.1f}x slower")
+                head.append(f"CEM at N_q={q5}: {ref_name} {base:.3f} s vs {c} {r.total_p50:.3f} s ({r.mode}) -> "
+                            f"{verdict}" + (" (target >= 6.9x faster, aim 15x)" if c == "early_fusion_c" else ""))
+    md = "\n".join(head) + "\n\n" + "\n".join(lines) + "\n"
+    say("")
+    say(md)
+    return {"machine": machine, "cem_full": asdict(full), "cem_reduced": asdict(reduced), "slow": sorted(slow),
+            "repeats": repeats, "reference": ref_name, "rows": [asdict(r) for r in rows],
+            "speedup_at_nq": {"n_q": q5, **speed}, "markdown": md}
+
+
+def _plot(rows, configs, path: Path, machine) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    colors = dict(zip(configs, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
+    for ax, part, xl, yl in ((axes[0], "a", "N_q (crops per observation)", "planning time (s)"),
+                             (axes[1], "b", "N_g (grasps scored at one crop)", "latency per query (s)")):
+        for c in configs:
+            rs = sorted((r for r in rows if r.part == part and r.config == c), key=lambda r: r.x)
+            if not rs:
+                continue
+            ext = rs[0].mode == "extrap."
+            ax.plot([r.x for r in rs], [r.total_p50 for r in rs], ls="--" if ext else "-", marker="o",
+                    mfc="none" if ext else colors[c], color=colors[c], label=c + (" (extrapolated)" if ext else ""))
+        ax.set_xscale("log", base=2)
+        xs = sorted({r.x for r in rows if r.part == part})
+        ax.set_xticks(xs, [str(x) for x in xs])
+        ax.minorticks_off()
+        ax.set_yscale("log")
+        ax.set_xlabel(xl)
+        ax.set_ylabel(yl)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.set_title(f"({part}) " + ("CEM planning time vs N_q" if part == "a" else "latency vs N_g"))
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"{machine['device']}, torch {machine['torch']}, {machine['threads']} threads, {machine['dtype']}",
+                 fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
