@@ -71,10 +71,10 @@ def _pose_rows(v: Any, info: ValidationInfo, width: tuple[int, ...]) -> np.ndarr
     limit = _limit(info, "max_poses", 20_000)
     if a.ndim >= 1 and len(a) > limit:
         raise ValueError(f"{info.field_name}: {len(a)} poses exceed the limit of {limit}")
+    if a.size == 0:
+        raise ValueError(f"{info.field_name}: expected at least one pose, got 0")
     if a.ndim != 1 + len(width) or a.shape[1:] != width:
         raise ValueError(f"{info.field_name}: expected shape (M, {', '.join(map(str, width))}), got {a.shape}")
-    if len(a) == 0:
-        raise ValueError(f"{info.field_name}: expected at least one pose, got 0")
     if not np.all(np.isfinite(a)):
         i = int(np.flatnonzero(~np.isfinite(a.reshape(len(a), -1)).all(axis=1))[0])
         raise ValueError(f"{info.field_name}[{i}]: contains NaN or inf")
