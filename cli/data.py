@@ -1,6 +1,70 @@
-"""`equigq data` sub-commands."""
+"""`equigq data` sub-commands: generate (resumable), stats, verify. Heavy imports stay inside."""
 from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
 
 import typer
 
 app = typer.Typer(no_args_is_help=True)
+
+
+@app.command("generate")
+def generate(
+    out: Annotated[Path, typer.Option(help="dataset folder (one split per folder); resumes when it exists")],
+    split: Annotated[str, typer.Option(help="object split: train, val or test")] = "train",
+    scenes: Annotated[int, typer.Option(help="total scenes wanted in the folder")] = 100,
+    scenes_per_shard: Annotated[int, typer.Option(help="scenes per shard (a kill loses at most one per worker)")] = 2,
+    seed: Annotated[int, typer.Option(help="base seed; scene i uses a seed derived from (seed, split, i)")] = 0,
+    object_set: Annotated[str, typer.Option(help="'pybullet' or a folder of .obj/.stl meshes")] = "pybullet",
+    grasps_per_object: Annotated[int, typer.Option(help="candidates per object instance (paper: 100)")] = 100,
+    trials: Annotated[int, typer.Option(help="physics trials per collision-free grasp (paper: 25)")] = 25,
+    early_stop: Annotated[int, typer.Option(help="stop after k unanimous trials (0 = full protocol)")] = 0,
+    min_objects: Annotated[int, typer.Option(help="fewest objects per scene (paper: 1)")] = 1,
+    max_objects: Annotated[int, typer.Option(help="most objects per scene (paper: 12)")] = 12,
+    workers: Annotated[int, typer.Option(help="worker processes (0 = all cores)")] = 0,
+) -> None:
+    """Generate labelled grasps into shards; rerun the same command to resume."""
+    import logging
+
+    from sim.dataset import GenerationConfig, format_stats, generate as gen, stats
+
+    logging.basicConfig(level=logging.WARNING)
+    try:
+        cfg = GenerationConfig(split=split, n_scenes=scenes, scenes_per_shard=scenes_per_shard, seed=seed,
+                               object_set=object_set, grasps_per_object=grasps_per_object,
+                               n_objects=(min_objects, max_objects), n_trials=trials, early_stop=early_stop)
+        gen(cfg, out, workers=workers or None)
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from e
+    typer.echo(format_stats(stats(out)))
+
+
+@app.command("stats")
+def stats_cmd(
+    folder: Annotated[Path, typer.Argument(help="dataset folder")],
+    as_json: Annotated[bool, typer.Option("--json", help="machine-readable output")] = False,
+) -> None:
+    """Counts, positive rate at 0.5, robustness histogram, collision rate, throughput."""
+    from sim.dataset import format_stats, stats
+
+    try:
+        s = stats(folder)
+    except ValueError as e:  # ShardCorrupt included
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(1)
+    typer.echo(json.dumps(s, indent=1) if as_json else format_stats(s))
+
+
+@app.command("verify")
+def verify_cmd(folder: Annotated[Path, typer.Argument(help="dataset folder")]) -> None:
+    """Check every shard against the manifest (hash, format, label ranges); exit 1 on any problem."""
+    from sim.dataset import verify
+
+    problems = verify(folder)
+    for p in problems:
+        typer.echo(p, err=True)
+    if problems:
+        raise typer.Exit(1)
+    typer.echo(f"{folder}: ok")

@@ -1,0 +1,382 @@
+"""The synthetic grasp dataset: generation into self-describing shards, verification, statistics.
+
+Layout of a dataset folder (one split per folder, e.g. ``data/train``)::
+
+    manifest.json           config, code version, one entry per finished shard (sha256, counts)
+    shard_00000.npz         scenes [0, S), shard_00001.npz scenes [S, 2S), ...
+
+A shard holds, for its scenes, the ``SceneSpec`` JSON (object ids, scales, settled poses, camera:
+enough to re-render the cloud) and per grasp:
+
+    scene       (N,) int32    global scene index (its spec is ``specs[scene - first_scene]``)
+    instance    (N,) int16    object index inside that scene's spec
+    position    (N,3) float32 T_world_grasp translation (TCP), m, world frame
+    quaternion  (N,4) float32 T_world_grasp rotation (x, y, z, w)
+    successes   (N,) uint8    successful trials
+    trials      (N,) uint8    trials run (0 for a colliding grasp)
+    collision   (N,) uint8    1 when the open hand at the grasp intersects the scene
+    sampler     (N,) uint8    ``sim.grasps.Sampler`` code
+
+robustness = successes / trials (0 when trials == 0). Scene ``i`` of a split is generated from
+seed ``scene_seed(base_seed, split, i)`` and shard ``k`` always holds the same scenes, so a run
+that is killed and restarted regenerates only unfinished shards and never duplicates one: the
+worker writes ``shard_k.npz`` atomically (temp file + rename) and the manifest is rewritten
+atomically after every shard, so a kill loses at most the shards in flight.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import logging
+import os
+import subprocess
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["GenerationConfig", "ShardCorrupt", "generate", "load_dataset", "verify", "stats", "format_stats",
+           "scene_seed", "code_version", "generate_shard"]
+
+log = logging.getLogger(__name__)
+FORMAT = "equigq-grasps/1"
+_ARRAYS = {"scene": np.int32, "instance": np.int16, "position": np.float32, "quaternion": np.float32,
+           "successes": np.uint8, "trials": np.uint8, "collision": np.uint8, "sampler": np.uint8}
+
+
+class ShardCorrupt(ValueError):
+    """A shard whose bytes or contents do not match the manifest / the format."""
+
+
+@dataclass(frozen=True)
+class GenerationConfig:
+    split: str = "train"
+    n_scenes: int = 100
+    scenes_per_shard: int = 2  # ~1,000 grasps: small enough that a kill costs little
+    seed: int = 0
+    object_set: str = "pybullet"
+    grasps_per_object: int = 100  # paper
+    n_objects: tuple[int, int] = (1, 12)  # paper
+    n_trials: int = 25  # paper
+    early_stop: int = 0  # 0 = full protocol; k > 0: stop after k unanimous trials (measured, README)
+
+    def __post_init__(self):
+        from sim.objects import SPLITS
+
+        if self.split not in SPLITS:
+            raise ValueError(f"split: expected one of {SPLITS}, got {self.split!r}")
+        for name in ("n_scenes", "scenes_per_shard", "grasps_per_object", "n_trials"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        if not (0 <= self.early_stop <= self.n_trials):
+            raise ValueError(f"early_stop: expected 0..n_trials, got {self.early_stop}")
+
+    def identity(self) -> dict:
+        """What must match for a resumed run to extend a folder (n_scenes may grow)."""
+        d = asdict(self)
+        d.pop("n_scenes")
+        d["n_objects"] = list(d["n_objects"])
+        return d
+
+
+def scene_seed(base_seed: int, split: str, index: int) -> int:
+    h = hashlib.sha256(f"{base_seed}/{split}/{index}".encode()).digest()
+    return int.from_bytes(h[:8], "little") >> 1
+
+
+def code_version() -> dict:
+    """Git commit (when available) + a hash of the sim/ sources that produced the labels."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for p in sorted(root.glob("*.py")):
+        h.update(p.name.encode())
+        h.update(p.read_bytes())
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                                timeout=5).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    import pybullet
+
+    return {"git_commit": commit, "sim_sha256": h.hexdigest()[:16], "pybullet_api": pybullet.getAPIVersion()}
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+# -- one shard ---------------------------------------------------------------------------------
+def generate_shard(cfg: GenerationConfig, shard: int, out: str) -> dict:
+    """Generate scenes [shard*S, (shard+1)*S) ∩ [0, n_scenes) and write ``shard_{shard:05d}.npz``.
+    Runs in a worker process; returns the manifest entry."""
+    from sim.grasps import sample_object_grasps
+    from sim.gripper import Gripper
+    from sim.objects import load_object_set
+    from sim.scene import build_scene, generate_scene
+    from sim.trial import label_grasp
+    from sim.world import World
+
+    t0, cpu0 = time.time(), time.process_time()
+    oset = load_object_set(cfg.object_set)
+    ids = oset.usable_ids(cfg.split)
+    first = shard * cfg.scenes_per_shard
+    scenes = range(first, min(first + cfg.scenes_per_shard, cfg.n_scenes))
+    cols: dict[str, list] = {k: [] for k in _ARRAYS}
+    specs = []
+    world = World()
+    try:
+        for si in scenes:
+            seed = scene_seed(cfg.seed, cfg.split, si)
+            spec = generate_scene(seed, ids, cfg.n_objects, cfg.object_set, world=world)
+            specs.append(spec.to_json())
+            scene = build_scene(spec, world, oset)
+            gripper = Gripper(world)
+            rng = np.random.default_rng(seed)
+            cands = []
+            for inst in range(len(spec.objects)):
+                cands += sample_object_grasps(scene, gripper, inst, cfg.grasps_per_object, rng)
+            state = world.save_state()
+            for c in cands:
+                lab = label_grasp(scene, gripper, c.pose, c.instance, rng, state, cfg.n_trials, cfg.early_stop)
+                cols["scene"].append(si)
+                cols["instance"].append(c.instance)
+                cols["position"].append(c.pose.t)
+                cols["quaternion"].append(c.pose.quaternion)
+                cols["successes"].append(lab.successes)
+                cols["trials"].append(lab.trials)
+                cols["collision"].append(lab.collision)
+                cols["sampler"].append(int(c.sampler))
+            world.p.removeState(state)
+    finally:
+        world.close()
+    arrays = {k: np.asarray(v, dtype=dt).reshape((-1, 3) if k == "position" else (-1, 4) if k == "quaternion"
+                                                 else (-1,)) for k, (v, dt) in
+              ((k, (cols[k], _ARRAYS[k])) for k in _ARRAYS)}
+    meta = {"format": FORMAT, "shard": shard, "first_scene": first, "n_scenes": len(scenes),
+            "config": cfg.identity(), "code": code_version(), "seconds": time.time() - t0,
+            "cpu_seconds": time.process_time() - cpu0}
+    buf = io.BytesIO()
+    np.savez_compressed(buf, specs=np.array(specs), meta=np.array(json.dumps(meta)), **arrays)
+    path = Path(out) / f"shard_{shard:05d}.npz"
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    tmp.write_bytes(buf.getvalue())
+    os.replace(tmp, path)
+    return {"file": path.name, "sha256": _sha256(path), "n_grasps": int(len(arrays["scene"])),
+            "n_scenes": len(scenes), "first_scene": first, "seconds": round(meta["seconds"], 2),
+            "cpu_seconds": round(meta["cpu_seconds"], 2),
+            "trials_run": int(arrays["trials"].astype(np.int64).sum())}
+
+
+# -- reading / checking ---------------------------------------------------------------------------
+def _read_shard(path: Path, entry: dict | None = None) -> dict:
+    """Load and check one shard; raises ``ShardCorrupt`` naming the shard and what is wrong."""
+    if entry is not None and _sha256(path) != entry["sha256"]:
+        raise ShardCorrupt(f"{path.name}: sha256 does not match the manifest (file changed or truncated)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except Exception as e:  # zipfile.BadZipFile, zlib.error, ValueError, EOFError ...
+        raise ShardCorrupt(f"{path.name}: unreadable ({type(e).__name__}: {e})") from e
+    missing = [k for k in [*_ARRAYS, "specs", "meta"] if k not in d]
+    if missing:
+        raise ShardCorrupt(f"{path.name}: missing arrays {missing}")
+    meta = json.loads(str(d["meta"]))
+    n = len(d["scene"])
+    for k, dt in _ARRAYS.items():
+        if d[k].dtype != dt or len(d[k]) != n:
+            raise ShardCorrupt(f"{path.name}: array {k!r} has dtype {d[k].dtype} / length {len(d[k])}, "
+                               f"expected {np.dtype(dt)} / {n}")
+    first, ns = meta["first_scene"], meta["n_scenes"]
+    if len(d["specs"]) != ns or (n and (d["scene"].min() < first or d["scene"].max() >= first + ns)):
+        raise ShardCorrupt(f"{path.name}: scene indices outside [{first}, {first + ns})")
+    if np.any(d["successes"] > d["trials"]) or np.any(d["collision"] > 1) or np.any(d["sampler"] > 2):
+        raise ShardCorrupt(f"{path.name}: label values out of range")
+    if np.any((d["collision"] == 1) & (d["trials"] > 0)):
+        raise ShardCorrupt(f"{path.name}: colliding grasps must have 0 trials")
+    q = d["quaternion"].astype(np.float64)
+    if n and (not np.all(np.isfinite(d["position"])) or np.abs(np.linalg.norm(q, axis=1) - 1).max() > 1e-3):
+        raise ShardCorrupt(f"{path.name}: non-finite positions or non-unit quaternions")
+    if entry is not None and n != entry["n_grasps"]:
+        raise ShardCorrupt(f"{path.name}: {n} grasps, manifest says {entry['n_grasps']}")
+    d["meta"] = meta
+    return d
+
+
+def _read_manifest(out: Path) -> dict | None:
+    p = out / "manifest.json"
+    return json.loads(p.read_text()) if p.exists() else None
+
+
+def _write_manifest(out: Path, man: dict) -> None:
+    tot = {"n_shards": len(man["shards"]), "n_scenes": sum(e["n_scenes"] for e in man["shards"].values()),
+           "n_grasps": sum(e["n_grasps"] for e in man["shards"].values()),
+           "cpu_seconds": round(sum(e["cpu_seconds"] for e in man["shards"].values()), 1)}
+    tot["grasps_per_cpu_second"] = round(tot["n_grasps"] / tot["cpu_seconds"], 3) if tot["cpu_seconds"] else None
+    man["totals"] = tot
+    man["shards"] = dict(sorted(man["shards"].items()))
+    tmp = out / f"manifest.json.{os.getpid()}.tmp"
+    tmp.write_text(json.dumps(man, indent=1))
+    os.replace(tmp, out / "manifest.json")
+
+
+def verify(out: str | os.PathLike) -> list[str]:
+    """Check every shard against the manifest; returns the list of problems (empty when sound)."""
+    out = Path(out)
+    man = _read_manifest(out)
+    if man is None:
+        return [f"{out}: no manifest.json"]
+    problems = []
+    for name, e in man["shards"].items():
+        p = out / e["file"]
+        if not p.exists():
+            problems.append(f"{name}: file {e['file']} missing")
+            continue
+        try:
+            _read_shard(p, e)
+        except ShardCorrupt as err:
+            problems.append(str(err))
+    return problems
+
+
+def load_dataset(out: str | os.PathLike, check: bool = True) -> dict:
+    """All shards of a folder concatenated: the ``_ARRAYS`` columns plus ``specs`` (dict scene index ->
+    SceneSpec JSON) and ``robustness`` (N,) float32. Raises ``ShardCorrupt`` on any bad shard."""
+    out = Path(out)
+    man = _read_manifest(out)
+    if man is None:
+        raise ValueError(f"out: {out} has no manifest.json")
+    cols: dict[str, list] = {k: [] for k in _ARRAYS}
+    specs: dict[int, str] = {}
+    for e in man["shards"].values():
+        d = _read_shard(out / e["file"], e if check else None)
+        for k in _ARRAYS:
+            cols[k].append(d[k])
+        for j, s in enumerate(d["specs"]):
+            specs[d["meta"]["first_scene"] + j] = str(s)
+    data = {k: (np.concatenate(v) if v else np.zeros((0,) + ((3,) if k == "position" else (4,) if k == "quaternion"
+                                                          else ()), dtype=_ARRAYS[k])) for k, v in cols.items()}
+    data["specs"] = specs
+    tr = data["trials"].astype(np.float32)
+    data["robustness"] = np.where(tr > 0, data["successes"] / np.maximum(tr, 1), 0.0).astype(np.float32)
+    data["manifest"] = man
+    return data
+
+
+# -- generation ---------------------------------------------------------------------------------------
+def generate(cfg: GenerationConfig, out: str | os.PathLike, workers: int | None = None, progress: bool = True) -> dict:
+    """Generate (or resume) ``cfg.n_scenes`` scenes into ``out`` with a process pool; returns the manifest."""
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in out.glob("*.tmp"):  # a killed worker's half-written shard
+        stale.unlink()
+    man = _read_manifest(out) or {"format": FORMAT, "config": cfg.identity(), "code": code_version(), "shards": {}}
+    if man["config"] != cfg.identity():
+        raise ValueError(f"cfg: {out} was generated with {man['config']}, not {cfg.identity()}; use another folder")
+    man["n_scenes_requested"] = max(cfg.n_scenes, man.get("n_scenes_requested", 0))
+    n_shards = -(-cfg.n_scenes // cfg.scenes_per_shard)
+    todo = []
+    for k in range(n_shards):
+        name = f"shard_{k:05d}"
+        p = out / f"{name}.npz"
+        want = min(cfg.scenes_per_shard, cfg.n_scenes - k * cfg.scenes_per_shard)
+        if name in man["shards"] and man["shards"][name]["n_scenes"] == want and p.exists():
+            continue
+        if name not in man["shards"] and p.exists():
+            # Written but the run died before the manifest update: adopt it when it is sound.
+            try:
+                d = _read_shard(p)
+                if d["meta"]["config"] == cfg.identity() and d["meta"]["n_scenes"] == want:
+                    man["shards"][name] = {"file": p.name, "sha256": _sha256(p), "n_grasps": int(len(d["scene"])),
+                                           "n_scenes": want, "first_scene": d["meta"]["first_scene"],
+                                           "seconds": round(d["meta"]["seconds"], 2),
+                                           "cpu_seconds": round(d["meta"]["cpu_seconds"], 2),
+                                           "trials_run": int(d["trials"].astype(np.int64).sum())}
+                    continue
+            except ShardCorrupt as e:
+                log.warning("regenerating %s: %s", p.name, e)
+        todo.append(k)
+    _write_manifest(out, man)
+    workers = workers or os.cpu_count() or 1
+    done_scenes = sum(e["n_scenes"] for e in man["shards"].values())
+    bar = tqdm(total=cfg.n_scenes, initial=done_scenes, unit="scene", disable=not progress, smoothing=0.05)
+    t0, new_grasps = time.time(), 0
+    if todo:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+            pending = {pool.submit(generate_shard, cfg, k, str(out)) for k in todo[:workers * 2]}
+            queue = todo[workers * 2:]
+            while pending:
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for f in finished:
+                    e = f.result()
+                    man["shards"][e["file"][:-4]] = e
+                    _write_manifest(out, man)
+                    new_grasps += e["n_grasps"]
+                    bar.update(e["n_scenes"])
+                    gps = new_grasps / max(time.time() - t0, 1e-9)
+                    bar.set_postfix(grasps=man["totals"]["n_grasps"], gps=f"{gps:.1f}")
+                    if queue:
+                        pending.add(pool.submit(generate_shard, cfg, queue.pop(0), str(out)))
+    bar.close()
+    return man
+
+
+# -- statistics ---------------------------------------------------------------------------------------
+def stats(out: str | os.PathLike) -> dict:
+    from sim.grasps import Sampler
+
+    d = load_dataset(out)
+    n = len(d["scene"])
+    r, col = d["robustness"], d["collision"].astype(bool)
+    objs = [o["object_id"] for s in d["specs"].values() for o in json.loads(s)["objects"]]
+    man = d["manifest"]
+    hist, edges = np.histogram(r, bins=10, range=(0.0, 1.0))
+    per = {}
+    for s in Sampler:
+        m = d["sampler"] == s
+        per[s.name.lower()] = {"n": int(m.sum()), "collision_rate": float(col[m].mean()) if m.any() else None,
+                               "positive_rate": float((r[m] >= 0.5).mean()) if m.any() else None}
+    return {
+        "folder": str(out), "split": man["config"]["split"], "n_scenes": len(d["specs"]),
+        "n_object_instances": len(objs), "n_unique_objects": len(set(objs)), "n_grasps": n,
+        "positive_rate@0.5": float((r >= 0.5).mean()) if n else None,
+        "collision_rate": float(col.mean()) if n else None,
+        "mean_robustness_collision_free": float(r[~col].mean()) if (~col).any() else None,
+        "mean_trials_per_collision_free_grasp": float(d["trials"][~col].mean()) if (~col).any() else None,
+        "robustness_histogram": {"edges": edges.round(2).tolist(), "counts": hist.tolist()},
+        "per_sampler": per,
+        "grasps_per_cpu_second": man["totals"]["grasps_per_cpu_second"],
+        "cpu_seconds": man["totals"]["cpu_seconds"],
+        "config": man["config"], "code": man["code"],
+        "label_agreement": man.get("label_agreement"),
+    }
+
+
+def format_stats(s: dict) -> str:
+    def pct(x):
+        return "n/a" if x is None else f"{100 * x:.1f} %"
+
+    lines = [f"dataset {s['folder']} (split {s['split']})",
+             f"  scenes {s['n_scenes']}, object instances {s['n_object_instances']}, unique objects {s['n_unique_objects']}",
+             f"  grasps {s['n_grasps']}", f"  positive rate @0.5  {pct(s['positive_rate@0.5'])}",
+             f"  collision rate      {pct(s['collision_rate'])}",
+             f"  mean robustness of collision-free grasps {s['mean_robustness_collision_free'] or 0:.3f}, "
+             f"mean trials run {s['mean_trials_per_collision_free_grasp'] or 0:.1f}",
+             "  per sampler:"]
+    for k, v in s["per_sampler"].items():
+        lines.append(f"    {k:<15} n={v['n']:<7} collision {pct(v['collision_rate'])}, positive {pct(v['positive_rate'])}")
+    lines.append("  robustness histogram (all grasps):")
+    e, c = s["robustness_histogram"]["edges"], s["robustness_histogram"]["counts"]
+    top = max(c) if c and max(c) else 1
+    for i, n in enumerate(c):
+        lines.append(f"    [{e[i]:.1f}, {e[i + 1]:.1f}{']' if i == len(c) - 1 else ')'} {n:>7}  {'#' * int(40 * n / top)}")
+    lines.append(f"  throughput: {s['grasps_per_cpu_second']} grasps per CPU-second ({s['cpu_seconds']} CPU-s)")
+    if s.get("label_agreement"):
+        lines.append(f"  label agreement with the full protocol: {json.dumps(s['label_agreement'])}")
+    return "\n".join(lines)

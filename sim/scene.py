@@ -1,0 +1,164 @@
+"""Scene specs: small, seeded, JSON-serialisable descriptions that re-create a world exactly.
+
+A ``SceneSpec`` stores the *settled* object poses, so rebuilding needs no physics: the replay
+harness and the trainer load the objects at those poses and render (bit for bit the same cloud).
+``generate_scene`` does the dropping and settling once, with ``seed`` as its only randomness.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from model.pose import Pose
+from sim.objects import ObjectSet, load_object_set
+from sim.world import Body, Camera, CameraData, CameraSpec, World, pq_to_pose
+
+__all__ = ["ObjectSpec", "SceneSpec", "Scene", "generate_scene", "build_scene", "WORKSPACE_HALF"]
+
+#: objects are dropped over the square |x|, |y| <= 0.15 m (VGN's 0.3 m workspace) ...
+WORKSPACE_HALF = 0.15
+#: ... and removed after settling when they rolled beyond this.
+KEEP_HALF = 0.22
+
+
+@dataclass(frozen=True)
+class ObjectSpec:
+    """One object instance: ``position`` (3,) m and ``quaternion`` (x,y,z,w) of its base (centre of
+    mass) frame in the world, after settling."""
+
+    object_id: str
+    scale: float
+    position: tuple[float, float, float]
+    quaternion: tuple[float, float, float, float]
+
+    @property
+    def pose(self) -> Pose:
+        return pq_to_pose(self.position, self.quaternion)
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    seed: int
+    object_set: str
+    objects: tuple[ObjectSpec, ...]
+    camera: CameraSpec = field(default_factory=CameraSpec)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["camera"] = self.camera.to_dict()
+        return d
+
+    def to_json(self) -> str:
+        # repr-exact floats: json writes the shortest round-tripping decimal, so re-loading is exact.
+        return json.dumps(self.to_dict(), separators=(",", ":"))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SceneSpec":
+        objs = tuple(ObjectSpec(o["object_id"], float(o["scale"]), tuple(o["position"]), tuple(o["quaternion"]))
+                     for o in d["objects"])
+        return cls(int(d["seed"]), str(d["object_set"]), objs, CameraSpec.from_dict(d["camera"]))
+
+    @classmethod
+    def from_json(cls, s: str) -> "SceneSpec":
+        return cls.from_dict(json.loads(s))
+
+
+@dataclass
+class Scene:
+    """A built world: ``bodies[i]`` is the instance of ``spec.objects[i]``; ``table`` the plane."""
+
+    world: World
+    spec: SceneSpec
+    table: Body
+    bodies: list[Body]
+
+    def instance_of(self, uid: int) -> int:
+        """Pybullet body uid -> object index in the spec (-1 for the table or anything else)."""
+        for i, b in enumerate(self.bodies):
+            if b.uid == uid:
+                return i
+        return -1
+
+    def render(self, camera: CameraSpec | None = None) -> CameraData:
+        """Point cloud of the objects (table dropped) with ``labels`` = object index in the spec."""
+        data = Camera(self.world, camera or self.spec.camera).render(exclude_uids=(self.table.uid,))
+        uid_to_idx = {b.uid: i for i, b in enumerate(self.bodies)}
+        keep = np.array([u in uid_to_idx for u in data.labels], dtype=bool)
+        data.points, data.labels = data.points[keep], np.array([uid_to_idx[u] for u in data.labels[keep]],
+                                                               dtype=np.int32)
+        return data
+
+
+def build_scene(spec: SceneSpec, world: World | None = None, object_set: ObjectSet | None = None) -> Scene:
+    """Load the table and every object of ``spec`` at its settled pose (no physics step)."""
+    world = world or World()
+    world.reset()
+    oset = object_set or load_object_set(spec.object_set)
+    table = world.add_table()
+    bodies = []
+    for o in spec.objects:
+        info = oset.info(o.object_id)
+        b = world.load_urdf(info.urdf, scale=o.scale)
+        b.set_pose(o.pose)
+        # Uniform density 1000 kg/m^3 (the perturbation mean, labels.py): URDF masses are placeholders.
+        b.set_dynamics(mass=1000.0 * info.volume * o.scale ** 3, lateralFriction=0.5, spinningFriction=0.005)
+        bodies.append(b)
+    return Scene(world, spec, table, bodies)
+
+
+def _settle(world: World, bodies: list[Body], max_time: float = 1.5, tol: float = 0.02) -> None:
+    """Step until every body is (nearly) at rest, at most ``max_time`` simulated seconds."""
+    for _ in range(int(max_time / world.time_step / 10)):
+        world.step(10)
+        if all(np.linalg.norm(b.velocity()[0]) < tol and np.linalg.norm(b.velocity()[1]) < 5 * tol for b in bodies):
+            return
+
+
+def generate_scene(seed: int, object_ids: list[str], n_objects: int | tuple[int, int] = (1, 12),
+                   object_set: str = "pybullet", world: World | None = None) -> SceneSpec:
+    """Drop ``n_objects`` (an int, or a uniform (lo, hi) range: the paper's 1-12) objects drawn
+    from ``object_ids`` into the workspace, let them settle, and return the spec. Objects that
+    rolled out of the workspace are left out of the spec. Deterministic in ``seed``."""
+    if not object_ids:
+        raise ValueError("object_ids: empty")
+    rng = np.random.default_rng(seed)
+    lo, hi = (n_objects, n_objects) if isinstance(n_objects, int) else n_objects
+    if not (1 <= lo <= hi):
+        raise ValueError(f"n_objects: expected 1 <= lo <= hi, got {n_objects}")
+    n = int(rng.integers(lo, hi + 1))
+    oset = load_object_set(object_set)
+    own = world is None
+    world = world or World()
+    try:
+        world.reset()
+        world.add_table()
+        bodies, specs = [], []
+        for _ in range(n):
+            oid = object_ids[int(rng.integers(len(object_ids)))]
+            info = oset.info(oid)
+            q = rng.normal(size=4)
+            q /= np.linalg.norm(q)
+            radius = 0.5 * float(np.linalg.norm(info.extents)) * info.scale
+            pos = np.array([rng.uniform(-WORKSPACE_HALF, WORKSPACE_HALF) * 0.8,
+                            rng.uniform(-WORKSPACE_HALF, WORKSPACE_HALF) * 0.8, 0.05 + radius])
+            b = world.load_urdf(info.urdf, scale=info.scale)
+            b.set_pose(pq_to_pose(pos, q))
+            b.set_dynamics(mass=1000.0 * info.volume * info.scale ** 3, lateralFriction=0.5, spinningFriction=0.005)
+            # Drop one at a time: a pile grows without objects spawning inside each other.
+            _settle(world, [b, *bodies], max_time=1.0)
+            bodies.append(b)
+            specs.append((oid, info.scale, b))
+        _settle(world, bodies, max_time=1.5)
+        objs = []
+        for oid, scale, b in specs:
+            pos, quat = b.pos_quat()
+            if abs(pos[0]) > KEEP_HALF or abs(pos[1]) > KEEP_HALF or pos[2] < -0.05:
+                continue
+            objs.append(ObjectSpec(oid, float(scale), tuple(float(v) for v in pos), tuple(float(v) for v in quat)))
+        camera = CameraSpec.sample(rng)
+        return SceneSpec(int(seed), object_set, tuple(objs), camera)
+    finally:
+        if own:
+            world.close()

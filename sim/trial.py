@@ -1,0 +1,188 @@
+"""Grasp execution and robustness labels.
+
+Two ways to execute a grasp, sharing the close-and-lift part:
+
+* ``execute_grasp`` (replay harness, issue 7): the open hand appears at the pre-grasp pose
+  ``T_world_pregrasp = T_world_grasp * T_grasp_pregrasp`` (``PREGRASP_BACKOFF`` behind, along -z),
+  moves in a straight line to the grasp (any contact on the way aborts: ``COLLISION``), closes,
+  lifts ``LIFT`` m and reports which object, if any, came up ``LIFT_SUCCESS`` m.
+* ``run_trial`` (labels): the open hand is placed directly at the grasp (a placement in collision
+  is a failed trial), then closes and lifts. Skipping the approach is the labelling protocol's
+  choice (paper: success = lifted >= 0.15 m); the collision label covers the hand in the way.
+
+``label_grasp`` implements the paper's robustness: collision label 1 and robustness 0 without any
+trial when the open hand at the nominal grasp intersects the scene; otherwise the success rate
+over ``n_trials`` trials under independent Gaussian perturbations of the grasp translation
+(sigma 2.5 mm per axis), orientation (1 deg per axis, axis-angle in the gripper frame), object
+density (sigma 200 kg/m^3 about 1000, clipped to [500, 2000]) and lateral friction (sigma 0.1 about
+0.5, clipped to [0.1, 1.0]) with spinning friction = 0.01 m x lateral friction (a ~1 cm contact patch).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+
+from model.pose import Pose
+from sim.gripper import Gripper
+from sim.scene import Scene
+
+__all__ = ["Outcome", "TrialResult", "Perturbation", "Label", "run_trial", "execute_grasp", "label_grasp",
+           "PREGRASP_BACKOFF", "LIFT", "LIFT_SUCCESS", "PERTURBATION"]
+
+PREGRASP_BACKOFF = 0.05  # m behind the grasp along -z: clears the finger depth
+LIFT = 0.17  # m the hand rises; a little above LIFT_SUCCESS so an object may settle in the fingers
+LIFT_SUCCESS = 0.15  # m an object must rise (paper)
+LIFT_SPEED = 0.5  # m/s
+NOMINAL_DENSITY = 1000.0  # kg/m^3, the perturbation mean (the paper gives only sigma and clip range)
+NOMINAL_FRICTION = 0.5
+SPIN_PER_LATERAL = 0.01  # m; Bullet's spinning friction is a torque per newton, i.e. a length
+#: objects whose AABB is farther than this from the TCP are static during trials: the hand spans
+#: 0.21 m, so nothing beyond ~0.11 m of the TCP can be touched while closing and lifting.
+FREEZE_DISTANCE = 0.12
+
+
+class Outcome(IntEnum):
+    SUCCESS = 0
+    COLLISION = 1  # the hand intersects the scene at the grasp (or touched something on approach)
+    EMPTY = 2  # the fingers closed on nothing
+    SLIPPED = 3  # closed on something, but it did not come up LIFT_SUCCESS m
+
+
+@dataclass(frozen=True)
+class TrialResult:
+    outcome: Outcome
+    width: float  # finger opening after closing, m
+    lifted: tuple[int, ...]  # object indices (scene spec) that rose >= LIFT_SUCCESS m
+    rise: float  # how far the target (or, without a target, the highest-rising object) rose, m
+
+
+@dataclass(frozen=True)
+class Perturbation:
+    """Paper protocol values (experiment.tex)."""
+
+    sigma_t: float = 0.0025  # m per axis
+    sigma_r: float = float(np.radians(1.0))  # rad per axis
+    sigma_density: float = 200.0
+    density_clip: tuple[float, float] = (500.0, 2000.0)
+    sigma_friction: float = 0.1
+    friction_clip: tuple[float, float] = (0.1, 1.0)
+
+
+PERTURBATION = Perturbation()
+
+
+@dataclass(frozen=True)
+class Label:
+    collision: int  # 1 when the open hand at the nominal grasp intersects the scene
+    successes: int
+    trials: int  # trials actually run (0 for a colliding grasp)
+
+    @property
+    def robustness(self) -> float:
+        return self.successes / self.trials if self.trials else 0.0
+
+
+def _axis_angle(w: np.ndarray) -> np.ndarray:
+    th = float(np.linalg.norm(w))
+    if th < 1e-12:
+        return np.eye(3)
+    k = w / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+
+
+def _close_and_lift(scene: Scene, gripper: Gripper, target: int | None) -> TrialResult:
+    z0 = np.array([b.pos_quat()[0][2] for b in scene.bodies])
+    width = gripper.close()
+    if width < 0.001:
+        return TrialResult(Outcome.EMPTY, width, (), 0.0)
+    T = gripper.T_world_tcp
+    gripper.move_linear(Pose(T.R, T.t + np.array([0.0, 0.0, LIFT])), speed=LIFT_SPEED)
+    scene.world.step(24)  # 0.1 s hold: a slipping object gets time to fall
+    rise = np.array([b.pos_quat()[0][2] for b in scene.bodies]) - z0
+    lifted = tuple(int(i) for i in np.nonzero(rise >= LIFT_SUCCESS)[0])
+    ok = (target in lifted) if target is not None else bool(lifted)
+    r = float(rise[target]) if target is not None else float(rise.max(initial=0.0))
+    return TrialResult(Outcome.SUCCESS if ok else Outcome.SLIPPED, width, lifted, r)
+
+
+def run_trial(scene: Scene, gripper: Gripper, T_world_grasp: Pose, target: int | None = None) -> TrialResult:
+    """Place the open hand at the grasp, close, lift. The caller restores the world in between."""
+    gripper.reset(T_world_grasp)
+    if gripper.in_collision():
+        return TrialResult(Outcome.COLLISION, float(gripper.width), (), 0.0)
+    return _close_and_lift(scene, gripper, target)
+
+
+def execute_grasp(scene: Scene, gripper: Gripper, T_world_grasp: Pose, target: int | None = None) -> TrialResult:
+    """Pre-grasp, straight approach, close, lift (what a robot does). ``lifted`` lists the objects
+    that came up, so a clutter-removal loop can remove them."""
+    T_grasp_pregrasp = Pose(np.eye(3), np.array([0.0, 0.0, -PREGRASP_BACKOFF]))
+    T_world_pregrasp = T_world_grasp @ T_grasp_pregrasp
+    gripper.reset(T_world_pregrasp)
+    if gripper.in_collision():
+        return TrialResult(Outcome.COLLISION, float(gripper.width), (), 0.0)
+    if not gripper.move_linear(T_world_grasp, speed=0.2, abort_on_contact=True):
+        return TrialResult(Outcome.COLLISION, float(gripper.width), (), 0.0)
+    return _close_and_lift(scene, gripper, target)
+
+
+def perturb(rng: np.random.Generator, T: Pose, cfg: Perturbation = PERTURBATION) -> tuple[Pose, float, float]:
+    """One draw: (perturbed grasp, density kg/m^3, lateral friction)."""
+    dR = _axis_angle(rng.normal(0.0, cfg.sigma_r, size=3))
+    T_p = Pose(T.R @ dR, T.t + rng.normal(0.0, cfg.sigma_t, size=3))
+    density = float(np.clip(rng.normal(NOMINAL_DENSITY, cfg.sigma_density), *cfg.density_clip))
+    mu = float(np.clip(rng.normal(NOMINAL_FRICTION, cfg.sigma_friction), *cfg.friction_clip))
+    return T_p, density, mu
+
+
+def label_grasp(scene: Scene, gripper: Gripper, T_world_grasp: Pose, target: int, rng: np.random.Generator,
+                state_id: int, n_trials: int = 25, early_stop: int = 0, cfg: Perturbation = PERTURBATION) -> Label:
+    """Collision label + success count (see module docstring). ``state_id`` is a ``World.save_state``
+    of the settled scene with the gripper loaded; it is restored before every trial.
+
+    ``early_stop = k > 0`` stops after the first k trials when they all agree (all succeeded or all
+    failed) and reports k trials: a throughput option, its agreement with the full protocol is
+    measured (data/README.md), never assumed."""
+    if n_trials < 1:
+        raise ValueError(f"n_trials: expected >= 1, got {n_trials}")
+    if not (0 <= early_stop <= n_trials):
+        raise ValueError(f"early_stop: expected 0..n_trials, got {early_stop}")
+    scene.world.restore_state(state_id)
+    gripper.reset(T_world_grasp)
+    if gripper.in_collision():
+        return Label(1, 0, 0)
+    body = scene.bodies[target]
+    info = scene.spec.objects[target]
+    from sim.objects import load_object_set
+
+    volume = load_object_set(scene.spec.object_set).info(info.object_id).volume * info.scale ** 3
+    # Bodies far from the grasp cannot take part in it; making them static for the trials removes
+    # their resting contacts from every physics step (most of a step's cost in clutter).
+    frozen = []
+    for i, b in enumerate(scene.bodies):
+        lo, hi = b.aabb()
+        gap = np.maximum(np.maximum(lo - T_world_grasp.t, T_world_grasp.t - hi), 0.0)
+        if i != target and float(np.linalg.norm(gap)) > FREEZE_DISTANCE:
+            frozen.append((b, b.dynamics()["mass"]))
+            b.set_dynamics(mass=0.0)
+    succ, ran = 0, n_trials
+    try:
+        for k in range(n_trials):
+            T_p, density, mu = perturb(rng, T_world_grasp, cfg)
+            scene.world.restore_state(state_id)
+            body.set_dynamics(mass=density * volume, lateralFriction=mu, spinningFriction=SPIN_PER_LATERAL * mu)
+            succ += run_trial(scene, gripper, T_p, target).outcome == Outcome.SUCCESS
+            if early_stop and k + 1 == early_stop and succ in (0, early_stop):
+                ran = early_stop
+                break
+    finally:
+        # Dynamics are not part of a saved state: put the nominal values back for whoever comes next.
+        body.set_dynamics(mass=NOMINAL_DENSITY * volume, lateralFriction=NOMINAL_FRICTION,
+                          spinningFriction=SPIN_PER_LATERAL * NOMINAL_FRICTION)
+        for b, m in frozen:
+            b.set_dynamics(mass=m)
+        scene.world.restore_state(state_id)
+    return Label(0, succ, ran)
