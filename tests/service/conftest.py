@@ -1,24 +1,31 @@
 """In-process app fixtures (TestClient runs the real lifespan: weights load, warm-up, drain)."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
 from service.main import create_app
 from service.settings import Settings
-from tests.service.helpers import blob
+from tests.service.helpers import blob, tiny_checkpoint
 
 
-def small_settings(**kw) -> Settings:
-    """Test limits small enough to hit; the model is the real default (seeded random init)."""
-    base = dict(warmup=False, max_body_mb=4.0, max_points=20_000, max_crops=4, session_ttl_s=600)
+@pytest.fixture(scope="session")
+def tiny_weights(tmp_path_factory) -> Path:
+    return tiny_checkpoint(tmp_path_factory.getbasetemp() / "tiny-test.pt")
+
+
+def small_settings(weights: Path | None, **kw) -> Settings:
+    """Test limits small enough to hit, and the shrunk checkpoint (None: the default model)."""
+    base = dict(weights=weights, warmup=False, max_body_mb=4.0, max_points=20_000, max_crops=4, session_ttl_s=600)
     return Settings(**{**base, **kw})
 
 
 @pytest.fixture(scope="package")
-def client() -> TestClient:
-    with TestClient(create_app(small_settings())) as c:
+def client(tiny_weights) -> TestClient:
+    with TestClient(create_app(small_settings(tiny_weights))) as c:
         yield c
 
 

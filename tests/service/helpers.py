@@ -49,6 +49,24 @@ def top_down_poses(rng: np.random.Generator, m: int, center=(0.0, 0.0, 0.0), spr
     return rt_to_poses(R, t)
 
 
+def tiny_checkpoint(path: Path) -> Path:
+    """A real EquiGQNet-architecture checkpoint, shrunk (64 points, k = 4, narrow widths) so that the
+    service tests run in seconds on two shared CPU cores; loaded through the normal weights path."""
+    if path.exists():
+        return path
+    import torch
+
+    from model.config import ModelConfig
+    from model.evaluator import GraspEvaluator
+    from model.network import build_network
+
+    cfg = ModelConfig(name="tiny-test", n_points=64, k=4, prop_widths=(4, 4, 4), maf_widths=(8, 8, 8, 8),
+                      proj_dim=32, head_widths=(32, 16), description="shrunk EquiGQNet for service tests")
+    torch.manual_seed(0)
+    GraspEvaluator(build_network(cfg), cfg, "tiny-test").save(path)
+    return path
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -56,7 +56,8 @@ def test_get_and_delete_session(client, cloud):
     r = client.get(f"/sessions/{sid}")
     assert r.status_code == 200
     d = r.json()
-    assert d["session_id"] == sid and d["bytes"] > 1024 * 3 * 4 and d["up"] == [0, 0, 1]
+    n_points = client.app.state.worker.evaluator.n_points
+    assert d["session_id"] == sid and d["bytes"] >= n_points * 3 * 4 and d["up"] == [0, 0, 1]
     assert client.delete(f"/sessions/{sid}").status_code == 204
     for r in (client.get(f"/sessions/{sid}"), client.delete(f"/sessions/{sid}"),
               client.post("/score", json={"session_id": sid, "poses": np.eye(4)[None].tolist()})):
