@@ -25,6 +25,7 @@ atomically after every shard, so a kill loses at most the shards in flight.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import json
@@ -86,13 +87,19 @@ def scene_seed(base_seed: int, split: str, index: int) -> int:
     return int.from_bytes(h[:8], "little") >> 1
 
 
+#: the files whose code decides a label; their hash identifies the labelling protocol's code.
+LABEL_CODE = ("world.py", "gripper.py", "objects.py", "scene.py", "grasps.py", "trial.py")
+
+
+@functools.lru_cache(maxsize=1)
 def code_version() -> dict:
-    """Git commit (when available) + a hash of the sim/ sources that produced the labels."""
+    """Git commit (when available) + a hash of the sim/ sources that decide labels, read once per
+    process: a worker reports the code it imported, not files edited while it runs."""
     root = Path(__file__).resolve().parent
     h = hashlib.sha256()
-    for p in sorted(root.glob("*.py")):
-        h.update(p.name.encode())
-        h.update(p.read_bytes())
+    for name in LABEL_CODE:
+        h.update(name.encode())
+        h.update((root / name).read_bytes())
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
                                 timeout=5).stdout.strip() or None
@@ -100,7 +107,7 @@ def code_version() -> dict:
         commit = None
     import pybullet
 
-    return {"git_commit": commit, "sim_sha256": h.hexdigest()[:16], "pybullet_api": pybullet.getAPIVersion()}
+    return {"git_commit": commit, "label_code_sha256": h.hexdigest()[:16], "pybullet_api": pybullet.getAPIVersion()}
 
 
 def _sha256(path: Path) -> str:
@@ -157,16 +164,26 @@ def generate_shard(cfg: GenerationConfig, shard: int, out: str) -> dict:
     meta = {"format": FORMAT, "shard": shard, "first_scene": first, "n_scenes": len(scenes),
             "config": cfg.identity(), "code": code_version(), "seconds": time.time() - t0,
             "cpu_seconds": time.process_time() - cpu0}
+    return write_shard(out, shard, specs, arrays, meta)
+
+
+def write_shard(out: str | os.PathLike, shard: int, specs: list[str], arrays: dict, meta: dict) -> dict:
+    """Write ``shard_{shard:05d}.npz`` atomically (temp file + rename); returns its manifest entry."""
+    arrays = {k: np.asarray(arrays[k], dtype=dt) for k, dt in _ARRAYS.items()}
     buf = io.BytesIO()
-    np.savez_compressed(buf, specs=np.array(specs), meta=np.array(json.dumps(meta)), **arrays)
+    np.savez_compressed(buf, specs=np.array(specs, dtype=str), meta=np.array(json.dumps(meta)), **arrays)
     path = Path(out) / f"shard_{shard:05d}.npz"
     tmp = path.with_suffix(f".{os.getpid()}.tmp")
     tmp.write_bytes(buf.getvalue())
     os.replace(tmp, path)
+    return _entry(path, arrays, meta)
+
+
+def _entry(path: Path, arrays: dict, meta: dict) -> dict:
     return {"file": path.name, "sha256": _sha256(path), "n_grasps": int(len(arrays["scene"])),
-            "n_scenes": len(scenes), "first_scene": first, "seconds": round(meta["seconds"], 2),
-            "cpu_seconds": round(meta["cpu_seconds"], 2),
-            "trials_run": int(arrays["trials"].astype(np.int64).sum())}
+            "n_scenes": int(meta["n_scenes"]), "first_scene": int(meta["first_scene"]),
+            "seconds": round(float(meta["seconds"]), 2), "cpu_seconds": round(float(meta["cpu_seconds"]), 2),
+            "trials_run": int(np.asarray(arrays["trials"]).astype(np.int64).sum())}
 
 
 # -- reading / checking ---------------------------------------------------------------------------
@@ -293,11 +310,7 @@ def generate(cfg: GenerationConfig, out: str | os.PathLike, workers: int | None 
             try:
                 d = _read_shard(p)
                 if d["meta"]["config"] == cfg.identity() and d["meta"]["n_scenes"] == want:
-                    man["shards"][name] = {"file": p.name, "sha256": _sha256(p), "n_grasps": int(len(d["scene"])),
-                                           "n_scenes": want, "first_scene": d["meta"]["first_scene"],
-                                           "seconds": round(d["meta"]["seconds"], 2),
-                                           "cpu_seconds": round(d["meta"]["cpu_seconds"], 2),
-                                           "trials_run": int(d["trials"].astype(np.int64).sum())}
+                    man["shards"][name] = _entry(p, d, d["meta"])
                     continue
             except ShardCorrupt as e:
                 log.warning("regenerating %s: %s", p.name, e)

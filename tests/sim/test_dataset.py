@@ -1,0 +1,132 @@
+"""Dataset shards: generation resumes without duplicates, corruption is detected, stats are right."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from sim.dataset import (GenerationConfig, ShardCorrupt, _write_manifest, code_version, generate, load_dataset,
+                         stats, verify, write_shard)
+
+TINY = dict(split="val", scenes_per_shard=1, seed=3, grasps_per_object=4, n_objects=(1, 1), n_trials=2)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny")
+    generate(GenerationConfig(n_scenes=2, **TINY), out, workers=1, progress=False)
+    return out
+
+
+def _arrays(path):
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files if k != "meta"}
+
+
+def test_generation_writes_verified_shards(tiny):
+    man = json.loads((tiny / "manifest.json").read_text())
+    assert sorted(man["shards"]) == ["shard_00000", "shard_00001"]
+    assert man["code"]["label_code_sha256"] == code_version()["label_code_sha256"]
+    assert verify(tiny) == []
+    d = load_dataset(tiny)
+    assert sorted(d["specs"]) == [0, 1]
+    assert len(d["scene"]) == man["totals"]["n_grasps"] > 0
+    # a colliding grasp has no trials; a free one has all of them
+    assert np.all(d["trials"][d["collision"] == 1] == 0)
+    assert np.all(d["trials"][d["collision"] == 0] == 2)
+
+
+def test_resume_adds_only_missing_shards_without_duplicates(tiny, tmp_path):
+    import shutil
+
+    out = tmp_path / "ds"
+    shutil.copytree(tiny, out)
+    before = {p.name: p.read_bytes() for p in out.glob("shard_*.npz")}
+    # A killed run: shard 1 was renamed into place but the manifest never heard of it, and a
+    # worker's half-written temp file is left behind.
+    man = json.loads((out / "manifest.json").read_text())
+    del man["shards"]["shard_00001"]
+    (out / "manifest.json").write_text(json.dumps(man))
+    (out / "shard_00002.1234.tmp").write_bytes(b"half a shard")
+    generate(GenerationConfig(n_scenes=3, **TINY), out, workers=1, progress=False)
+    after = {p.name: p.read_bytes() for p in out.glob("shard_*.npz")}
+    assert sorted(after) == ["shard_00000.npz", "shard_00001.npz", "shard_00002.npz"]
+    assert all(after[k] == v for k, v in before.items())  # finished shards untouched (adopted, not redone)
+    assert not list(out.glob("*.tmp"))
+    d = load_dataset(out)
+    assert sorted(d["specs"]) == [0, 1, 2]
+    per_scene = np.bincount(d["scene"])
+    man = json.loads((out / "manifest.json").read_text())
+    assert [man["shards"][f"shard_{i:05d}"]["n_grasps"] for i in range(3)] == per_scene.tolist()
+    # a regenerated shard is identical to the original: scene seeds depend on the index only
+    (out / "shard_00001.npz").unlink()
+    generate(GenerationConfig(n_scenes=3, **TINY), out, workers=1, progress=False)
+    again = _arrays(out / "shard_00001.npz")
+    orig = _arrays(tiny / "shard_00001.npz")
+    assert all(np.array_equal(again[k], orig[k]) for k in orig)
+
+
+def test_resume_with_other_config_is_refused(tiny):
+    with pytest.raises(ValueError, match="cfg"):
+        generate(GenerationConfig(n_scenes=2, **{**TINY, "n_trials": 3}), tiny, workers=1, progress=False)
+
+
+def test_corrupted_shard_is_detected(tiny, tmp_path):
+    import shutil
+
+    out = tmp_path / "bad"
+    shutil.copytree(tiny, out)
+    p = out / "shard_00000.npz"
+    raw = bytearray(p.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    p.write_bytes(bytes(raw))
+    problems = verify(out)
+    assert len(problems) == 1 and "shard_00000" in problems[0] and "sha256" in problems[0]
+    with pytest.raises(ShardCorrupt, match="shard_00000"):
+        load_dataset(out)
+    p.write_bytes(bytes(raw[: len(raw) // 3]))  # truncated: unreadable even without the manifest hash
+    with pytest.raises(ShardCorrupt, match="unreadable"):
+        load_dataset(out, check=False)
+
+
+def _handmade(out):
+    """Four grasps with known labels: robustness 1.0, 0.4, 0 (collision), 0.6 -> 50 % positive."""
+    spec = json.dumps({"seed": 0, "object_set": "pybullet", "objects": [], "camera": {}})
+    arrays = {"scene": [0, 0, 0, 0], "instance": [0, 0, 0, 0], "position": np.zeros((4, 3)),
+              "quaternion": np.tile([0, 0, 0, 1.0], (4, 1)), "successes": [5, 2, 0, 3], "trials": [5, 5, 0, 5],
+              "collision": [0, 0, 1, 0], "sampler": [0, 0, 1, 2]}
+    cfg = GenerationConfig(split="train")
+    meta = {"format": "equigq-grasps/1", "shard": 0, "first_scene": 0, "n_scenes": 1, "config": cfg.identity(),
+            "code": code_version(), "seconds": 2.0, "cpu_seconds": 2.0}
+    entry = write_shard(out, 0, [spec], arrays, meta)
+    _write_manifest(out, {"format": "equigq-grasps/1", "config": cfg.identity(), "code": code_version(),
+                          "shards": {"shard_00000": entry}})
+
+
+def test_stats_numbers(tmp_path):
+    _handmade(tmp_path)
+    s = stats(tmp_path)
+    assert s["n_grasps"] == 4 and s["n_scenes"] == 1
+    assert s["positive_rate@0.5"] == 0.5
+    assert s["collision_rate"] == 0.25
+    assert s["mean_robustness_collision_free"] == pytest.approx((1.0 + 0.4 + 0.6) / 3)
+    assert s["robustness_histogram"]["counts"] == [1, 0, 0, 0, 1, 0, 1, 0, 0, 1]
+    assert s["per_sampler"]["antipodal_free"]["n"] == 2
+    assert s["grasps_per_cpu_second"] == 2.0
+
+
+def test_stats_cli(tmp_path):
+    from cli import app
+
+    _handmade(tmp_path)
+    res = CliRunner().invoke(app, ["data", "stats", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    assert "grasps 4" in res.output and "positive rate @0.5  50.0 %" in res.output
+    assert "collision rate      25.0 %" in res.output
+    res = CliRunner().invoke(app, ["data", "verify", str(tmp_path)])
+    assert res.exit_code == 0 and "ok" in res.output
+    (tmp_path / "shard_00000.npz").write_bytes(b"garbage")
+    res = CliRunner().invoke(app, ["data", "verify", str(tmp_path)])
+    assert res.exit_code == 1

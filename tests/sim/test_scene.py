@@ -1,0 +1,59 @@
+"""Scene specs re-create the same world: JSON round trip and bit-identical point clouds."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sim.objects import load_object_set
+from sim.scene import SceneSpec, build_scene, generate_scene
+from sim.world import World
+
+
+@pytest.fixture(scope="module")
+def spec():
+    ids = load_object_set().usable_ids("train")
+    return generate_scene(seed=7, object_ids=ids, n_objects=3)
+
+
+def test_generate_scene_is_deterministic_in_seed(spec):
+    ids = load_object_set().usable_ids("train")
+    again = generate_scene(seed=7, object_ids=ids, n_objects=3)
+    assert again == spec
+    other = generate_scene(seed=8, object_ids=ids, n_objects=3)
+    assert other != spec
+
+
+def test_spec_json_round_trip_is_exact(spec):
+    back = SceneSpec.from_json(spec.to_json())
+    assert back == spec
+    assert len(spec.objects) >= 1
+    for o in spec.objects:
+        assert o.position[2] > -0.01  # settled on (not through) the table
+        assert abs(np.linalg.norm(o.quaternion) - 1) < 1e-6
+
+
+def test_spec_recreates_same_point_cloud_bit_for_bit(spec):
+    spec2 = SceneSpec.from_json(spec.to_json())
+    with World() as w1, World() as w2:
+        c1 = build_scene(spec, w1).render()
+        c2 = build_scene(spec2, w2).render()
+    assert len(c1.points) > 100
+    assert c1.points.dtype == np.float32
+    assert c1.points.tobytes() == c2.points.tobytes()
+    assert np.array_equal(c1.labels, c2.labels)
+    # labels are object indices of the spec, and every object that is visible got points
+    assert set(np.unique(c1.labels)) <= set(range(len(spec.objects)))
+
+
+def test_cloud_lies_on_objects_in_world_frame(spec):
+    with World() as w:
+        scene = build_scene(spec, w)
+        cloud = scene.render()
+        for i, body in enumerate(scene.bodies):
+            pts = cloud.points[cloud.labels == i]
+            if len(pts) == 0:
+                continue
+            lo, hi = body.aabb()
+            # every labelled point lies inside its body's AABB (within a pixel's depth error)
+            assert np.all(pts >= lo - 0.004) and np.all(pts <= hi + 0.004)
+        assert cloud.points[:, 2].min() > -0.005  # nothing below the table top
