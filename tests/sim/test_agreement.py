@@ -1,0 +1,35 @@
+"""The agreement measurement: one outcome sequence reproduces the full label, and the rules are
+evaluated correctly on known sequences."""
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+
+from sim.agreement import summarise, trial_outcomes
+from sim.trial import label_grasp
+
+from tests.sim.conftest import top_down
+
+
+def test_one_trial_calls_reproduce_the_full_label(box_scene):
+    scene, gripper = box_scene
+    state = scene.world.save_state()
+    # Near the box edge: some perturbed trials fail, so the comparison is not trivially all-ones.
+    pose = top_down(0.045, x=0.0)
+    rng = np.random.default_rng(4)
+    seq = trial_outcomes(scene, gripper, pose, 0, copy.deepcopy(rng), state, n=6)
+    lab = label_grasp(scene, gripper, pose, 0, rng, state, n_trials=6)
+    assert seq.sum() == lab.successes and lab.trials == 6
+
+
+def test_summarise_known_sequences():
+    out = np.zeros((4, 25), dtype=bool)
+    out[0] = True  # q = 1, stops early at 5/5 -> 1
+    out[1, :5] = True  # q = 0.2 but 5/5 first: early stop says 1.0 (the rule's error case)
+    out[2, ::2] = True  # q = 13/25, first five mixed -> full label
+    s = summarise(out, early_stop=5, n_trials=25)
+    assert s["stopped_early"] == 0.75  # rows 0, 1, 3
+    assert s["mean_trials"] == (5 + 5 + 25 + 5) / 4
+    assert s["mean_abs_robustness_diff"] == round(0.8 / 4, 4)
+    assert s["binary_agreement@0.5"] == 0.75
