@@ -14,6 +14,7 @@ worker thread that makes every call.
 from __future__ import annotations
 
 import contextlib
+import copy
 import hashlib
 import logging
 import time
@@ -36,6 +37,9 @@ log = logging.getLogger(__name__)
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 #: floats of the largest intermediate per chunk (~128 MiB fp32): keeps 10,000-pose calls in memory.
 _CHUNK_FLOATS = 1 << 25
+#: grasps per chunk of the shared path: 16 x 1,024 x 512 activations (16 MiB bf16) stay in cache
+#: between the projection GEMM and the max pool (measured: 2-3x the throughput of 64-pose chunks).
+_SHARED_CHUNK = 16
 
 
 @dataclass
@@ -64,6 +68,7 @@ class ScoreResult:
     quality: np.ndarray  # (M,) float32
     collision: np.ndarray  # (M,) float32
     score: np.ndarray  # (M,) float32
+    logits: np.ndarray = field(default=None, repr=False)  # (M, 2) float32 pre-sigmoid (q, c)
 
     def __len__(self) -> int:
         return len(self.quality)
@@ -168,6 +173,17 @@ class GraspEvaluator:
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
+    def _scoring_net(self) -> tuple[torch.nn.Module, torch.dtype]:
+        """The network the shared scoring path runs: fp32, or a bf16 copy made once (autocast
+        would re-cast every weight on every chunk). Encoding always runs in fp32 so that the cached
+        features -- and the kNN graphs behind them -- keep float32 accuracy."""
+        if self.precision != "bf16":
+            return self.net, torch.float32
+        if getattr(self, "_bf16_net", None) is None or self._bf16_src is not self.net:
+            self._bf16_net = copy.deepcopy(self.net).to(torch.bfloat16).eval()
+            self._bf16_src = self.net
+        return self._bf16_net, torch.bfloat16
+
     def _tensor(self, a: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)).to(self.device)
 
@@ -182,7 +198,7 @@ class GraspEvaluator:
         crops, ctr, n_raw = make_crops(points, centers, self.crop_radius, self.n_points)
         feats: list[torch.Tensor] = []
         if self.config.shared_encoding:
-            with torch.inference_mode(), self._autocast():
+            with torch.inference_mode():
                 x = self._tensor(crops)
                 per = max(1, _CHUNK_FLOATS // (self.n_points * self.config.k * 64))
                 chunks = [self.net.encode(x[i : i + per]) for i in range(0, len(x), per)]
@@ -201,19 +217,20 @@ class GraspEvaluator:
 
     def _run(self, enc: EncodedCrops, R: np.ndarray, t: np.ndarray, idx: np.ndarray, reencode: bool) -> np.ndarray:
         """Logits (M, 2) for validated inputs, in chunks that bound memory."""
-        net, n = self.net, self.n_points
+        n = self.n_points
         shared = self.config.shared_encoding and not reencode
-        per = _CHUNK_FLOATS // (n * self.config.proj_dim) if shared else max(1, _CHUNK_FLOATS // (n * self.config.k * 64))
-        per = max(1, per)
-        Rt, tt = self._tensor(R), self._tensor(t - enc.centers[idx])
+        net, dt = self._scoring_net() if shared else (self.net, torch.float32)
+        per = _SHARED_CHUNK if shared else max(1, _CHUNK_FLOATS // (n * self.config.k * 64))
+        Rt, tt = self._tensor(R).to(dt), self._tensor(t - enc.centers[idx]).to(dt)
         it = torch.from_numpy(idx).to(self.device)
         pts = None if shared else self._tensor(enc.points)
+        features = [f.to(dt) for f in enc.features] if shared else []
         out = []
-        with torch.inference_mode(), self._autocast():
+        with torch.inference_mode(), (contextlib.nullcontext() if shared else self._autocast()):
             for s in range(0, len(R), per):
                 sl = slice(s, s + per)
                 if shared:
-                    cache = [f.index_select(0, it[sl]) for f in enc.features]
+                    cache = [f.index_select(0, it[sl]) for f in features]
                     out.append(net.forward_cached(cache, Rt[sl], tt[sl]).float())
                 else:
                     out.append(net.forward_points(pts.index_select(0, it[sl]), Rt[sl], tt[sl]).float())
@@ -223,7 +240,8 @@ class GraspEvaluator:
     def _result(logits: np.ndarray) -> ScoreResult:
         q = 1.0 / (1.0 + np.exp(-logits[:, 0].astype(np.float64)))
         c = 1.0 / (1.0 + np.exp(-logits[:, 1].astype(np.float64)))
-        return ScoreResult(q.astype(np.float32), c.astype(np.float32), (q * (1 - c)).astype(np.float32))
+        return ScoreResult(q.astype(np.float32), c.astype(np.float32), (q * (1 - c)).astype(np.float32),
+                           logits.astype(np.float32))
 
     def score(self, enc: EncodedCrops, rotations, translations, crop=None) -> ScoreResult:
         """Score grasps ``T_world_grasp = (R, t)`` against the cached crops.

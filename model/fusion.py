@@ -14,10 +14,11 @@ def align_features(F_equiv: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
     """``F_canon,ij = F_equiv,i R_j`` (eq. feature_alignment).
 
     F_equiv (M, N, C, 3) cached crop features (already gathered per grasp), R (M, 3, 3) grasp
-    rotations -> (M, N, C, 3). By equivariance this equals re-encoding the crop rotated into the
+    rotations -> (M, N, C, 3), computed as one batched (N C x 3) @ (3 x 3) product per grasp. By equivariance this equals re-encoding the crop rotated into the
     grasp frame, ``P_bar R_j`` (rows), i.e. ``R_j^T p`` per point.
     """
-    return torch.matmul(F_equiv, R.unsqueeze(1))
+    m, n, c, _ = F_equiv.shape
+    return torch.bmm(F_equiv.reshape(m, n * c, 3), R).view(m, n, c, 3)
 
 
 def aligned_translation(R: torch.Tensor, t_rel: torch.Tensor) -> torch.Tensor:
@@ -34,25 +35,30 @@ def pose9d(R: torch.Tensor, t_rel: torch.Tensor) -> torch.Tensor:
 
 
 class MidLevelActionFusion(nn.Module):
-    """MAF: per level ``F_ij^(l) = MixConv^(l)([F^(l)_canon,ij ; 1_N a_ij^T])``, then
-    ``H_ij = Linear([F_ij^(l)]_l)`` and ``h_ij = [max_n H_ij,n ; mean_n H_ij,n]``.
+    """MAF (eqs. mixconv, maf_aggregation): ``F_ij^(l) = MixConv^(l)([F_canon,ij^(l) ; 1_N a_ij^T])``,
+    ``H_ij = Linear([F_ij^(l)]_l)``, ``h_ij = [max_n H_ij,n ; mean_n H_ij,n]``.
 
-    feats: L tensors (M, N, D_l) (aligned vector features flattened, D_l = 3 C_equiv^(l));
-    action: (M, D_a) broadcast over the N points (D_a = 0 when translation is fused elsewhere).
+    feats (M, N, sum_l d_l): every level's aligned features, flattened and concatenated
+    (d_l = 3 C_equiv^(l)); action (M, d_a) broadcast over the N points, or None.
     Returns (M, 2 * proj_dim).
     """
 
     def __init__(self, dims_in: list[int], d_action: int, widths: tuple[int, ...], proj_dim: int,
                  negative_slope: float = 0.2) -> None:
         super().__init__()
-        self.mix = nn.ModuleList(MixConv(d, d_action, w, negative_slope) for d, w in zip(dims_in, widths))
+        self.mix = MixConv(dims_in, d_action, widths, negative_slope)
         self.proj = nn.Linear(sum(widths), proj_dim)
 
-    def forward(self, feats: list[torch.Tensor], action: torch.Tensor | None) -> torch.Tensor:
-        x = torch.cat([mix(f, action) for mix, f in zip(self.mix, feats)], dim=-1)  # (M, N, sum widths)
-        H_max = self.proj(x).amax(dim=1)  # (M, proj)
-        # mean_n(W x_n + b) = W mean_n(x_n) + b: the same mean pool without a second pass over H.
-        H_mean = self.proj(x.mean(dim=1))
+    def forward(self, feats: torch.Tensor, action: torch.Tensor | None) -> torch.Tensor:
+        x = self.mix(feats, action)  # (M, N, sum widths)
+        W, b = self.proj.weight, self.proj.bias
+        # The projection of every point is the hot GEMM of the model. The bias is constant over n,
+        # so max_n(W x_n + b) = max_n(W x_n) + b and mean_n(W x_n + b) = W mean_n(x_n) + b: the
+        # pooled results are the paper's, without a bias pass or a second pass over H.
+        H_max = torch.matmul(x, W.t()).amax(dim=1) + b  # (M, proj)
+        # the mean as a GEMM with a ones row: accumulates in fp32 without copying a bf16 x to fp32
+        ones = x.new_full((len(x), 1, x.shape[1]), 1.0 / x.shape[1])
+        H_mean = self.proj(torch.bmm(ones, x).squeeze(1))
         return torch.cat([H_max, H_mean], dim=-1)
 
 

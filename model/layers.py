@@ -119,28 +119,45 @@ class VNLinearLeakyReLU(nn.Module):
 
 
 class MixConv(nn.Module):
-    """Point-wise mixing of the flattened, grasp-aligned features with the grasp translation
-    (paper eq. mixconv): ``F_ij = MixConv([F_canon,ij ; 1_N a_ij^T])``.
+    """MixConv of every level at once (paper eq. mixconv):
+    ``F_ij^(l) = MixConv^(l)([F_canon,ij^(l) ; 1_N a_ij^T])`` for l = 1..L, concatenated.
 
-    The paper does not spell MixConv out; we use DGCNN's point-wise conv block,
-    Linear -> BatchNorm -> LeakyReLU. x (M, N, D_x), action (M, D_a) or None -> (M, N, D_out).
-    The linear map of the concatenation is computed as ``W_x x + (W_a a + b)`` so the broadcast
-    ``1_N a^T`` is never materialised.
+    The paper does not spell MixConv out; each level is DGCNN's point-wise conv block
+    (Linear -> BatchNorm -> LeakyReLU). The L linear maps act on disjoint feature slices, so they
+    run as one block-diagonal matrix, and the broadcast ``1_N a^T`` enters as a per-grasp bias
+    ``W_a a`` instead of being materialised N times. In eval mode BatchNorm is folded into the
+    matrix, leaving one small GEMM + LeakyReLU per chunk.
+
+    x (M, N, sum d_l) levels' aligned features, action (M, d_a) or None -> (M, N, sum w_l).
     """
 
-    def __init__(self, d_x: int, d_action: int, d_out: int, negative_slope: float = 0.2) -> None:
+    def __init__(self, dims: list[int], d_action: int, widths: tuple[int, ...], negative_slope: float = 0.2) -> None:
         super().__init__()
-        self.d_x, self.d_out = d_x, d_out
-        self.linear = nn.Linear(d_x + d_action, d_out)
-        self.bn = nn.BatchNorm1d(d_out)
-        self.act = nn.LeakyReLU(negative_slope)
+        self.dims, self.widths, self.d_action = list(dims), tuple(widths), d_action
+        full = [_init_weight(w, d + d_action).detach() for d, w in zip(dims, widths)]  # nn.Linear's init
+        self.W_x = nn.ParameterList(nn.Parameter(f[:, :d].contiguous()) for f, d in zip(full, dims))
+        self.W_a = nn.ParameterList(nn.Parameter(f[:, d:].contiguous()) for f, d in zip(full, dims)) if d_action else None
+        fan = [d + d_action for d in dims]
+        self.bias = nn.Parameter(torch.cat([torch.empty(w).uniform_(-f ** -0.5, f ** -0.5) for f, w in zip(fan, widths)]))
+        self.bn = nn.BatchNorm1d(sum(widths))  # per-channel, so identical to one BN per level
+        self.negative_slope = negative_slope
+
+    def _weights(self) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+        W = torch.block_diag(*self.W_x)  # (sum w, sum d)
+        Wa = torch.cat(list(self.W_a)) if self.W_a is not None else None  # (sum w, d_a)
+        b = self.bias
+        if not self.training:  # fold BN: y = (Wx + b - mu) * s + beta
+            s = self.bn.weight / torch.sqrt(self.bn.running_var + self.bn.eps)
+            W, b = W * s[:, None], (b - self.bn.running_mean) * s + self.bn.bias
+            Wa = Wa * s[:, None] if Wa is not None else None
+        return W, Wa, b
 
     def forward(self, x: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
-        w, b = self.linear.weight, self.linear.bias
-        if action is not None:
-            b = b + action @ w[:, self.d_x :].t()  # (M, D_out)
-            y = x @ w[:, : self.d_x].t() + b.unsqueeze(1)
-        else:
-            y = x @ w.t() + b
-        y = self.bn(y.reshape(-1, self.d_out)).view(y.shape)
-        return self.act(y)
+        W, Wa, b = self._weights()
+        m = len(x)
+        b = (action @ Wa.t() + b).unsqueeze(1) if Wa is not None else b.expand(m, 1, -1)  # (M, 1, sum w)
+        y = torch.baddbmm(b, x, W.t().expand(m, -1, -1))  # one GEMM + bias per chunk
+        if self.training:
+            y = self.bn(y.reshape(-1, y.shape[-1])).view(y.shape)
+            return nn.functional.leaky_relu(y, self.negative_slope)
+        return nn.functional.leaky_relu_(y, self.negative_slope)

@@ -59,35 +59,38 @@ class GraspQualityNet(nn.Module):
         """(K, N, 3) centred crops in metres -> L retained features (K, N, C_equiv, 3) (or (K, N, 3C))."""
         if not self.cfg.shared_encoding:
             return []
-        return self.encoder(points / self.cfg.crop_radius)
+        return [self._encode_all(points)]
 
     def _fuse(self, feats: list[torch.Tensor], R: torch.Tensor, t_rel: torch.Tensor, canonical: bool) -> torch.Tensor:
-        """feats per grasp (M, N, ...) -> logits. ``canonical``: feats are already in the grasp frame."""
+        """feats: every level's retained features concatenated along channels, per grasp:
+        (M, N, C, 3) vector or (M, N, D) scalar. ``canonical``: already in the grasp frame."""
         cfg = self.cfg
         if cfg.rot_fusion == "canon" and not canonical:
             if not cfg.equivariant:
                 raise RuntimeError("aligning cached features to the grasp frame needs an equivariant encoder")
-            feats = [align_features(f, R) for f in feats]
+            feats = align_features(feats, R)
         mid, late = self._pose_inputs(R, t_rel / cfg.crop_radius)
-        h = self.maf([f.flatten(2) for f in feats], mid if self.d_action else None)  # (M, 2 proj)
+        h = self.maf(feats.flatten(2), mid if self.d_action else None)  # (M, 2 proj)
         if self.d_late:
             h = torch.cat([h, late], dim=-1)
         return self.head(h)
 
     def forward_cached(self, cache: list[torch.Tensor], R: torch.Tensor, t_rel: torch.Tensor) -> torch.Tensor:
-        return self._fuse(cache, R, t_rel, canonical=False)
+        return self._fuse(cache[0], R, t_rel, canonical=False)
 
     def forward_points(self, points: torch.Tensor, R: torch.Tensor, t_rel: torch.Tensor) -> torch.Tensor:
         """Re-encode each grasp's crop in its own frame: rows ``p_bar R_j`` (= R_j^T p_bar), plus
         ``a_ij`` when translation is canonicalised too (ablation d). points (M, N, 3)."""
         cfg = self.cfg
         if cfg.rot_fusion != "canon":
-            return self._fuse(self.encoder(points / cfg.crop_radius), R, t_rel, canonical=False)
+            return self._fuse(self._encode_all(points), R, t_rel, canonical=False)
         x = torch.matmul(points, R)  # (M, N, 3): crop rotated into the grasp frame
         if cfg.trans_fusion == "canon":
             x = x + aligned_translation(R, t_rel).unsqueeze(1)
-        feats = self.encoder(x / cfg.crop_radius)
-        return self._fuse(feats, R, t_rel, canonical=True)
+        return self._fuse(self._encode_all(x), R, t_rel, canonical=True)
+
+    def _encode_all(self, points: torch.Tensor) -> torch.Tensor:
+        return torch.cat(self.encoder(points / self.cfg.crop_radius), dim=-2 if self.cfg.equivariant else -1)
 
 
 class PointNet(nn.Module):
