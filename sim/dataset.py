@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["GenerationConfig", "ShardCorrupt", "generate", "load_dataset", "verify", "stats", "format_stats",
-           "scene_seed", "code_version", "generate_shard"]
+           "scene_seed", "code_version", "generate_shard", "write_shard", "render_scene", "scene_grasps"]
 
 log = logging.getLogger(__name__)
 FORMAT = "equigq-grasps/1"
@@ -279,6 +279,23 @@ def load_dataset(out: str | os.PathLike, check: bool = True) -> dict:
     data["robustness"] = np.where(tr > 0, data["successes"] / np.maximum(tr, 1), 0.0).astype(np.float32)
     data["manifest"] = man
     return data
+
+
+def render_scene(spec, world=None):
+    """Re-render the cloud of a stored scene: ``spec`` is a ``SceneSpec`` or its JSON (as in
+    ``load_dataset(...)["specs"][i]``). Returns ``sim.world.CameraData`` whose ``labels`` are the
+    ``instance`` values of the grasps. Pass a ``World`` to reuse one physics client."""
+    from sim.scene import SceneSpec, build_scene
+
+    if isinstance(spec, str):
+        spec = SceneSpec.from_json(spec)
+    return build_scene(spec, world).render()
+
+
+def scene_grasps(data: dict, scene: int) -> dict:
+    """The grasp columns of ``load_dataset`` restricted to one scene index."""
+    m = data["scene"] == scene
+    return {k: data[k][m] for k in (*_ARRAYS, "robustness")}
 
 
 # -- generation ---------------------------------------------------------------------------------------

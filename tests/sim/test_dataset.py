@@ -130,3 +130,17 @@ def test_stats_cli(tmp_path):
     (tmp_path / "shard_00000.npz").write_bytes(b"garbage")
     res = CliRunner().invoke(app, ["data", "verify", str(tmp_path)])
     assert res.exit_code == 1
+
+
+def test_stored_scene_re_renders_and_grasp_instances_have_points(tiny):
+    from sim.dataset import render_scene, scene_grasps
+
+    d = load_dataset(tiny)
+    cloud = render_scene(d["specs"][0])
+    g = scene_grasps(d, 0)
+    assert len(g["instance"]) > 0
+    assert set(np.unique(g["instance"])) <= set(np.unique(cloud.labels))
+    # stored grasps sit near their object's points (within the hand's reach of the TCP)
+    for inst, t in zip(g["instance"], g["position"]):
+        pts = cloud.points[cloud.labels == inst]
+        assert np.min(np.linalg.norm(pts - t, axis=1)) < 0.08
