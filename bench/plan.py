@@ -110,8 +110,7 @@ def _machine(ev) -> dict:
     if ev.device.type == "cuda":
         dev += f" ({torch.cuda.get_device_name(ev.device)})"
     return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__,
-            "threads": torch.get_num_threads(), "device": dev, "dtype": {"fp32": "float32", "bf16": "bfloat16"}[ev.precision],
-            "host": platform.node()}
+            "threads": torch.get_num_threads(), "device": dev, "dtype": {"fp32": "float32", "bf16": "bfloat16"}[ev.precision]}
 
 
 def _pcts(xs: list[float]) -> tuple[float, float]:
