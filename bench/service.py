@@ -1,0 +1,214 @@
+"""`equigq bench service`: HTTP cost of the service against the in-process evaluator.
+
+Starts ``equigq serve`` in a subprocess on a free loopback port (the real uvicorn stack), then,
+interleaving the three modes round by round so that drift on a shared machine hits them alike:
+
+* ``/score`` of ``n_poses`` poses (default 1,536 = one crop's CEM budget) over HTTP JSON, over
+  HTTP msgpack (binary, the SDK default), and ``GraspEvaluator.score`` in this process on the
+  same crops and poses;
+* ``/encode`` of an ``n_points`` cloud (default 20k: table + objects, crops found by clustering)
+  over both transports, against ``find_crop_centers`` + ``GraspEvaluator.encode`` in process.
+
+Overhead = p50(HTTP wall time) / p50(in-process) - 1. The server also reports its own compute
+time per request, so ``transport_ms`` = p50(client wall - server compute) isolates what HTTP,
+(de)serialisation and validation cost, independent of how noisy the forward pass is.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["main"]
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _scene(n_points: int, rng: np.random.Generator) -> np.ndarray:
+    """A table patch with three boxes, ``n_points`` points in total (40 % table)."""
+    n_table = int(0.4 * n_points)
+    table = np.c_[rng.uniform(-0.3, 0.3, (n_table, 2)), np.zeros(n_table)]
+    parts = [table]
+    rest = n_points - n_table
+    for i, (cx, cy) in enumerate([(-0.15, 0.0), (0.0, 0.1), (0.15, -0.05)]):
+        n = rest // 3 + (rest % 3 if i == 2 else 0)
+        size = np.array([0.04, 0.05, 0.06])
+        u = rng.uniform(-0.5, 0.5, (n, 3)) * size
+        face = rng.integers(0, 3, n)
+        for a in range(3):
+            u[face == a, a] = np.sign(u[face == a, a]) * size[a] / 2
+        u[face == 2, 2] = size[2] / 2
+        parts.append(u + [cx, cy, size[2] / 2])
+    return np.vstack(parts).astype(np.float32)
+
+
+def _top_down(m: int, center: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    yaw = rng.uniform(0, np.pi, m)
+    T = np.zeros((m, 4, 4))
+    T[:, 0, 0], T[:, 1, 0] = np.cos(yaw), np.sin(yaw)
+    T[:, 0, 1], T[:, 1, 1] = np.sin(yaw), -np.cos(yaw)
+    T[:, 2, 2], T[:, 3, 3] = -1.0, 1.0
+    T[:, :3, 3] = center + rng.normal(size=(m, 3)) * 0.015
+    return T
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _pct(xs: list[float]) -> dict[str, float]:
+    a = np.asarray(xs, dtype=np.float64)
+    return {"p50_ms": float(np.percentile(a, 50)), "p95_ms": float(np.percentile(a, 95)), "n": len(a)}
+
+
+def _start_server(host: str, port: int, env: dict[str, str], log: Path) -> subprocess.Popen:
+    import httpx
+
+    full = {k: v for k, v in os.environ.items() if not k.startswith("EQUIGQ_")}
+    full.update(env)
+    with open(log, "wb") as fh:
+        proc = subprocess.Popen([sys.executable, "-c", "from cli import app; app()", "serve", "--host", host,
+                                 "--port", str(port), "--no-access-log"], cwd=ROOT, env=full, stdout=fh,
+                                stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 300
+    while True:
+        if proc.poll() is not None:
+            raise RuntimeError(f"server exited ({proc.returncode}); see {log}")
+        try:
+            if httpx.get(f"http://{host}:{port}/ready", timeout=1).status_code == 200:
+                return proc
+        except httpx.TransportError:
+            pass
+        if time.monotonic() > deadline:
+            proc.kill()
+            raise RuntimeError(f"server not ready in 300 s; see {log}")
+        time.sleep(0.25)
+
+
+def main(*, n_poses: int = 1536, n_points: int = 20_000, repeats: int = 5, warmup: int = 1,
+         weights: str | None = None, config: str = "equigqnet", seed: int = 0, torch_threads: int | None = None,
+         host: str = "127.0.0.1", port: int = 0, json_out: str | None = None, quiet: bool = False) -> dict[str, Any]:
+    """Run the benchmark; returns (and optionally writes as JSON) every figure it prints."""
+    import torch
+
+    from clients import GraspClient
+    from model import GraspEvaluator
+    from planners import find_crop_centers
+
+    say = (lambda *a: None) if quiet else print
+    if torch_threads:
+        torch.set_num_threads(torch_threads)
+    rng = np.random.default_rng(seed)
+    points = _scene(n_points, rng)
+
+    ev = GraspEvaluator.load(weights, config=None if weights else config, seed=seed)
+    cc = find_crop_centers(points, up=(0, 0, 1), crop_radius=ev.crop_radius)
+    enc = ev.encode(points, cc.centers)
+    T = _top_down(n_poses, np.asarray(cc.centers[0], np.float64), rng)
+    R, t = T[:, :3, :3].astype(np.float32), T[:, :3, 3].astype(np.float32)
+
+    port = port or _free_port()
+    env = {"EQUIGQ_MODEL_NAME": config, "EQUIGQ_SEED": str(seed), "EQUIGQ_LOG_LEVEL": "warning"}
+    if weights:
+        env["EQUIGQ_WEIGHTS"] = str(weights)
+    if torch_threads:
+        env["EQUIGQ_TORCH_THREADS"] = str(torch_threads)
+    log = Path(os.environ.get("TMPDIR", "/tmp")) / f"equigq-bench-service-{port}.log"
+    proc = _start_server(host, port, env, log)
+    url = f"http://{host}:{port}"
+    machine = {"machine": platform.machine(), "cpu_count": os.cpu_count(), "python": platform.python_version(),
+               "torch": torch.__version__, "threads": torch.get_num_threads(), "dtype": "float32",
+               "device": str(ev.device), "model": ev.name, "weights_id": ev.weights_id, "n_poses": n_poses,
+               "n_points": n_points, "n_crops": len(enc), "repeats": repeats,
+               "load_avg_1m": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}
+    say("machine: " + ", ".join(f"{k}={v}" for k, v in machine.items()))
+
+    times: dict[str, list[float]] = {k: [] for k in (
+        "score_inproc", "score_binary", "score_json", "encode_inproc", "encode_binary", "encode_json")}
+    transport: dict[str, list[float]] = {"score_binary": [], "score_json": [], "encode_binary": [], "encode_json": []}
+    try:
+        with GraspClient(url, binary=True, max_retries=0) as cb, GraspClient(url, binary=False, max_retries=0) as cj:
+            sb, sj = cb.encode(points), cj.encode(points)
+            for r in range(warmup + repeats):
+                record = r >= warmup
+                t0 = time.perf_counter()
+                ev.score(enc, R, t)
+                dt = time.perf_counter() - t0
+                if record:
+                    times["score_inproc"].append(1e3 * dt)
+                for name, c, s in (("score_binary", cb, sb), ("score_json", cj, sj)):
+                    t0 = time.perf_counter()
+                    out = c.score(s, T)
+                    wall = 1e3 * (time.perf_counter() - t0)
+                    if record:
+                        times[name].append(wall)
+                        transport[name].append(wall - out.timings["compute_ms"])
+                t0 = time.perf_counter()
+                cc2 = find_crop_centers(points, up=(0, 0, 1), crop_radius=ev.crop_radius)
+                ev.encode(points, cc2.centers)
+                dt = time.perf_counter() - t0
+                if record:
+                    times["encode_inproc"].append(1e3 * dt)
+                for name, c in (("encode_binary", cb), ("encode_json", cj)):
+                    t0 = time.perf_counter()
+                    s = c.encode(points)
+                    wall = 1e3 * (time.perf_counter() - t0)
+                    c.delete_session(s)
+                    if record:
+                        times[name].append(wall)
+                        transport[name].append(wall - s.timings["compute_ms"])
+                say(f"round {r + 1}/{warmup + repeats}{'' if record else ' (warm-up)'} done")
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+    results: dict[str, Any] = {"machine": machine, "modes": {}}
+    for kind in ("score", "encode"):
+        base = _pct(times[f"{kind}_inproc"])
+        results["modes"][f"{kind}_inproc"] = base
+        for tr in ("binary", "json"):
+            name = f"{kind}_{tr}"
+            st = _pct(times[name])
+            st["overhead_pct"] = 100.0 * (st["p50_ms"] / base["p50_ms"] - 1.0)
+            st["transport_p50_ms"] = float(np.percentile(transport[name], 50))
+            st["transport_p95_ms"] = float(np.percentile(transport[name], 95))
+            results["modes"][name] = st
+    say(f"\n{'mode':<16}{'p50 ms':>10}{'p95 ms':>10}{'overhead':>10}{'transport p50':>15}{'p95':>9}")
+    for name, st in results["modes"].items():
+        ov = f"{st['overhead_pct']:+.1f}%" if "overhead_pct" in st else ""
+        tp = f"{st['transport_p50_ms']:.1f} ms" if "transport_p50_ms" in st else ""
+        tp95 = f"{st['transport_p95_ms']:.1f}" if "transport_p95_ms" in st else ""
+        say(f"{name:<16}{st['p50_ms']:>10.1f}{st['p95_ms']:>10.1f}{ov:>10}{tp:>15}{tp95:>9}")
+    if json_out:
+        Path(json_out).write_text(json.dumps(results, indent=2))
+    return results
+
+
+if __name__ == "__main__":
+    import argparse
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--n-poses", type=int, default=1536)
+    p.add_argument("--n-points", type=int, default=20_000)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--warmup", type=int, default=1)
+    p.add_argument("--weights", default=None)
+    p.add_argument("--config", default="equigqnet")
+    p.add_argument("--torch-threads", type=int, default=None)
+    p.add_argument("--json-out", default=None)
+    a = p.parse_args()
+    main(n_poses=a.n_poses, n_points=a.n_points, repeats=a.repeats, warmup=a.warmup, weights=a.weights,
+         config=a.config, torch_threads=a.torch_threads, json_out=a.json_out)
