@@ -51,14 +51,22 @@ def timeit(fn: Callable[[], object], repeats: int = 5, warmup: int = 1, budget_s
     return {"p50": float(np.median(a)), "p95": float(np.percentile(a, 95)), "min": float(a.min()), "n": len(a)}
 
 
-def gemm_peak(dtype: str = "bf16", n: int = 2048, repeats: int = 5) -> float:
-    """Measured dense square GEMM throughput on this machine, GFLOP/s (best of ``repeats``)."""
+def gemm_peak(dtype: str = "bf16", repeats: int = 5) -> dict:
+    """This machine's measured GEMM throughput, GFLOP/s: the best of square GEMMs (1024-4096) and
+    of GEMMs shaped like the MAF projection ((8 x 1024) x 256 @ 256 x 512, which stays in cache and
+    beats large square GEMMs on this CPU). ``peak`` is the best of all; every shape is reported."""
     import torch
 
     dt = {"bf16": torch.bfloat16, "fp32": torch.float32}[dtype]
-    a, b = torch.randn(n, n, dtype=dt), torch.randn(n, n, dtype=dt)
-    t = timeit(lambda: a @ b, repeats=repeats, warmup=2)["min"]
-    return 2 * n**3 / t / 1e9
+    shapes = {f"square {n}": (n, n, n) for n in (1024, 2048, 4096)}
+    shapes.update({"projection-shaped 8192x256x512": (8192, 256, 512), "projection-shaped 4096x256x512": (4096, 256, 512)})
+    out = {}
+    for name, (m, k, n) in shapes.items():
+        a, b = torch.randn(m, k, dtype=dt), torch.randn(k, n, dtype=dt)
+        t = timeit(lambda: a @ b, repeats=repeats, warmup=2)["min"]
+        out[name] = 2 * m * k * n / t / 1e9
+    out["peak"] = max(out.values())
+    return out
 
 
 def markdown_table(rows: list[dict], columns: list[str]) -> str:

@@ -61,10 +61,12 @@ def main(sizes: tuple[int, ...] = (1, 128, 1536, 7680), precisions: tuple[str, .
     rng = np.random.default_rng(seed)
     pts = _cloud(20_000, rng)
     center = np.zeros((1, 3), np.float32)
-    peaks = {p: gemm_peak(p) for p in precisions}
-    console.print("GEMM peak (2048^3, best of 5): " + ", ".join(f"{p} {v:.0f} GFLOP/s" for p, v in peaks.items()))
+    gemm = {p: gemm_peak(p) for p in precisions}
+    peaks = {p: g["peak"] for p, g in gemm.items()}
+    for p, g in gemm.items():
+        console.print(f"GEMM {p} (best of 5), GFLOP/s: " + ", ".join(f"{k} {v:.0f}" for k, v in g.items()))
 
-    rows, result = [], {"machine": info, "gemm_peak_gflops": peaks, "rows": []}
+    rows, result = [], {"machine": info, "gemm_gflops": gemm, "rows": []}
     for prec in precisions:
         ev = GraspEvaluator.load(config="equigqnet", random_init=True, seed=seed, precision=prec)
         lf = GraspEvaluator.load(config="graspgen", random_init=True, seed=seed, precision=prec)

@@ -37,9 +37,9 @@ log = logging.getLogger(__name__)
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 #: floats of the largest intermediate per chunk (~128 MiB fp32): keeps 10,000-pose calls in memory.
 _CHUNK_FLOATS = 1 << 25
-#: grasps per chunk of the shared path: 16 x 1,024 x 512 activations (16 MiB bf16) stay in cache
+#: grasps per chunk of the shared path: 8 x 1,024 x 512 activations (8 MiB bf16) stay in cache
 #: between the projection GEMM and the max pool (measured: 2-3x the throughput of 64-pose chunks).
-_SHARED_CHUNK = 16
+_SHARED_CHUNK = 8
 
 
 @dataclass
