@@ -17,7 +17,7 @@ __all__ = ["encode_observation", "check_crop", "crops_public", "timings", "warmu
 
 
 def timings(t0: float, stats: JobStats | None, **extra: float) -> Timings:
-    """Response timings in ms; ``t0`` is when the handler started (after the body was parsed)."""
+    """Response timings in ms; ``t0`` is when the handler started (before the body was read)."""
     d: dict[str, Any] = {"total_ms": 1e3 * (time.perf_counter() - t0)}
     if stats is not None:
         d.update(queue_wait_ms=stats.queue_wait_ms, compute_ms=stats.compute_ms)
@@ -44,7 +44,7 @@ def check_crop(crop: int | np.ndarray | None, n_crops: int, field: str = "crop")
                            f"(valid: 0..{n_crops - 1})", field=field)
 
 
-def _encode_on_worker(ev: Any, req: ObservationFields, max_crops: int) -> tuple[Any, Any, dict[str, float]]:
+def _encode_on_worker(ev: Any, req: ObservationFields, max_crops: int) -> tuple[Any, Any, int, dict[str, float]]:
     from planners import find_crop_centers
 
     t0 = time.perf_counter()
@@ -54,7 +54,8 @@ def _encode_on_worker(ev: Any, req: ObservationFields, max_crops: int) -> tuple[
     if len(cc) == 0:
         raise NoCrops(f"points: no crop to encode ({cc.reason or 'no points near any centre'})", field="points")
     enc = ev.encode(req.points, cc.centers)
-    return cc, enc, {"crops_ms": 1e3 * (t1 - t0), "encode_ms": 1e3 * (time.perf_counter() - t1)}
+    # nbytes reads torch tensor sizes: done here so that not even that touches torch on the event loop
+    return cc, enc, int(enc.nbytes), {"crops_ms": 1e3 * (t1 - t0), "encode_ms": 1e3 * (time.perf_counter() - t1)}
 
 
 async def encode_observation(req: ObservationFields, store: SessionStore, worker: InferenceWorker,
@@ -65,11 +66,11 @@ async def encode_observation(req: ObservationFields, store: SessionStore, worker
         raise InvalidInput(f"crop_radius: this model was trained on r_c = {ev.crop_radius:g} m; crops of "
                            f"{req.crop_radius:g} m would give wrong scores", field="crop_radius")
     max_crops = req.max_crops or min(16, settings.max_crops)
-    (cc, enc, phases), stats = await worker.call(lambda e: _encode_on_worker(e, req, max_crops), label="encode")
+    (cc, enc, nbytes, phases), stats = await worker.call(lambda e: _encode_on_worker(e, req, max_crops), label="encode")
     up = np.asarray(req.up, dtype=np.float64)
     session = Session(encoded=enc, centers=np.asarray(enc.centers, np.float32), n_raw=np.asarray(enc.n_raw),
                       crop_source=cc.source, up=up / np.linalg.norm(up), weights_id=ev.weights_id,
-                      nbytes=int(enc.nbytes))
+                      nbytes=nbytes)
     store.add(session)
     return session, stats, phases
 

@@ -74,10 +74,13 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
 
 
 def _load(settings: Settings):
+    """Runs on the inference thread (torch stays there, parameter count included)."""
     from model import GraspEvaluator
 
-    return GraspEvaluator.load(settings.weights, config=None if settings.weights else settings.model_name,
-                               seed=settings.seed)
+    ev = GraspEvaluator.load(settings.weights, config=None if settings.weights else settings.model_name,
+                             seed=settings.seed)
+    log.info("loaded %s (weights %s, %d parameters, device %s)", ev.name, ev.weights_id, ev.n_parameters, ev.device)
+    return ev
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -98,7 +101,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         worker.start()
         await worker.wait_loaded()
         ev = worker.evaluator
-        log.info("serving %s (weights %s, %d parameters)", ev.name, ev.weights_id, ev.n_parameters)
+        log.info("serving %s (weights %s)", ev.name, ev.weights_id)
         if ev.is_random_init:
             log.warning("%s", RANDOM_INIT_WARNING.upper())
         sweeper = asyncio.create_task(_sweep(store, min(30.0, max(0.05, settings.session_ttl_s / 4))))

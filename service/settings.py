@@ -34,7 +34,7 @@ class Settings(BaseSettings):
     session_budget_mb: float = Field(1024.0, gt=0, description="bytes of cached crops held before LRU eviction")
 
     # --- inference worker --------------------------------------------------------------------
-    queue_size: int = Field(64, ge=1, le=100_000, description="jobs waiting for the worker; beyond -> 503")
+    queue_size: int = Field(64, ge=1, le=100_000, description="jobs queued or running on the worker; beyond -> 503")
     max_batch_poses: int = Field(20_000, ge=1, description="poses fused into one forward pass across /score requests")
     batch_window_ms: float = Field(0.0, ge=0, le=1000, description="wait this long for more /score jobs before a "
                                    "pass; 0 = fuse only what is already queued (under load jobs pile up anyway)")
@@ -76,6 +76,8 @@ class Settings(BaseSettings):
     def _weights_exist(cls, v: Path | None) -> Path | None:
         if v is not None and not v.is_file():
             raise ValueError(f"no checkpoint file at {v}")
+        if v is not None and v.suffix not in (".pt", ".pth"):
+            raise ValueError(f"checkpoint {v} must end in .pt or .pth")
         return v
 
     @property

@@ -21,13 +21,14 @@ router = APIRouter(tags=["grasps"], dependencies=[ApiKey])
 async def score(request: Request, settings: SettingsDep, store: StoreDep, worker: WorkerDep) -> Response:
     """Quality q, collision c and score q(1-c) for every pose, in request order. Concurrent
     requests (any sessions) are fused into one forward pass on the inference worker."""
-    req = await parse_body(request, ScoreRequest, settings)
     t0 = time.perf_counter()
+    req = await parse_body(request, ScoreRequest, settings)
+    parse_ms = 1e3 * (time.perf_counter() - t0)
     s = store.get(req.session_id)
     check_crop(req.crop, s.n_crops)
     out, stats = await worker.score(s.encoded, req.rotations, req.translations, req.crop)
     body = ScoreResponse(session_id=s.id, quality=out.quality, collision=out.collision, score=out.score,
-                         timings=timings(t0, stats))
+                         timings=timings(t0, stats, parse_ms=parse_ms))
     return await respond(request, body, large=len(out.quality) > 4096)
 
 
@@ -37,8 +38,9 @@ async def plan(request: Request, settings: SettingsDep, store: StoreDep, worker:
     """Best grasps first. `cem`: antipodal seeds refined by CEM on every crop (paper defaults:
     256 seeds + 10 x 128 samples per crop). `rank`: score the given candidates (or antipodal seeds)
     and sort. An inline observation is encoded first and returned as a new session."""
-    req = await parse_body(request, PlanRequest, settings)
     t0 = time.perf_counter()
+    req = await parse_body(request, PlanRequest, settings)
+    parse_ms = 1e3 * (time.perf_counter() - t0)
     extra: dict[str, float] = {}
     if req.session_id is not None:
         s = store.get(req.session_id)
@@ -63,5 +65,5 @@ async def plan(request: Request, settings: SettingsDep, store: StoreDep, worker:
     body = PlanResponse(session_id=s.id, crops=crops_public(s), crop_source=s.crop_source,
                         expires_in_s=store.expires_in(s), weights_id=s.weights_id, method=req.method, grasps=grasps, evaluations=int(res.evaluations),
                         candidates=int(res.candidates), reason=res.reason,
-                        timings=timings(t0, stats, **extra, **planner_ms))
+                        timings=timings(t0, stats, parse_ms=parse_ms, **extra, **planner_ms))
     return await respond(request, body)

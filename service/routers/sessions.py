@@ -19,12 +19,13 @@ router = APIRouter(tags=["sessions"], dependencies=[ApiKey])
 async def encode(request: Request, settings: SettingsDep, store: StoreDep, worker: WorkerDep) -> Response:
     """Choose crop centres (explicit `centers` > instance `labels` > table removal + clustering),
     encode every crop once, and keep the features as a session for /score and /plan."""
-    req = await parse_body(request, EncodeRequest, settings)
     t0 = time.perf_counter()
+    req = await parse_body(request, EncodeRequest, settings)
+    parse_ms = 1e3 * (time.perf_counter() - t0)
     session, stats, phases = await encode_observation(req, store, worker, settings)
     body = EncodeResponse(session_id=session.id, crops=crops_public(session), crop_source=session.crop_source,
                           expires_in_s=store.expires_in(session), weights_id=session.weights_id,
-                          timings=timings(t0, stats, **phases))
+                          timings=timings(t0, stats, parse_ms=parse_ms, **phases))
     return await respond(request, body)
 
 

@@ -32,3 +32,24 @@ def test_bad_values_fail_fast(monkeypatch, env, value):
 def test_auth_off_by_default(monkeypatch):
     monkeypatch.delenv("EQUIGQ_API_KEYS", raising=False)
     assert not Settings().auth_enabled
+
+
+def test_service_never_imports_sim():
+    """The service is deployable without the simulator (pybullet stays out of the process)."""
+    import subprocess
+    import sys
+
+    from tests.service.helpers import ROOT
+
+    code = ("import sys, service.main, service.jobs, planners, model.evaluator; "
+            "bad = [m for m in sys.modules if m == 'sim' or m.startswith('sim.') or m == 'pybullet']; "
+            "print(bad)")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "[]", r.stdout + r.stderr
+
+
+def test_weights_must_be_a_checkpoint_file(tmp_path):
+    f = tmp_path / "w.bin"
+    f.write_bytes(b"x")
+    with pytest.raises(ValidationError):
+        Settings(weights=f)
