@@ -1,9 +1,56 @@
 """`equigq train`."""
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import typer
 
 
-def train(config: str = typer.Option("equigqnet")) -> None:
-    """Train a model on a generated dataset."""
-    raise typer.Exit("not implemented yet (issue 6)")
+def train(
+    config: str = typer.Option("equigqnet", help="model config or alias (model/config.py)"),
+    data: Path = typer.Option(..., help="training dataset folder (equigq data generate)"),
+    out: Path = typer.Option(..., help="run folder: last.pt (resumable), final.pt, log.jsonl, metrics.jsonl"),
+    val: Path | None = typer.Option(None, help="validation dataset folder, evaluated at every epoch end"),
+    epochs: float = typer.Option(5.0, help="passes over the data (paper 5); fractions allowed"),
+    lr: float | None = typer.Option(None, help="initial lr (default: the config's, paper 1e-3; GraspGen 1e-4)"),
+    n_points: int | None = typer.Option(None, help="points per crop (paper 1024); lower only for a budget, say why"),
+    grasps_per_crop: int = typer.Option(32, help="grasps sharing one crop encoding"),
+    crops_per_batch: int = typer.Option(8, help="crops (grasp groups) per optimiser step"),
+    max_grasps: int | None = typer.Option(None, help="train on a seeded subset of objects with this many grasps"),
+    precision: str = typer.Option("bf16", help="bf16 (autocast) or fp32"),
+    seed: int = typer.Option(0),
+    threads: int | None = typer.Option(None, help="torch intra-op threads"),
+    device: str | None = typer.Option(None, help="cpu / cuda (default: cuda when available)"),
+    resume: bool = typer.Option(True, help="continue from OUT/last.pt when it exists"),
+    progress: bool = typer.Option(True),
+) -> None:
+    """Train a model with the paper's recipe on a generated dataset."""
+    import torch
+
+    from model.config import get_config
+    from model.train import TrainConfig, Trainer
+    from sim.trainset import GraspTrainSet
+
+    cfg = get_config(config, **({"n_points": n_points} if n_points else {}))
+    try:
+        tc = TrainConfig(epochs=epochs, lr=lr, precision=precision, seed=seed, threads=threads)
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from e
+    src = GraspTrainSet(data, cfg.n_points, cfg.crop_radius, grasps_per_crop=grasps_per_crop,
+                        crops_per_batch=crops_per_batch, augment=True, seed=seed, max_grasps=max_grasps,
+                        progress=progress)
+    vsrc = None
+    if val is not None:
+        vsrc = GraspTrainSet(val, cfg.n_points, cfg.crop_radius, grasps_per_crop=128, crops_per_batch=4,
+                             augment=False, seed=seed, progress=progress)
+    typer.echo(f"model {cfg.name} ({cfg.description}); train {src.n_grasps} grasps / {len(src.objects)} objects"
+               + (f", val {vsrc.n_grasps} grasps" if vsrc else "") + f"; out {out}")
+    trainer = Trainer(cfg, tc, src, out, val_src=vsrc, device=device, progress=progress)
+    n_par = sum(p.numel() for p in trainer.net.parameters())
+    typer.echo(f"{n_par:,} parameters, {trainer.steps_per_epoch} steps/epoch, {trainer.total_steps} steps, "
+               f"lr {trainer.base_lr:g}, {precision}, threads {torch.get_num_threads()}")
+    meta = trainer.fit(resume=resume)
+    last = meta["history"][-1] if meta["history"] else {}
+    typer.echo(json.dumps({"final": str(out / "final.pt"), "train_seconds": meta["train_seconds"],
+                           "seen_grasps": meta["seen_grasps"], "val": last}, indent=1))
