@@ -68,3 +68,37 @@ def verify_cmd(folder: Annotated[Path, typer.Argument(help="dataset folder")]) -
     if problems:
         raise typer.Exit(1)
     typer.echo(f"{folder}: ok")
+
+
+@app.command("agreement")
+def agreement_cmd(
+    out: Annotated[Path, typer.Option(help="JSON file to write (outcomes go next to it as .npy)")],
+    scenes: Annotated[int, typer.Option(help="held-out scenes to sample from")] = 8,
+    max_grasps: Annotated[int, typer.Option(help="collision-free grasps to run 25 trials on")] = 200,
+    split: Annotated[str, typer.Option(help="object split of the held-out scenes")] = "test",
+    seed: Annotated[int, typer.Option(help="scene seed base")] = 12345,
+    attach: Annotated[list[Path], typer.Option(help="dataset folder(s) whose manifest records the result")] = [],
+) -> None:
+    """Measure cheaper labelling rules (early stop, fewer trials) against the full 25-trial protocol."""
+    import numpy as np
+
+    from sim.agreement import measure_agreement
+
+    res = measure_agreement(split=split, n_scenes=scenes, seed=seed, max_grasps=max_grasps)
+    np.save(out.with_suffix(".npy"), res.pop("outcomes"))
+    out.write_text(json.dumps(res, indent=1))
+    for folder in attach:
+        _attach(folder, res)
+    typer.echo(json.dumps(res, indent=1))
+
+
+def _attach(folder: Path, res: dict) -> None:
+    """Record an agreement result in a dataset manifest (do not run while that folder is generating)."""
+    import os
+
+    p = folder / "manifest.json"
+    man = json.loads(p.read_text())
+    man["label_agreement"] = res
+    tmp = p.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(man, indent=1))
+    os.replace(tmp, p)

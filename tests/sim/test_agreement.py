@@ -33,3 +33,6 @@ def test_summarise_known_sequences():
     assert s["mean_trials"] == (5 + 5 + 25 + 5) / 4
     assert s["mean_abs_robustness_diff"] == round(0.8 / 4, 4)
     assert s["binary_agreement@0.5"] == 0.75
+    s = summarise(out, early_stop=0, n_trials=10)  # a plain 10-trial prefix
+    assert s["stopped_early"] == 0.0 and s["mean_trials"] == 10
+    assert s["mean_abs_robustness_diff"] == round((0.0 + 0.3 + abs(5 / 10 - 13 / 25) + 0.0) / 4, 4)
