@@ -384,8 +384,16 @@ def stats(out: str | os.PathLike) -> dict:
         "grasps_per_cpu_second": man["totals"]["grasps_per_cpu_second"],
         "cpu_seconds": man["totals"]["cpu_seconds"],
         "config": man["config"], "code": man["code"],
-        "label_agreement": man.get("label_agreement"),
+        "label_agreement": man.get("label_agreement") or _agreement_near(Path(out)),
     }
+
+
+def _agreement_near(out: Path) -> dict | None:
+    """A dataset root may keep one ``label_agreement.json`` for all its split folders."""
+    for p in (out / "label_agreement.json", out.parent / "label_agreement.json"):
+        if p.exists():
+            return json.loads(p.read_text())
+    return None
 
 
 def format_stats(s: dict) -> str:
@@ -407,6 +415,11 @@ def format_stats(s: dict) -> str:
     for i, n in enumerate(c):
         lines.append(f"    [{e[i]:.1f}, {e[i + 1]:.1f}{']' if i == len(c) - 1 else ')'} {n:>7}  {'#' * int(40 * n / top)}")
     lines.append(f"  throughput: {s['grasps_per_cpu_second']} grasps per CPU-second ({s['cpu_seconds']} CPU-s)")
-    if s.get("label_agreement"):
-        lines.append(f"  label agreement with the full protocol: {json.dumps(s['label_agreement'])}")
+    agr = s.get("label_agreement")
+    if agr:
+        lines.append(f"  label agreement with the full 25-trial protocol ({agr['rules'][0]['n_grasps']} held-out "
+                     f"collision-free grasps, split {agr['split']}):")
+        for r in agr["rules"]:
+            lines.append(f"    {r['rule']:<36} binary@0.5 {100 * r['binary_agreement@0.5']:.1f} %, "
+                         f"mean |dq| {r['mean_abs_robustness_diff']:.3f}, mean trials {r['mean_trials']}")
     return "\n".join(lines)
