@@ -1,6 +1,239 @@
-"""`equigq eval` sub-commands."""
+"""`equigq eval`: the paper's Table III on a validation folder and the grasp-robustness map.
+
+``equigq eval --weights W [--weights W2 ...] --data VAL`` (or ``equigq eval table ...``) prints
+accuracy at 0.5, AP and AUROC of the predicted robustness q against the ground truth binarised at
+0.5, plus collision accuracy. Grasps are scored through ``GraspEvaluator`` exactly as the service
+scores them: one crop per object at its mask centroid, no augmentation, fp32.
+
+``equigq eval map`` fixes a top-down grasp orientation and height over one validation object and
+scores a dense grid of planar translations; the ground-truth panel comes from the simulator
+(``sim.trial.label_grasp`` on a coarser grid, same perturbation protocol as the dataset).
+"""
 from __future__ import annotations
 
+import json
+import math
+from pathlib import Path
+
+import numpy as np
 import typer
 
 app = typer.Typer(no_args_is_help=True)
+
+#: the paper's Table III rows for the models this project trains (percent).
+PAPER = {"equigqnet": (91.23, 85.70, 96.27), "early_fusion_c": (91.37, 85.98, 96.24),
+         "pointnetgpd": (91.09, 84.17, 95.99), "graspgen": (88.35, 76.89, 93.32)}
+
+
+def evaluate_checkpoint(weights: Path, data: Path, device: str = "cpu", progress: bool = False) -> dict:
+    """Table III metrics of one checkpoint on one dataset folder (see module docstring)."""
+    from model.evaluator import GraspEvaluator
+    from model.metrics import table_iii
+    from sim.trainset import GraspTrainSet
+
+    ev = GraspEvaluator.from_checkpoint(weights, device=device)
+    src = GraspTrainSet(data, ev.n_points, ev.crop_radius, augment=False, grasps_per_crop=1 << 30,
+                        progress=progress)
+    q, c, qg, cg = [], [], [], []
+    it = range(len(src.objects))
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc=f"eval {ev.name}", unit="object", leave=False)
+    import time
+
+    t0 = time.perf_counter()
+    for oi in it:
+        rows = src.objects[oi].grasps
+        pts, ctr = src.object_cloud(oi)
+        res = ev.score(ev.encode(pts, ctr[None]), src.R[rows], src.t[rows], crop=0)
+        q.append(res.quality)
+        c.append(res.collision)
+        qg.append(src.q[rows])
+        cg.append(src.c[rows])
+    m = table_iii(np.concatenate(q), np.concatenate(qg), np.concatenate(c), np.concatenate(cg))
+    m.update(model=ev.name, weights=str(weights), weights_id=ev.weights_id, data=str(data),
+             dropped_occluded=src.dropped, seconds=round(time.perf_counter() - t0, 1))
+    return m
+
+
+def format_table(rows: list[dict], paper: bool = True) -> str:
+    def pct(x):
+        return "   n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:6.2f}"
+
+    head = f"{'Method':<16} {'Acc.(%)':>8} {'AP(%)':>8} {'AUROC(%)':>9} {'CollAcc(%)':>11} {'n':>7}"
+    if paper:
+        head += "   paper Acc/AP/AUROC"
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        line = f"{r['model']:<16} {pct(r['acc']):>8} {pct(r['ap']):>8} {pct(r['auroc']):>9} {pct(r['coll_acc']):>11} {r['n']:>7}"
+        if paper and r["model"] in PAPER:
+            line += "   " + " / ".join(f"{v:.2f}" for v in PAPER[r["model"]])
+        lines.append(line)
+    if rows:
+        lines.append(f"ground truth binarised at 0.5: {100 * rows[0]['pos_rate']:.1f} % positive")
+    return "\n".join(lines)
+
+
+def _table(weights: list[Path], data: Path, json_out: Path | None, device: str) -> None:
+    if not weights:
+        raise typer.BadParameter("give at least one --weights checkpoint", param_hint="--weights")
+    if data is None:
+        raise typer.BadParameter("give the validation folder", param_hint="--data")
+    rows = []
+    for w in weights:
+        try:
+            rows.append(evaluate_checkpoint(w, data, device, progress=True))
+        except ValueError as e:
+            raise typer.BadParameter(str(e)) from e
+    typer.echo(format_table(rows))
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(rows, indent=1))
+        typer.echo(f"wrote {json_out}")
+
+
+_W = typer.Option(None, "--weights", "-w", help="checkpoint(s) (.pt); repeat for several models")
+_D = typer.Option(None, "--data", help="validation dataset folder")
+_J = typer.Option(None, "--json", help="also write the rows as JSON")
+
+
+@app.callback(invoke_without_command=True)
+def main(ctx: typer.Context, weights: list[Path] = _W, data: Path = _D, json_out: Path = _J,
+         device: str = typer.Option("cpu")) -> None:
+    """Table III of the given checkpoints on a validation folder (sub-command ``map``: robustness map)."""
+    if ctx.invoked_subcommand is None:
+        _table(weights or [], data, json_out, device)
+
+
+@app.command("table")
+def table(weights: list[Path] = _W, data: Path = _D, json_out: Path = _J, device: str = typer.Option("cpu")) -> None:
+    """Same as ``equigq eval --weights ... --data ...``."""
+    _table(weights or [], data, json_out, device)
+
+
+# -- robustness map ----------------------------------------------------------------------------
+def top_down_rotation(yaw: float) -> np.ndarray:
+    """Approach z = -world z, closing axis x at ``yaw`` in the table plane, y = z x x."""
+    x = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    z = np.array([0.0, 0.0, -1.0])
+    return np.stack([x, np.cross(z, x), z], axis=1)
+
+
+def map_grid(center: np.ndarray, extent: float, n: int, height: float) -> np.ndarray:
+    """(n*n, 3) TCP positions on a square grid of side ``extent`` around ``center`` (x fastest)."""
+    u = np.linspace(-extent / 2, extent / 2, n)
+    xx, yy = np.meshgrid(center[0] + u, center[1] + u)
+    return np.stack([xx.ravel(), yy.ravel(), np.full(xx.size, height)], 1)
+
+
+def ground_truth_map(spec, positions: np.ndarray, R: np.ndarray, n_trials: int, seed: int,
+                     progress: bool = True) -> np.ndarray:
+    """Simulated robustness (0 when in collision) of each top-down grasp over the object."""
+    from model.pose import Pose
+    from sim.gripper import Gripper
+    from sim.scene import build_scene
+    from sim.trial import label_grasp
+    from sim.world import World
+
+    world = World()
+    try:
+        scene = build_scene(spec, world)
+        gripper = Gripper(world)
+        state = world.save_state()
+        rng = np.random.default_rng(seed)
+        out = np.zeros(len(positions))
+        it = range(len(positions))
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, desc="ground truth", unit="grasp", leave=False)
+        for i in it:
+            out[i] = label_grasp(scene, gripper, Pose(R, positions[i].astype(np.float64)), 0, rng, state,
+                                 n_trials).robustness
+        return out
+    finally:
+        world.close()
+
+
+@app.command("map")
+def robustness_map(
+    weights: list[Path] = _W,
+    out: Path = typer.Option(Path("robustness_map.png"), help="PNG to write (a .json with the grids goes next to it)"),
+    object_id: str | None = typer.Option(None, help="object of the val split (default: the first usable one)"),
+    scene_seed: int = typer.Option(0, help="seed of the isolated scene (object pose)"),
+    yaw_deg: float = typer.Option(0.0, help="closing-axis direction in the table plane"),
+    extent: float = typer.Option(0.12, help="side of the square grid, m"),
+    grid: int = typer.Option(41, help="prediction grid points per side"),
+    gt_grid: int = typer.Option(15, help="ground-truth grid points per side (simulated: keep it small)"),
+    trials: int = typer.Option(10, help="physics trials per ground-truth grasp (paper 25)"),
+    no_gt: bool = typer.Option(False, "--no-gt", help="predictions only (no simulation)"),
+    seed: int = typer.Option(0),
+) -> None:
+    """Grasp-robustness map: fixed top-down orientation and height, dense grid of planar translations."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from model.evaluator import GraspEvaluator
+    from sim.clutter import isolated_scene
+    from sim.objects import load_object_set
+    from sim.trainset import scene_cloud
+
+    if not weights:
+        raise typer.BadParameter("give at least one --weights checkpoint", param_hint="--weights")
+    oid = object_id or load_object_set("pybullet").usable_ids("val")[0]
+    spec = isolated_scene(oid, scene_seed)
+    if not spec.objects:
+        raise typer.BadParameter(f"object {oid} rolled off the table with seed {scene_seed}; try another --scene-seed")
+    pts, lab = scene_cloud(spec.to_json())
+    obj = pts[lab == 0]
+    if len(obj) == 0:
+        raise typer.BadParameter(f"object {oid} is not visible from the scene camera")
+    centroid = obj.astype(np.float64).mean(0)
+    # TCP at the centroid height, but never deeper than 3 cm below the top: the fingers are 5 cm long.
+    height = float(max(centroid[2], obj[:, 2].max() - 0.03))
+    R = top_down_rotation(math.radians(yaw_deg))
+    P = map_grid(centroid, extent, grid, height)
+    panels = []
+    for w in weights:
+        ev = GraspEvaluator.from_checkpoint(w)
+        res = ev.score(ev.encode(pts, centroid[None].astype(np.float32)), np.repeat(R[None], len(P), 0), P, crop=0)
+        panels.append((ev.name, res.quality.reshape(grid, grid)))
+    gt = None
+    if not no_gt:
+        Pg = map_grid(centroid, extent, gt_grid, height)
+        gt = ground_truth_map(spec, Pg, R, trials, seed).reshape(gt_grid, gt_grid)
+    ncol = 1 + (gt is not None) + len(panels)
+    fig, axes = plt.subplots(1, ncol, figsize=(2.6 * ncol, 2.9), squeeze=False)
+    axes = axes[0]
+    lim = [centroid[0] - extent / 2, centroid[0] + extent / 2, centroid[1] - extent / 2, centroid[1] + extent / 2]
+    sel = (np.abs(pts[:, 0] - centroid[0]) <= extent / 2) & (np.abs(pts[:, 1] - centroid[1]) <= extent / 2)
+    axes[0].scatter(pts[sel, 0], pts[sel, 1], c=pts[sel, 2], s=6, cmap="viridis")
+    axes[0].set_title("height map", fontsize=9)
+    col = 1
+    if gt is not None:
+        axes[col].imshow(gt, origin="lower", extent=lim, vmin=0, vmax=1, cmap="magma")
+        axes[col].set_title(f"GT ({trials} trials)", fontsize=9)
+        col += 1
+    for name, m in panels:
+        im = axes[col].imshow(m, origin="lower", extent=lim, vmin=0, vmax=1, cmap="magma")
+        axes[col].set_title(name, fontsize=9)
+        col += 1
+    for ax in axes:
+        ax.set_xlim(lim[0], lim[1])
+        ax.set_ylim(lim[2], lim[3])
+        ax.set_aspect("equal")
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.colorbar(im, ax=list(axes), shrink=0.8, label="q")
+    fig.suptitle(f"{oid}: top-down, yaw {yaw_deg:g} deg, TCP z {height:.3f} m, {extent * 100:.0f} cm grid", fontsize=9)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    side = {"object_id": oid, "scene_seed": scene_seed, "yaw_deg": yaw_deg, "height": height, "extent": extent,
+            "centroid": centroid.tolist(), "predictions": {n: m.round(4).tolist() for n, m in panels},
+            "ground_truth": gt.round(4).tolist() if gt is not None else None, "gt_trials": trials}
+    out.with_suffix(".json").write_text(json.dumps(side))
+    typer.echo(f"wrote {out}" + ("" if gt is not None else " (predictions only: --no-gt)"))
