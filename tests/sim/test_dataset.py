@@ -144,3 +144,17 @@ def test_stored_scene_re_renders_and_grasp_instances_have_points(tiny):
     for inst, t in zip(g["instance"], g["position"]):
         pts = cloud.points[cloud.labels == inst]
         assert np.min(np.linalg.norm(pts - t, axis=1)) < 0.08
+
+
+def test_generate_cli_end_to_end(tmp_path):
+    from cli import app
+
+    out = tmp_path / "cli"
+    args = ["data", "generate", "--out", str(out), "--split", "val", "--scenes", "1", "--grasps-per-object", "4",
+            "--trials", "2", "--max-objects", "1", "--workers", "1", "--seed", "5"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["totals"]["n_scenes"] == 1 and f"grasps {man['totals']['n_grasps']}" in res.output
+    bad = CliRunner().invoke(app, ["data", "generate", "--out", str(out), "--split", "nope"])
+    assert bad.exit_code != 0 and "split" in bad.output
