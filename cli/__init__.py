@@ -12,6 +12,6 @@ app.add_typer(data.app, name="data", help="Generate and inspect the synthetic gr
 app.command("train")(train.train)
 app.add_typer(evaluate.app, name="eval", help="Validation metrics and robustness maps.")
 app.add_typer(bench.app, name="bench", help="Benchmarks (results go to bench/RESULTS.md).")
-app.command("replay")(replay.replay)
+app.add_typer(replay.app, name="replay", help="Simulated robot-cell episodes against a service (clients/replay/).")
 
 __all__ = ["app"]

@@ -1,9 +1,167 @@
-"""`equigq replay`."""
+"""`equigq replay`: simulated robot-cell episodes against the service (clients/replay/)."""
 from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
 
 import typer
 
+app = typer.Typer(no_args_is_help=True, add_completion=False,
+                  help="Simulated robot-cell episodes against a service: run, report, check, resend, figure.")
 
-def replay() -> None:
-    """Run simulated robot-cell episodes against a service."""
-    raise typer.Exit("not implemented yet (issue 7)")
+#: evaluator label -> model config name served (EQUIGQ_MODEL_NAME); the shipped weights of that
+#: config are used when they exist (model/weights/<name>.pt), else the service announces random init.
+EVALUATORS = {"equigqnet": "equigqnet", "early_fusion_c": "early_fusion_c", "pointnetgpd": "pointnetgpd",
+              "late_fusion": "graspgen"}
+
+
+def _planner(method: str, iterations: int | None, samples: int | None, seeds: int | None):
+    from clients.replay import PlannerConfig
+
+    cem = {k: v for k, v in (("iterations", iterations), ("samples", samples), ("seeds_per_crop", seeds))
+           if v is not None}
+    return PlannerConfig(method=method, cem=cem or None)
+
+
+@app.command("run")
+def run(
+    setting: str = typer.Option("both", help="isolated | cluttered | both"),
+    evaluator: list[str] = typer.Option(["equigqnet"], help=f"repeatable; one of {sorted(EVALUATORS)} "
+                                        "(ignored with --url: the server's model is evaluated)"),
+    planner: list[str] = typer.Option(["cem"], help="repeatable: cem | rank"),
+    url: Optional[str] = typer.Option(None, help="service to evaluate; default: start one per evaluator on a "
+                                      "free loopback port"),
+    weights: Optional[Path] = typer.Option(None, help="checkpoint for the local server (one evaluator)"),
+    objects: str = typer.Option("pybullet", help="object set: 'pybullet' or a folder of .obj/.stl meshes"),
+    n_objects: int = typer.Option(20, min=1, help="isolated: test objects"),
+    poses: int = typer.Option(5, min=1, help="isolated: random poses per object (one grasp each)"),
+    scenes: int = typer.Option(20, min=0, help="cluttered: scenes"),
+    objects_per_scene: int = typer.Option(5, min=1, help="cluttered: objects dropped per scene (paper: 5)"),
+    cem_iterations: Optional[int] = typer.Option(None, help="default: the server's (paper: 10)"),
+    cem_samples: Optional[int] = typer.Option(None, help="default: the server's (paper: 128)"),
+    cem_seeds: Optional[int] = typer.Option(None, help="seeds per crop (rank: candidates); default 256"),
+    seed: int = typer.Option(0, help="suite seed: which objects, poses and scenes"),
+    out: Path = typer.Option(Path("runs/replay"), help="logs go to OUT/<evaluator>/<planner>/; report to OUT"),
+    clouds: bool = typer.Option(True, help="store every cloud in the logs (resend then needs no re-render)"),
+    torch_threads: Optional[int] = typer.Option(None, help="EQUIGQ_TORCH_THREADS of the local server"),
+    server_nice: int = typer.Option(0, help="nice level of the local server process"),
+    api_key: Optional[str] = typer.Option(None, envvar="EQUIGQ_API_KEY", help="X-API-Key for --url"),
+) -> None:
+    """Run the isolated and/or cluttered suites; finished episodes (their log exists) are skipped,
+    so an interrupted run resumes. Writes OUT/report.md, OUT/report.json and OUT/episode.png."""
+    import contextlib
+    import time
+
+    from clients import GraspClient
+    from clients.replay import EpisodeConfig
+    from clients.replay.server import local_server
+    from clients.replay.suite import cluttered_episodes, isolated_episodes, run_suite
+
+    if setting not in ("isolated", "cluttered", "both"):
+        raise typer.BadParameter("expected isolated, cluttered or both", param_hint="--setting")
+    for e in evaluator:
+        if e not in EVALUATORS:
+            raise typer.BadParameter(f"unknown evaluator {e!r}; choose from {sorted(EVALUATORS)}",
+                                     param_hint="--evaluator")
+    episodes = []
+    if setting in ("isolated", "both"):
+        episodes += isolated_episodes(n_objects, poses, seed, objects)
+    if setting in ("cluttered", "both") and scenes:
+        episodes += cluttered_episodes(scenes, objects_per_scene, seed, objects)
+    for ev in (evaluator if url is None else [None]):
+        if url is None:
+            env = {"EQUIGQ_MODEL_NAME": EVALUATORS[ev], "EQUIGQ_WARMUP": "true"}
+            if weights is not None:
+                env["EQUIGQ_WEIGHTS"] = str(weights.resolve())
+            if torch_threads:
+                env["EQUIGQ_TORCH_THREADS"] = str(torch_threads)
+            ctx = local_server(env, nice=server_nice, log_dir=out / "server-logs")
+        else:
+            ctx = contextlib.nullcontext(type("S", (), {"url": url})())
+        with ctx as srv, GraspClient(srv.url, api_key=api_key) as client:
+            info = client.info()
+            label = ev or info.name
+            typer.echo(f"{label}: {srv.url} serves {info.name} (weights {info.weights_id}"
+                       f"{', RANDOM INIT' if info.random_init else ''})")
+            for method in planner:
+                pcfg = _planner(method, cem_iterations, cem_samples, cem_seeds)
+                folder = out / label / method
+                t0, n = time.perf_counter(), 0
+
+                def show(rec, label=label, method=method):
+                    a = rec["attempts"]
+                    typer.echo(f"  {label}/{method} {rec['episode']}: {rec['successes']}/{rec['n_attempts']} "
+                               f"ok, removed {rec['removed']}/{rec['initial_objects']}, end {rec['end']}, "
+                               f"plan {sum(x['time']['encode_s'] + x['time']['plan_s'] for x in a):.1f} s, "
+                               f"episode {rec['wall_s']['episode']:.1f} s")
+
+                for _ in run_suite(client, episodes, lambda kind: EpisodeConfig(kind, pcfg, store_clouds=clouds),
+                                   folder, on_episode=show, extra={"evaluator": label}):
+                    n += 1
+                typer.echo(f"  {label}/{method}: {n} episodes in {time.perf_counter() - t0:.0f} s")
+    _report(out)
+
+
+def _report(out: Path) -> None:
+    from clients.replay.figure import plot_attempt
+    from clients.replay.report import load_logs, to_markdown, write_report
+
+    logs = load_logs([out])
+    if not logs:
+        typer.echo(f"no logs under {out}")
+        return
+    rows = write_report(logs, out)
+    typer.echo(to_markdown(rows))
+    # A cluttered attempt with a grasp and a stored cloud, preferring a success: the README picture.
+    cands = [(lg, i) for lg in logs for i, a in enumerate(lg["attempts"])
+             if a.get("grasp") is not None and "points" in a["encode"]["request"]]
+    cands.sort(key=lambda c: (c[0]["kind"] != "cluttered", c[0]["attempts"][c[1]]["outcome"] != "success"))
+    if cands:
+        typer.echo(f"figure: {plot_attempt(cands[0][0], cands[0][1], out / 'episode.png')}")
+
+
+@app.command("report")
+def report(out: Path = typer.Argument(Path("runs/replay"), help="folder of logs (searched recursively)")) -> None:
+    """Rebuild OUT/report.md, report.json and episode.png from the logs."""
+    _report(out)
+
+
+@app.command("check")
+def check(logs: list[Path] = typer.Argument(..., help="log files or folders")) -> None:
+    """Replay logged episodes without a server: rebuild each scene, execute the logged grasps and
+    check that every cloud and outcome comes out the same. Exit code 1 on any difference."""
+    from clients.replay import replay_episode
+    from clients.replay.report import load_logs
+
+    bad = 0
+    for lg in load_logs(logs):
+        rows = replay_episode(lg, strict=False)
+        ok = all(r["cloud_match"] and r["logged"] == r["replayed"] and r.get("lifted_match", True) for r in rows)
+        bad += not ok
+        typer.echo(f"{lg['episode']}: {'same' if ok else 'DIFFERS'} "
+                   f"({', '.join(r['replayed'] for r in rows) or 'no attempts'})")
+    raise typer.Exit(1 if bad else 0)
+
+
+@app.command("resend")
+def resend(log: Path = typer.Argument(..., help="one log file"),
+           url: str = typer.Option(..., help="the other server"),
+           api_key: Optional[str] = typer.Option(None, envvar="EQUIGQ_API_KEY")) -> None:
+    """Send a logged episode's requests to another server and compare its best grasps with the
+    logged ones (the logged grasps are still executed, so every request sees the logged scene)."""
+    from clients import GraspClient
+    from clients.replay import load_log, resend_episode
+
+    with GraspClient(url, api_key=api_key) as c:
+        for r in resend_episode(load_log(log), c):
+            typer.echo("  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in r.items()))
+
+
+@app.command("figure")
+def figure(log: Path = typer.Argument(...), attempt: int = typer.Option(0),
+           out: Path = typer.Option(Path("episode.png"))) -> None:
+    """PNG of one attempt: cloud, crop centres, executed grasp."""
+    from clients.replay import load_log
+    from clients.replay.figure import plot_attempt
+
+    typer.echo(plot_attempt(load_log(log), attempt, out))

@@ -12,6 +12,7 @@
 #                    or on TORCH_INDEX_URL; the build stops rather than pull the CUDA one.
 #   TORCH_INDEX_URL  e.g. https://download.pytorch.org/whl/cpu, where it is reachable.
 #   PIP_INDEX_URL    PyPI or a mirror of it, for everything else.
+# Behind a TLS-intercepting proxy, copy its CA certificate to docker/certs/ (see docker/README.md).
 # See docker/README.md.
 
 ARG BASE_IMAGE=debian:bookworm-slim
@@ -26,15 +27,23 @@ ENV DEBIAN_FRONTEND=noninteractive PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CH
 RUN apt-get update \
  && apt-get install -y --no-install-recommends python3 python3-venv ca-certificates \
  && rm -rf /var/lib/apt/lists/*
+# Behind a TLS-intercepting proxy pip needs the proxy's CA: docker/certs/*.crt (if any) are trusted
+# here, in the build stage only; the runtime image makes no outbound TLS connections.
+COPY docker/certs/ /usr/local/share/ca-certificates/
+RUN update-ca-certificates >/dev/null
+ENV PIP_CERT=/etc/ssl/certs/ca-certificates.crt
 RUN python3 -m venv /opt/venv
 COPY ${WHEELS}/ /wheels/
 COPY docker/requirements.lock /src/docker/requirements.lock
-# torch first, on its own layer: the biggest download, and the step that must not go to PyPI.
+# torch first, on its own layer: the biggest download, and the step that must not go to PyPI. The
+# lock pins torch==2.13.0+cpu, a local version PyPI does not have: only the wheel in WHEELS or the
+# CPU index can satisfy it, so a CUDA build is never pulled in by accident.
 RUN set -eu; \
     if [ -n "${TORCH_INDEX_URL}" ]; then src="--extra-index-url ${TORCH_INDEX_URL}"; \
-    elif ls /wheels/torch-*+cpu-*.whl >/dev/null 2>&1; then src="--no-index"; \
+    elif ls /wheels/torch-*+cpu-*.whl >/dev/null 2>&1; then src=""; \
     else echo "no CPU torch wheel in ${WHEELS}/ and no TORCH_INDEX_URL: see docker/README.md" >&2; exit 1; fi; \
-    /opt/venv/bin/pip install --find-links /wheels $src -c /src/docker/requirements.lock torch
+    /opt/venv/bin/pip install --find-links /wheels $src -c /src/docker/requirements.lock torch; \
+    /opt/venv/bin/python -c "import torch, sys; sys.exit(torch.version.cuda is not None)"
 COPY pyproject.toml README.md /src/
 COPY model /src/model
 COPY planners /src/planners
