@@ -1,0 +1,128 @@
+"""The harness end to end: a real ``equigq serve`` process (shrunk real checkpoint), real PyBullet,
+the SDK in between. One short cluttered episode; its log replays to the same outcome without the
+server and re-sends to a server; the report and the figure are made from it."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from clients import GraspClient
+from clients.replay import EpisodeConfig, PlannerConfig, ReplayMismatch, load_log, replay_episode, resend_episode, \
+    run_episode, save_log
+from clients.replay.episode import OUTCOMES, cloud_digest
+from clients.replay.figure import plot_attempt
+from clients.replay.report import summarise, to_markdown
+from clients.replay.server import local_server
+from clients.replay.suite import cluttered_episodes, isolated_episodes
+from tests.service.helpers import ROOT, tiny_checkpoint
+
+#: Small CEM: the episode exercises the whole path in seconds on two shared cores.
+CEM = {"iterations": 2, "samples": 16, "seeds_per_crop": 32}
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    w = tiny_checkpoint(tmp_path_factory.getbasetemp() / "tiny-replay.pt")
+    with local_server({"EQUIGQ_WEIGHTS": str(w), "EQUIGQ_WARMUP": "false"},
+                      log_dir=tmp_path_factory.mktemp("server")) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def episode(server, tmp_path_factory):
+    spec = cluttered_episodes(1, objects_per_scene=3, seed=0)[0].make()
+    cfg = EpisodeConfig("cluttered", PlannerConfig("cem", CEM))
+    with GraspClient(server.url) as c:
+        log = run_episode(c, spec, cfg, episode_id="e2e", cluster="scene-0")
+    path = save_log(log, tmp_path_factory.mktemp("logs") / "e2e.msgpack")
+    return log, path
+
+
+def test_cluttered_episode_end_to_end(episode):
+    log, _ = episode
+    assert log["initial_objects"] >= 1 and log["attempts"], log["end"]
+    assert log["end"] in ("clear", "consecutive_failures", "no_grasp", "max_attempts", "nothing_visible")
+    assert log["server"]["name"] == "tiny-test" and not log["server"]["random_init"]
+    fails = 0
+    for a in log["attempts"]:
+        assert a["outcome"] in OUTCOMES
+        req = a["encode"]["request"]
+        # The logged request is the rendered cloud, with instance labels = spec object indices.
+        assert req["points"].dtype == np.float32 and req["points"].shape == (a["n_points"], 3)
+        assert cloud_digest(req["points"], req["labels"]) == a["cloud_sha256"]
+        assert set(np.unique(req["labels"])) <= set(range(log["initial_objects"]))
+        assert a["encode"]["response"]["crop_source"] == "labels"
+        assert len(a["encode"]["response"]["crops"]) == len(a["visible"])
+        pr = a["plan"]["request"]
+        assert pr["method"] == "cem" and pr["cem"] == CEM and pr["top_k"] == 1
+        if a["outcome"] != "no_grasp":
+            np.testing.assert_array_equal(a["grasp"], a["plan"]["response"]["grasps"][0]["matrix"])
+            assert a["time"]["sim_s"] > 0 and a["time"]["plan_s"] > 0
+        assert (a["outcome"] == "success") == bool(a["lifted"])
+        fails = 0 if a["outcome"] == "success" else fails + 1
+    if log["end"] == "consecutive_failures":
+        assert fails == 2
+    assert log["removed"] == sum(len(a["lifted"]) for a in log["attempts"]) <= log["initial_objects"]
+    assert log["successes"] == sum(a["outcome"] == "success" for a in log["attempts"])
+
+
+def test_recorded_episode_replays_to_the_same_outcome(episode):
+    log, path = episode
+    loaded = load_log(path)
+    rows = replay_episode(loaded)  # strict: raises on any difference
+    assert [r["replayed"] for r in rows] == [a["outcome"] for a in log["attempts"]]
+    assert all(r["cloud_match"] for r in rows)
+    # The check has teeth: a log claiming another outcome is caught.
+    first = next(a for a in loaded["attempts"] if a["grasp"] is not None)
+    first["outcome"] = "success" if first["outcome"] != "success" else "empty"
+    with pytest.raises(ReplayMismatch):
+        replay_episode(loaded)
+
+
+def test_replay_cli_check(episode):
+    _, path = episode
+    out = subprocess.run([sys.executable, "-c", "from cli import app; app()", "replay", "check", str(path)],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "e2e: same" in out.stdout
+
+
+def test_requests_resend_to_a_server(episode, server):
+    log, path = episode
+    with GraspClient(server.url) as c:
+        rows = resend_episode(load_log(path), c)
+    assert len(rows) == len(log["attempts"])
+    for r in rows:
+        # Same weights, same cloud, same CEM seed: the same best grasp.
+        if r["logged_grasps"]:
+            assert r["same"] and r["dt_m"] < 1e-5, r
+
+
+def test_report_and_figure(episode, tmp_path):
+    log, _ = episode
+    row = summarise([log], n_resamples=200)
+    assert row["attempts"] == log["n_attempts"] and row["setting"] == "cluttered"
+    assert row["dr"] == pytest.approx(log["removed"] / log["initial_objects"])
+    assert np.isnan(row["gsr_se"])  # one scene = one cluster: no SE
+    assert "| tiny-test | cem | cluttered |" in to_markdown([row])
+    i = next((i for i, a in enumerate(log["attempts"]) if a["grasp"] is not None), 0)
+    png = plot_attempt(log, i, tmp_path / "ep.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_suites_are_seeded_and_cover_objects_evenly():
+    a, b = isolated_episodes(4, 3, seed=5), isolated_episodes(4, 3, seed=5)
+    assert a == b and len(a) == 12 and len({e.cluster for e in a}) == 4
+    assert [e.cluster for e in a[:4]] == [e.cluster for e in a[4:8]]  # pose-major
+    assert a[0].make() == a[0].make()  # the dropped-and-settled scene is the same every time
+    assert cluttered_episodes(2, seed=1)[1].seed != cluttered_episodes(2, seed=2)[1].seed
+
+
+def test_harness_side_imports_no_torch():
+    code = ("import sys; import clients.replay.episode, clients.replay.suite, clients.replay.report, "
+            "clients.replay.figure, sim.scene, sim.trial, sim.clutter, sim.gripper, cli.replay; "
+            "sys.exit('torch' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", code], cwd=ROOT, timeout=120).returncode == 0
