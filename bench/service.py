@@ -3,10 +3,10 @@
 Starts ``equigq serve`` in a subprocess on a free loopback port (the real uvicorn stack), then,
 interleaving the three modes round by round so that drift on a shared machine hits them alike:
 
-* ``/score`` of ``n_poses`` poses (default 1,536 = one crop's CEM budget) over HTTP JSON, over
+* ``/score`` of ``poses`` poses (default 1,536 = one crop's CEM budget) over HTTP JSON, over
   HTTP msgpack (binary, the SDK default), and ``GraspEvaluator.score`` in this process on the
   same crops and poses;
-* ``/encode`` of an ``n_points`` cloud (default 20k: table + objects, crops found by clustering)
+* ``/encode`` of a ``points``-point cloud (default 20k: table + objects, crops found by clustering)
   over both transports, against ``find_crop_centers`` + ``GraspEvaluator.encode`` in process.
 
 Overhead = p50(HTTP wall time) / p50(in-process) - 1. The server also reports its own compute
@@ -95,9 +95,9 @@ def _start_server(host: str, port: int, env: dict[str, str], log: Path) -> subpr
         time.sleep(0.25)
 
 
-def main(*, n_poses: int = 1536, n_points: int = 20_000, repeats: int = 5, warmup: int = 1,
+def main(*, poses: int = 1536, points: int = 20_000, repeats: int = 5, warmup: int = 1,
          weights: str | None = None, config: str = "equigqnet", seed: int = 0, torch_threads: int | None = None,
-         host: str = "127.0.0.1", port: int = 0, json_out: str | None = None, quiet: bool = False) -> dict[str, Any]:
+         host: str = "127.0.0.1", port: int = 0, out: str | None = None, quiet: bool = False) -> dict[str, Any]:
     """Run the benchmark; returns (and optionally writes as JSON) every figure it prints."""
     import torch
 
@@ -109,11 +109,12 @@ def main(*, n_poses: int = 1536, n_points: int = 20_000, repeats: int = 5, warmu
     if torch_threads:
         torch.set_num_threads(torch_threads)
     rng = np.random.default_rng(seed)
-    points = _scene(n_points, rng)
+    n_poses, n_points = poses, points
+    cloud = _scene(n_points, rng)
 
     ev = GraspEvaluator.load(weights, config=None if weights else config, seed=seed)
-    cc = find_crop_centers(points, up=(0, 0, 1), crop_radius=ev.crop_radius)
-    enc = ev.encode(points, cc.centers)
+    cc = find_crop_centers(cloud, up=(0, 0, 1), crop_radius=ev.crop_radius)
+    enc = ev.encode(cloud, cc.centers)
     T = _top_down(n_poses, np.asarray(cc.centers[0], np.float64), rng)
     R, t = T[:, :3, :3].astype(np.float32), T[:, :3, 3].astype(np.float32)
 
@@ -136,9 +137,10 @@ def main(*, n_poses: int = 1536, n_points: int = 20_000, repeats: int = 5, warmu
     times: dict[str, list[float]] = {k: [] for k in (
         "score_inproc", "score_binary", "score_json", "encode_inproc", "encode_binary", "encode_json")}
     transport: dict[str, list[float]] = {"score_binary": [], "score_json": [], "encode_binary": [], "encode_json": []}
+    compute: dict[str, list[float]] = {k: [] for k in transport}  # server-side worker time per request
     try:
         with GraspClient(url, binary=True, max_retries=0) as cb, GraspClient(url, binary=False, max_retries=0) as cj:
-            sb, sj = cb.encode(points), cj.encode(points)
+            sb, sj = cb.encode(cloud), cj.encode(cloud)
             for r in range(warmup + repeats):
                 record = r >= warmup
                 t0 = time.perf_counter()
@@ -148,25 +150,27 @@ def main(*, n_poses: int = 1536, n_points: int = 20_000, repeats: int = 5, warmu
                     times["score_inproc"].append(1e3 * dt)
                 for name, c, s in (("score_binary", cb, sb), ("score_json", cj, sj)):
                     t0 = time.perf_counter()
-                    out = c.score(s, T)
+                    scored = c.score(s, T)
                     wall = 1e3 * (time.perf_counter() - t0)
                     if record:
                         times[name].append(wall)
-                        transport[name].append(wall - out.timings["compute_ms"])
+                        transport[name].append(wall - scored.timings["compute_ms"])
+                        compute[name].append(scored.timings["compute_ms"])
                 t0 = time.perf_counter()
-                cc2 = find_crop_centers(points, up=(0, 0, 1), crop_radius=ev.crop_radius)
-                ev.encode(points, cc2.centers)
+                cc2 = find_crop_centers(cloud, up=(0, 0, 1), crop_radius=ev.crop_radius)
+                ev.encode(cloud, cc2.centers)
                 dt = time.perf_counter() - t0
                 if record:
                     times["encode_inproc"].append(1e3 * dt)
                 for name, c in (("encode_binary", cb), ("encode_json", cj)):
                     t0 = time.perf_counter()
-                    s = c.encode(points)
+                    s = c.encode(cloud)
                     wall = 1e3 * (time.perf_counter() - t0)
                     c.delete_session(s)
                     if record:
                         times[name].append(wall)
                         transport[name].append(wall - s.timings["compute_ms"])
+                        compute[name].append(s.timings["compute_ms"])
                 say(f"round {r + 1}/{warmup + repeats}{'' if record else ' (warm-up)'} done")
     finally:
         proc.terminate()
@@ -185,15 +189,22 @@ def main(*, n_poses: int = 1536, n_points: int = 20_000, repeats: int = 5, warmu
             st["overhead_pct"] = 100.0 * (st["p50_ms"] / base["p50_ms"] - 1.0)
             st["transport_p50_ms"] = float(np.percentile(transport[name], 50))
             st["transport_p95_ms"] = float(np.percentile(transport[name], 95))
+            st["server_compute_p50_ms"] = float(np.percentile(compute[name], 50))
+            # robust on a noisy machine: what HTTP adds, relative to the work itself
+            st["transport_vs_compute_pct"] = 100.0 * st["transport_p50_ms"] / st["server_compute_p50_ms"]
             results["modes"][name] = st
-    say(f"\n{'mode':<16}{'p50 ms':>10}{'p95 ms':>10}{'overhead':>10}{'transport p50':>15}{'p95':>9}")
+    say(f"\n{'mode':<16}{'p50 ms':>10}{'p95 ms':>10}{'wall ovh':>10}{'transport p50':>15}{'p95':>9}"
+        f"{'server p50':>12}{'transport/compute':>19}")
     for name, st in results["modes"].items():
-        ov = f"{st['overhead_pct']:+.1f}%" if "overhead_pct" in st else ""
-        tp = f"{st['transport_p50_ms']:.1f} ms" if "transport_p50_ms" in st else ""
-        tp95 = f"{st['transport_p95_ms']:.1f}" if "transport_p95_ms" in st else ""
-        say(f"{name:<16}{st['p50_ms']:>10.1f}{st['p95_ms']:>10.1f}{ov:>10}{tp:>15}{tp95:>9}")
-    if json_out:
-        Path(json_out).write_text(json.dumps(results, indent=2))
+        if "overhead_pct" not in st:
+            say(f"{name:<16}{st['p50_ms']:>10.1f}{st['p95_ms']:>10.1f}")
+            continue
+        say(f"{name:<16}{st['p50_ms']:>10.1f}{st['p95_ms']:>10.1f}{st['overhead_pct']:>+9.1f}%"
+            f"{st['transport_p50_ms']:>12.1f} ms{st['transport_p95_ms']:>9.1f}{st['server_compute_p50_ms']:>12.1f}"
+            f"{st['transport_vs_compute_pct']:>18.2f}%")
+    if out:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(json.dumps(results, indent=2))
     return results
 
 
@@ -201,14 +212,14 @@ if __name__ == "__main__":
     import argparse
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--n-poses", type=int, default=1536)
-    p.add_argument("--n-points", type=int, default=20_000)
+    p.add_argument("--poses", type=int, default=1536)
+    p.add_argument("--points", type=int, default=20_000)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--warmup", type=int, default=1)
     p.add_argument("--weights", default=None)
     p.add_argument("--config", default="equigqnet")
     p.add_argument("--torch-threads", type=int, default=None)
-    p.add_argument("--json-out", default=None)
+    p.add_argument("--out", default=None, help="write the results as JSON")
     a = p.parse_args()
-    main(n_poses=a.n_poses, n_points=a.n_points, repeats=a.repeats, warmup=a.warmup, weights=a.weights,
-         config=a.config, torch_threads=a.torch_threads, json_out=a.json_out)
+    main(poses=a.poses, points=a.points, repeats=a.repeats, warmup=a.warmup, weights=a.weights,
+         config=a.config, torch_threads=a.torch_threads, out=a.out)

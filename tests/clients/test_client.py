@@ -132,3 +132,18 @@ def test_unauthorized_is_typed(tiny_weights):
                 c.info()
         with GraspClient("http://testserver", transport=tc._transport, api_key="right-key-1234") as c:
             assert c.info().auth is True
+
+
+def test_connection_errors_are_retried_then_raised():
+    from clients import ConnectionFailed
+    from tests.service.helpers import free_port
+
+    import time
+
+    url = f"http://127.0.0.1:{free_port()}"  # nothing listens there
+    t0 = time.perf_counter()
+    with GraspClient(url, max_retries=2, backoff_s=0.1) as c:
+        with pytest.raises(ConnectionFailed) as e:
+            c.health()
+    # two back-offs of at least half their nominal 0.1 s and 0.2 s happened before giving up
+    assert time.perf_counter() - t0 >= 0.15 and "3 attempt(s)" in str(e.value)
