@@ -1,0 +1,99 @@
+"""The training loop on a real (small) dataset folder: loss goes down, checkpoints reload to the
+same scores, a killed-and-resumed run equals an uninterrupted one, the lr follows the paper."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from model.config import get_config
+from model.evaluator import GraspEvaluator
+from model.train import TrainConfig, Trainer, grasp_loss, predict
+from sim.trainset import GraspTrainSet
+
+N_POINTS = 64  # k = 20 neighbours still fit; keeps the suite fast on two cores
+
+
+def _sources(toy_data, cache_dir, cfg, seed=0):
+    train = GraspTrainSet(toy_data, cfg.n_points, cfg.crop_radius, grasps_per_crop=16, crops_per_batch=4,
+                          seed=seed, cache_dir=cache_dir)
+    fixed = GraspTrainSet(toy_data, cfg.n_points, cfg.crop_radius, grasps_per_crop=64, crops_per_batch=4,
+                          augment=False, cache_dir=cache_dir)
+    return train, fixed
+
+
+def _loss(net, cfg, src) -> float:
+    p = predict(net, cfg, src)
+    return float(grasp_loss(torch.from_numpy(p["logits"]), torch.from_numpy(p["q_gt"]), torch.from_numpy(p["c_gt"]))[0])
+
+
+@pytest.mark.parametrize("name, epochs", [("equigqnet", 6), ("early_fusion_c", 4), ("pointnetgpd", 6),
+                                          ("graspgen", 6)])
+def test_tiny_training_run_reduces_the_loss(toy_data, cache_dir, tmp_path, name, epochs):
+    cfg = get_config(name, n_points=N_POINTS)
+    train, fixed = _sources(toy_data, cache_dir, cfg)
+    assert 150 <= train.n_grasps <= 600  # "a few hundred grasps"
+    tr = Trainer(cfg, TrainConfig(epochs=epochs, lr=1e-3, checkpoint_every_s=1e9), train, tmp_path / name,
+                 val_src=fixed, progress=False)
+    before = _loss(tr.net, cfg, fixed)
+    meta = tr.fit()
+    after = _loss(tr.net, cfg, fixed)
+    assert after < 0.8 * before, (before, after)
+    assert meta["seen_grasps"] == epochs * train.n_grasps  # every grasp once per epoch
+    assert len(meta["history"]) == epochs and meta["history"][-1]["val_loss"] == pytest.approx(after, rel=1e-5)
+    assert (tmp_path / name / "final.pt").exists() and (tmp_path / name / "log.jsonl").read_text()
+
+
+def test_checkpoint_reloads_to_identical_scores(toy_data, cache_dir, tmp_path):
+    cfg = get_config("equigqnet", n_points=N_POINTS)
+    train, fixed = _sources(toy_data, cache_dir, cfg)
+    tr = Trainer(cfg, TrainConfig(epochs=1), train, tmp_path, progress=False)
+    tr.fit()
+    live = GraspEvaluator(tr.net, cfg, "live")
+    loaded = GraspEvaluator.load(tmp_path / "final.pt")
+    assert loaded.config == cfg and not loaded.is_random_init
+    pts, ctr = fixed.object_cloud(0)
+    rows = fixed.objects[0].grasps
+    a = live.score(live.encode(pts, ctr[None]), fixed.R[rows], fixed.t[rows], crop=0)
+    b = loaded.score(loaded.encode(pts, ctr[None]), fixed.R[rows], fixed.t[rows], crop=0)
+    np.testing.assert_array_equal(a.logits, b.logits)
+    # the trainer's own batched path gives the served scores too (same crop, same net)
+    p = predict(loaded.net, cfg, fixed)
+    np.testing.assert_allclose(p["logits"][: len(rows)], a.logits, atol=1e-5)
+    ck = torch.load(tmp_path / "final.pt", weights_only=True)
+    assert set(ck) == {"config", "state_dict", "meta"}  # the shipped format: no optimizer state
+    assert "train" in torch.load(tmp_path / "last.pt", weights_only=True)
+
+
+def test_resumed_run_equals_uninterrupted_run(toy_data, cache_dir, tmp_path):
+    cfg = get_config("graspgen", n_points=N_POINTS)
+    train, _ = _sources(toy_data, cache_dir, cfg, seed=3)
+    tc = dict(lr=1e-3, seed=3, checkpoint_every_s=1e9)
+    full = Trainer(cfg, TrainConfig(epochs=2, **tc), train, tmp_path / "full", progress=False)
+    full.fit()
+    part = Trainer(cfg, TrainConfig(epochs=0.5, **tc), train, tmp_path / "part", progress=False)
+    part.fit()  # "killed" mid-epoch 0
+    rest = Trainer(cfg, TrainConfig(epochs=2, **tc), train, tmp_path / "part", progress=False)
+    rest.fit()
+    assert rest.step == full.step
+    for k, v in full.net.state_dict().items():
+        assert torch.equal(v, rest.net.state_dict()[k]), k
+    with pytest.raises(ValueError, match="seed"):
+        Trainer(cfg, TrainConfig(epochs=3, lr=1e-3, seed=4), train, tmp_path / "part", progress=False).fit()
+
+
+def test_lr_decays_by_0p95_every_fifth_of_an_epoch(toy_data, cache_dir, tmp_path):
+    cfg = get_config("graspgen", n_points=N_POINTS)
+    train, _ = _sources(toy_data, cache_dir, cfg)
+    tr = Trainer(cfg, TrainConfig(), train, tmp_path, progress=False)
+    assert tr.base_lr == 1e-4  # GraspGen's own lr (the paper's note); the others 1e-3
+    assert Trainer(get_config("equigqnet", n_points=N_POINTS), TrainConfig(), train, tmp_path,
+                   progress=False).base_lr == 1e-3
+    d = tr.decay_steps
+    assert d == max(1, round(0.2 * tr.steps_per_epoch))
+    assert tr.lr_at(0) == tr.lr_at(d - 1) == pytest.approx(1e-4)
+    assert tr.lr_at(d) == pytest.approx(0.95e-4)
+    assert tr.lr_at(5 * d) == pytest.approx(1e-4 * 0.95 ** 5)
+    assert tr.total_steps == 5 * tr.steps_per_epoch
+    opt = tr.opt.param_groups[0]
+    assert opt["weight_decay"] == 1e-2 and isinstance(tr.opt, torch.optim.AdamW)
