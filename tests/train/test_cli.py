@@ -1,0 +1,36 @@
+"""`equigq train` then `equigq eval` (table and map) end to end on the toy folder."""
+from __future__ import annotations
+
+import json
+
+import torch
+from typer.testing import CliRunner
+
+from cli import app
+
+
+def test_train_then_eval_table_and_map(toy_data, cache_dir, tmp_path, monkeypatch):
+    monkeypatch.setenv("EQUIGQ_CACHE", str(cache_dir))
+    run = tmp_path / "run"
+    r = CliRunner().invoke(app, ["train", "--config", "graspgen", "--data", str(toy_data), "--val", str(toy_data),
+                                 "--out", str(run), "--epochs", "1", "--n-points", "64", "--threads", "1",
+                                 "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert (run / "final.pt").exists() and (run / "last.pt").exists()
+    ck = torch.load(run / "final.pt", weights_only=True)
+    assert ck["config"]["n_points"] == 64 and ck["meta"]["epochs_done"] == 1.0
+    r = CliRunner().invoke(app, ["eval", "--weights", str(run / "final.pt"), "--data", str(toy_data),
+                                 "--json", str(tmp_path / "t.json")])
+    assert r.exit_code == 0, r.output
+    assert "AUROC" in r.output and "graspgen" in r.output
+    row = json.loads((tmp_path / "t.json").read_text())[0]
+    # the served path (GraspEvaluator) agrees with the trainer's last validation on the same folder
+    hist = ck["meta"]["history"][-1]
+    assert abs(row["auroc"] - hist["auroc"]) < 1e-6 and abs(row["acc"] - hist["acc"]) < 1e-6
+    png = tmp_path / "map.png"
+    r = CliRunner().invoke(app, ["eval", "map", "--weights", str(run / "final.pt"), "--out", str(png),
+                                 "--grid", "9", "--gt-grid", "3", "--trials", "1"])
+    assert r.exit_code == 0, r.output
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    side = json.loads(png.with_suffix(".json").read_text())
+    assert len(side["ground_truth"]) == 3 and len(side["predictions"]["graspgen"]) == 9

@@ -1,0 +1,66 @@
+"""The shard -> batch bridge: shared crops per object, the paper's augmentation bounds,
+deterministic batches, every grasp once per epoch, the on-disk cloud cache."""
+from __future__ import annotations
+
+import numpy as np
+
+from sim.trainset import GraspTrainSet, scene_cloud
+
+
+def _src(toy_data, cache_dir, **kw):
+    kw = {"grasps_per_crop": 16, "crops_per_batch": 4, "cache_dir": cache_dir, **kw}
+    return GraspTrainSet(toy_data, 64, 0.1, **kw)
+
+
+def test_every_grasp_once_per_epoch_and_groups_share_their_object(toy_data, cache_dir):
+    src = _src(toy_data, cache_dir, seed=1)
+    for epoch in (0, 1):
+        ids = np.concatenate([src.batch(epoch, i).grasp_id for i in range(src.n_batches())])
+        assert sorted(ids.tolist()) == list(range(len(src.q)))
+    b = src.batch(0, 0)
+    assert b.points.shape == (4, 64, 3) and len(b.crop_index) == len(b.R) == len(b.q)
+    for k in range(len(b.points)):
+        rows = b.grasp_id[b.crop_index == k]
+        assert 1 <= len(rows) <= 16
+        assert len({(int(src.scene_of[r]), int(src.instance_of[r])) for r in rows}) == 1  # one object per crop
+
+
+def test_augmentation_stays_within_the_paper_bounds(toy_data, cache_dir):
+    src = _src(toy_data, cache_dir, seed=2)
+    centroid = {(o.scene, o.instance): o.centroid for o in src.objects}
+    offsets = []
+    for i in range(src.n_batches()):
+        b = src.batch(0, i)
+        for j, r in enumerate(b.grasp_id):
+            # t_rel = t - (perturbed centre - Gaussian shift): the offset from the centroid is the noise
+            offsets.append(src.t[r] - b.t_rel[j] - centroid[(int(src.scene_of[r]), int(src.instance_of[r]))])
+    offsets = np.asarray(offsets)
+    assert np.abs(offsets).max() <= 0.02 + 5 * 0.005
+    assert offsets.std() > 0.005  # uniform 2 cm noise is really applied
+    a, b = src.batch(1, 0), src.batch(1, 0)
+    np.testing.assert_array_equal(a.points, b.points)  # (seed, epoch, batch) fixes the batch
+    assert not np.array_equal(src.batch(0, 0).grasp_id, src.batch(1, 0).grasp_id)  # reshuffled per epoch
+
+
+def test_validation_mode_is_deterministic_centroid_crops(toy_data, cache_dir):
+    src = _src(toy_data, cache_dir, augment=False, grasps_per_crop=1000)
+    assert src.n_batches() == -(-len(src.objects) // 4)
+    b0, b1 = src.batch(0, 0), src.batch(3, 0)
+    np.testing.assert_array_equal(b0.points, b1.points)
+    o = src.objects[0]
+    rows = b0.grasp_id[b0.crop_index == 0]
+    np.testing.assert_allclose(b0.t_rel[b0.crop_index == 0], src.t[rows] - o.centroid.astype(np.float32), atol=1e-6)
+
+
+def test_clouds_are_cached_and_identical_to_a_fresh_render(toy_data, cache_dir):
+    src = _src(toy_data, cache_dir)
+    s = next(iter(src.clouds))
+    cached = scene_cloud(src.specs[s], cache_dir)
+    fresh = scene_cloud(src.specs[s], None)
+    np.testing.assert_array_equal(cached[0], fresh[0])
+    np.testing.assert_array_equal(cached[1], fresh[1])
+    assert list((cache_dir / "clouds").glob("*.npz"))
+    d = src.describe()
+    assert d["n_grasps"] == src.n_grasps == len(src.q) and d["dropped_occluded"] == 0
+    sub = _src(toy_data, cache_dir, max_grasps=60)
+    assert 60 <= sub.n_grasps < src.n_grasps
