@@ -11,7 +11,7 @@ services:
         BASE_IMAGE: ${BASE_IMAGE:-debian:bookworm-slim}
         TORCH_INDEX_URL: ${TORCH_INDEX_URL:-}
     ports:
-      - "8000:8000"
+      - "${HOST_PORT:-8000}:8000"
     environment:
       # Every EQUIGQ_* setting (service/README.md) can be given here; unset ones keep the defaults.
       # Not set to "" here: an empty EQUIGQ_TORCH_THREADS fails validation (it must be an int).
