@@ -51,10 +51,14 @@ def plot_attempt(log: dict[str, Any], attempt: int = 0, path: str | Path = "epis
             colour = "tab:green" if att["outcome"] == "success" else "tab:red"
             for seg in gripper_lines(att["grasp"]):
                 ax.plot(*[seg[:, i] for i in dims], color=colour, lw=2.5)
-    lo, hi = pts.min(0), pts.max(0)
-    mid, span = (lo + hi) / 2, max(float((hi - lo).max()), 0.1) / 2 + 0.03
+    # Limits over the cloud and the hand, equal on every axis: a grasp drawn with squashed axes
+    # looks tilted when it is not.
+    ext = np.vstack([pts, *(gripper_lines(att["grasp"]) if att.get("grasp") is not None else [])])
+    lo, hi = ext.min(0), ext.max(0)
+    mid, span = (lo + hi) / 2, max(float((hi - lo).max()), 0.1) / 2 + 0.01
     ax3.set(xlim=(mid[0] - span, mid[0] + span), ylim=(mid[1] - span, mid[1] + span), zlim=(0, 2 * span),
             xlabel="x (m)", ylabel="y (m)", zlabel="z (m)")
+    ax3.set_box_aspect((1, 1, 1))
     ax3.view_init(elev=35, azim=-60)
     ax2.set(xlim=(mid[0] - span, mid[0] + span), ylim=(mid[1] - span, mid[1] + span), xlabel="x (m)",
             ylabel="y (m)", aspect="equal", title="from above")
