@@ -51,6 +51,7 @@ def run(
     so an interrupted run resumes. Writes OUT/report.md, OUT/report.json and OUT/episode.png."""
     import contextlib
     import time
+    from types import SimpleNamespace
 
     from clients import GraspClient
     from clients.replay import EpisodeConfig
@@ -77,7 +78,7 @@ def run(
                 env["EQUIGQ_TORCH_THREADS"] = str(torch_threads)
             ctx = local_server(env, nice=server_nice, log_dir=out / "server-logs")
         else:
-            ctx = contextlib.nullcontext(type("S", (), {"url": url})())
+            ctx = contextlib.nullcontext(SimpleNamespace(url=url))
         with ctx as srv, GraspClient(srv.url, api_key=api_key) as client:
             info = client.info()
             label = ev or info.name
