@@ -3,6 +3,7 @@ the SDK in between. One short cluttered episode; its log replays to the same out
 server and re-sends to a server; the report and the figure are made from it."""
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -126,3 +127,21 @@ def test_harness_side_imports_no_torch():
             "clients.replay.figure, sim.scene, sim.trial, sim.clutter, sim.gripper, cli.replay; "
             "sys.exit('torch' in sys.modules)")
     assert subprocess.run([sys.executable, "-c", code], cwd=ROOT, timeout=120).returncode == 0
+
+
+def test_replay_cli_run_against_url(server, tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-c", "from cli import app; app()", "replay", "run", "--url", server.url, "--setting",
+           "isolated", "--n-objects", "2", "--poses", "1", "--cem-iterations", "1", "--cem-samples", "8",
+           "--cem-seeds", "16", "--out", str(out)]
+    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    logs = sorted((out / "tiny-test" / "cem").glob("isolated-*.msgpack"))
+    assert len(logs) == 2
+    rows = json.loads((out / "report.json").read_text())["rows"]
+    assert [(r["evaluator"], r["planner"], r["setting"], r["episodes"], r["clusters"]) for r in rows] == \
+        [("tiny-test", "cem", "isolated", 2, 2)]
+    assert rows[0]["n_resamples"] == 20_000 and "| tiny-test | cem | isolated |" in (out / "report.md").read_text()
+    # A second run finds both logs and runs nothing again (resume).
+    res2 = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res2.returncode == 0 and "0/1 ok" not in res2.stdout and "1/1 ok" not in res2.stdout
