@@ -291,7 +291,7 @@ class PlanRequest(ObservationFields):
     crop: CropSel = Field(None, description="rank: crop for all or each candidate; default nearest")
     max_approach_deg: float = Field(45.0, ge=0, le=180, description="angle limit between approach axis and -up")
     top_k: int | None = Field(None, ge=1, le=20_000, description="grasps returned; default 5 (cem), all (rank)")
-    seed: int | None = Field(0, description="CEM seed (same seed + session -> same grasps)")
+    seed: int | None = Field(0, ge=0, description="planner seed (same seed + session -> same grasps); null = random")
     _R: np.ndarray | None = PrivateAttr(None)
     _t: np.ndarray | None = PrivateAttr(None)
 

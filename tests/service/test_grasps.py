@@ -170,6 +170,7 @@ def test_plan_inline_observation_creates_a_session(client, cloud):
         ({"method": "cem", "cem": {"iterations": 100, "samples": 4096}}, "cem"),
         ({"method": "cem", "max_approach_deg": -1}, "max_approach_deg"),
         ({"method": "cem", "top_k": 0}, "top_k"),
+        ({"method": "cem", "seed": -1}, "seed"),
         ({"method": "cem", "candidates": [np.eye(4).tolist()]}, "candidates"),
         ({"method": "rank", "candidates": [np.eye(4).tolist()], "crop": 7}, "crop"),
     ],
