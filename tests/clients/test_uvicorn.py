@@ -96,6 +96,9 @@ def test_auth_required_over_http(server_auth):
     r = httpx.post(url + "/encode", json={"points": [[0, 0, 0]]}, headers={"X-API-Key": "nope-nope-nope"})
     assert r.status_code == 401
     assert httpx.get(url + "/info", headers={"X-API-Key": "other-key-0002"}).status_code == 200
+    log = server_auth.output()
+    assert "API_KEYS" in log and "['***', '***']" in log  # settings printed at start-up, masked
+    assert KEY not in log and "other-key-0002" not in log
 
 
 def test_error_codes_over_http(server_auth, cloud):
