@@ -249,7 +249,8 @@ def check_mesh(path: str) -> str | None:
 def convex_decomposition(mesh_path: str) -> Path:
     """V-HACD pieces of a mesh as a multi-object .obj, cached by content hash (V-HACD is slow)."""
     import open3d as o3d
-    import pybullet
+
+    from sim.world import World
 
     data = Path(mesh_path).read_bytes()
     key = hashlib.sha256(data).hexdigest()[:16]
@@ -261,12 +262,9 @@ def convex_decomposition(mesh_path: str) -> Path:
     if not src.lower().endswith(".obj"):  # V-HACD reads .obj only
         src = str(out.with_suffix(".src.obj"))
         o3d.io.write_triangle_mesh(src, o3d.io.read_triangle_mesh(str(mesh_path)))
-    cid = pybullet.connect(pybullet.DIRECT)  # a private client: V-HACD needs no world
-    try:
-        tmp = out.with_suffix(f".{os.getpid()}.tmp.obj")
-        pybullet.vhacd(src, str(tmp), str(out.with_suffix(".log")), physicsClientId=cid)
-    finally:
-        pybullet.disconnect(cid)
+    tmp = out.with_suffix(f".{os.getpid()}.tmp.obj")
+    with World() as world:  # a private client: V-HACD needs no bodies
+        world.p.vhacd(src, str(tmp), str(out.with_suffix(".log")))
     if not tmp.exists() or tmp.stat().st_size == 0:
         raise ValueError(f"mesh_path: V-HACD produced nothing for {mesh_path}")
     os.replace(tmp, out)
