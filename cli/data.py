@@ -102,3 +102,20 @@ def _attach(folder: Path, res: dict) -> None:
     tmp = p.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(man, indent=1))
     os.replace(tmp, p)
+
+
+@app.command("show")
+def show_cmd(
+    folder: Annotated[Path, typer.Argument(help="dataset folder")],
+    scene: Annotated[int, typer.Option(help="scene index")] = 0,
+    out: Annotated[Path, typer.Option(help="PNG to write")] = Path("scene.png"),
+) -> None:
+    """Render a stored scene's cloud with its grasps coloured by robustness (PNG)."""
+    from sim.dataset import load_dataset
+    from sim.visualize import plot_scene
+
+    try:
+        counts = plot_scene(load_dataset(folder), scene, str(out))
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from e
+    typer.echo(f"{out}: {counts}")

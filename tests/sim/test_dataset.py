@@ -158,3 +158,16 @@ def test_generate_cli_end_to_end(tmp_path):
     assert man["totals"]["n_scenes"] == 1 and f"grasps {man['totals']['n_grasps']}" in res.output
     bad = CliRunner().invoke(app, ["data", "generate", "--out", str(out), "--split", "nope"])
     assert bad.exit_code != 0 and "split" in bad.output
+
+
+def test_plot_scene_draws_every_grasp(tiny, tmp_path):
+    from sim.dataset import scene_grasps
+    from sim.visualize import plot_scene
+
+    d = load_dataset(tiny)
+    counts = plot_scene(d, 0, str(tmp_path / "s.png"))
+    g = scene_grasps(d, 0)
+    assert counts["free"] + counts["colliding"] == len(g["scene"])
+    assert (tmp_path / "s.png").stat().st_size > 10_000
+    with pytest.raises(ValueError, match="scene"):
+        plot_scene(d, 99, str(tmp_path / "x.png"))
