@@ -85,7 +85,7 @@ def plan_on_worker(ev: Any, enc: Any, req: PlanRequest, up: np.ndarray) -> Any:
                            seeds_per_crop=p.seeds_per_crop, seed_noise_deg=p.seed_noise_deg)
         return plan_cem(ev, enc, up=up, params=params, max_approach_deg=req.max_approach_deg,
                         top_k=req.top_k or 5, seed=req.seed)
-    return rank_candidates(ev, enc, req._R, req._t, crop=req.crop, up=up, max_approach_deg=req.max_approach_deg,
+    return rank_candidates(ev, enc, req.candidate_rotations, req.candidate_translations, crop=req.crop, up=up, max_approach_deg=req.max_approach_deg,
                            top_k=req.top_k, seed=req.seed, n_per_crop=p.seeds_per_crop, noise_deg=p.seed_noise_deg)
 
 

@@ -39,8 +39,7 @@ class Metrics:
         self.evictions = Gauge("equigq_session_evictions", "sessions evicted by the byte budget so far", registry=r)
         self.expirations = Gauge("equigq_session_expirations", "sessions expired by the idle TTL so far", registry=r)
         self.queue_depth = Gauge("equigq_queue_depth", "jobs queued or running on the inference worker", registry=r)
-        self.rejected = Counter("equigq_rejected_total", "requests refused with 503 (queue full / timeout)",
-                                registry=r)
+        # 503s (queue full / waited too long) are equigq_requests_total{status="503"}
 
     def bind(self, store: Any, worker: Any) -> None:
         """Gauges read live state at scrape time (no bookkeeping on the hot path)."""

@@ -315,6 +315,15 @@ class PlanRequest(ObservationFields):
             raise ValueError("candidates: candidates/crop are for method 'rank'; CEM samples its own")
         return self
 
+    @property
+    def candidate_rotations(self) -> np.ndarray | None:
+        """(M, 3, 3) validated candidate rotations (rank), None when the seed sampler is to be used."""
+        return self._R
+
+    @property
+    def candidate_translations(self) -> np.ndarray | None:
+        return self._t
+
 
 class GraspPublic(_Schema):
     matrix: Matrix = Field(..., description="(4, 4) T_world_grasp, row-major, metres")

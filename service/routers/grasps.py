@@ -52,7 +52,7 @@ async def plan(request: Request, settings: SettingsDep, store: StoreDep, worker:
         if n > settings.max_cem_evaluations:
             raise InvalidInput(f"cem: {s.n_crops} crop(s) x (seeds_per_crop + iterations x samples) = {n} "
                                f"evaluations exceed the limit of {settings.max_cem_evaluations}", field="cem")
-    elif req._R is None and s.n_crops * req.cem.seeds_per_crop > settings.max_poses:
+    elif req.candidate_rotations is None and s.n_crops * req.cem.seeds_per_crop > settings.max_poses:
         raise InvalidInput(f"cem: {s.n_crops} crop(s) x seeds_per_crop exceed max_poses ({settings.max_poses})",
                            field="cem")
     check_crop(req.crop, s.n_crops)
