@@ -114,7 +114,7 @@ def to_markdown(rows: list[dict[str, Any]]) -> str:
             "plan s (mean / p95) | picks / sim h | weights |\n|---|---|---|---|---|---|---|---|---|---|---|\n")
     lines = []
     for r in sorted(rows, key=lambda r: (r["setting"], r["evaluator"], r["planner"])):
-        w = f"{r['weights_id']}" + (" (random init)" if r["random_init"] else "")
+        w = r["weights_id"] + (" (random init)" if r["random_init"] and "random" not in r["weights_id"] else "")
         lines.append(f"| {r['evaluator']} | {r['planner']} | {r['setting']} | {r['object_set']} | "
                      f"{r['episodes']} ({r['clusters']}) | {r['attempts']} | {_pct(r['gsr'], r['gsr_se'])} | "
                      f"{_pct(r.get('dr'), r.get('dr_se'))} | {r['plan_s_mean']:.2f} / {r['plan_s_p95']:.2f} | "
