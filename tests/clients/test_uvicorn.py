@@ -128,6 +128,29 @@ def test_error_codes_over_http(server_auth, cloud):
             c.encode([[0, 0, 0], [0.001, 0, 0]])
 
 
+def test_read_timeout_is_typed_and_not_retried(server_auth, cloud):
+    from clients import Timeout
+
+    h = {"X-API-Key": KEY}
+    with GraspClient(server_auth.url, api_key=KEY) as c:
+        s = c.encode(cloud, centers=[[0, 0, 0]])
+    before = _cem_plans_run(server_auth.url, h)
+    with GraspClient(server_auth.url, api_key=KEY, timeout=httpx.Timeout(0.05, connect=5.0), max_retries=3) as c:
+        with pytest.raises(Timeout):
+            c.plan(s, cem=SLOW_PLAN, top_k=1)
+    deadline = time.monotonic() + 60
+    while _depth(server_auth.url, h) > 0:  # the server finishes the abandoned plan
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    assert _cem_plans_run(server_auth.url, h) == before + 1  # ... and the client did not send it again
+
+
+def _cem_plans_run(url: str, headers: dict) -> float:
+    text = httpx.get(url + "/metrics", headers=headers).text
+    key = 'equigq_compute_seconds_count{kind="plan_cem"} '
+    return float(text.split(key)[1].split()[0]) if key in text else 0.0
+
+
 def test_micro_batching_under_concurrent_clients(server_auth, cloud):
     """Four clients, four sessions, sent while the worker is busy: one fused forward pass."""
     url, h = server_auth.url, {"X-API-Key": KEY}
