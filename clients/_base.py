@@ -123,7 +123,8 @@ class BaseGraspClient:
         if isinstance(err, dict) and "code" in err:
             cls = error_for(err.get("code"))
             raise cls(str(err.get("detail", "")), field=err.get("field"), status_code=response.status_code,
-                      request=response.request, response=response)
+                      request=response.request, response=response,
+                      request_id=response.headers.get("x-request-id"))
         raise ServerError(f"HTTP {response.status_code}: {response.text[:500]}", status_code=response.status_code,
                           request=response.request, response=response)
 

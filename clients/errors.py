@@ -19,7 +19,7 @@
                                  server may still be computing, a retry would double its load)
 
 Every error carries ``.request`` and ``.response`` (``httpx`` objects; ``response`` is None for
-transport errors).
+transport errors) and, for server answers, ``.request_id`` (the server's ``X-Request-ID``).
 """
 from __future__ import annotations
 
@@ -36,9 +36,10 @@ class EquiGQError(Exception):
     code = "internal_error"
 
     def __init__(self, detail: str, *, field: str | None = None, status_code: int | None = None,
-                 request: Any = None, response: Any = None) -> None:
-        super().__init__(detail)
+                 request: Any = None, response: Any = None, request_id: str | None = None) -> None:
+        super().__init__(f"{detail} [request {request_id}]" if request_id else detail)
         self.detail = detail
+        self.request_id = request_id
         self.field = field
         self.status_code = status_code
         self.request = request

@@ -17,7 +17,7 @@ from fastapi.openapi.utils import get_openapi
 from clients import wire
 from service.errors import install_handlers
 from service.jobs import warmup
-from service.metrics import Metrics, MetricsMiddleware
+from service.metrics import Metrics, MetricsMiddleware, RequestIdMiddleware
 from service.routers import api_router
 from service.routers.operations import RANDOM_INIT_WARNING, _version
 from service.schemas import EncodeRequest, PlanRequest, ScoreRequest
@@ -121,5 +121,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_handlers(app)
     app.include_router(api_router)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
+    app.add_middleware(RequestIdMiddleware)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     return app

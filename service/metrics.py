@@ -1,4 +1,5 @@
-"""Prometheus metrics, one registry per app (several apps live in one test process).
+"""Prometheus metrics, one registry per app (several apps live in one test process), and the
+request-id middleware that lets a robot cell's log line be matched with the server's.
 
 The request middleware is plain ASGI (no ``BaseHTTPMiddleware``: it would copy every body and
 add per-request tasks). Route labels use the path template (``/sessions/{session_id}``) so that
@@ -6,14 +7,16 @@ session ids never explode the label set.
 """
 from __future__ import annotations
 
+import re
 import time
+import uuid
 from typing import Any, Callable
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
 from service.worker import JobStats
 
-__all__ = ["Metrics", "MetricsMiddleware"]
+__all__ = ["Metrics", "MetricsMiddleware", "RequestIdMiddleware"]
 
 _LATENCY = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30)
 
@@ -89,3 +92,29 @@ class MetricsMiddleware:
             template = getattr(route, "path", None) or "unmatched"
             self.metrics.requests.labels(scope["method"], template, str(status["code"])).inc()
             self.metrics.latency.labels(template).observe(time.perf_counter() - start)
+
+
+_REQUEST_ID = re.compile(rb"^[A-Za-z0-9._-]{1,64}$")
+
+
+class RequestIdMiddleware:
+    """Echo the caller's ``X-Request-ID`` (if sane) or a fresh one on every response, and put it
+    in ``scope["state"]["request_id"]`` for logs."""
+
+    def __init__(self, app: Callable) -> None:
+        self.app = app
+
+    async def __call__(self, scope: dict, receive: Callable, send: Callable) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        given = dict(scope.get("headers", [])).get(b"x-request-id")
+        rid = given if given and _REQUEST_ID.match(given) else uuid.uuid4().hex.encode()
+        scope.setdefault("state", {})["request_id"] = rid.decode()
+
+        async def _send(message: dict) -> None:
+            if message["type"] == "http.response.start":
+                message["headers"] = [*message.get("headers", []), (b"x-request-id", rid)]
+            await send(message)
+
+        await self.app(scope, receive, _send)

@@ -147,3 +147,9 @@ def test_connection_errors_are_retried_then_raised():
             c.health()
     # two back-offs of at least half their nominal 0.1 s and 0.2 s happened before giving up
     assert time.perf_counter() - t0 >= 0.15 and "3 attempt(s)" in str(e.value)
+
+
+def test_errors_carry_the_request_id(sdk):
+    with pytest.raises(SessionNotFound) as e:
+        sdk.score("no-such-session", POSES)
+    assert e.value.request_id and e.value.request_id in str(e.value)

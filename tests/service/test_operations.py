@@ -78,3 +78,13 @@ def test_auth_on(auth_client):
 
 def test_auth_off_needs_no_key(client):
     assert client.get("/info").status_code == 200
+
+
+def test_request_id_is_echoed_or_generated(client):
+    r = client.get("/health", headers={"X-Request-ID": "cell-7.pick-0042"})
+    assert r.headers["x-request-id"] == "cell-7.pick-0042"
+    generated = client.get("/health").headers["x-request-id"]
+    assert len(generated) == 32 and generated != client.get("/health").headers["x-request-id"]
+    assert client.get("/health", headers={"X-Request-ID": "bad id\\n"}).headers["x-request-id"] != "bad id\\n"
+    r = client.post("/score", json={"session_id": "nope", "poses": [np.eye(4).tolist()]})
+    assert r.status_code == 404 and r.headers["x-request-id"]
