@@ -33,6 +33,7 @@ def run(
                                       "free loopback port"),
     weights: Optional[Path] = typer.Option(None, help="checkpoint for the local server (one evaluator)"),
     objects: str = typer.Option("pybullet", help="object set: 'pybullet' or a folder of .obj/.stl meshes"),
+    split: str = typer.Option("test", help="test | val | train | all (all: a mesh folder held out as a whole)"),
     n_objects: int = typer.Option(20, min=1, help="isolated: test objects"),
     poses: int = typer.Option(5, min=1, help="isolated: random poses per object (one grasp each)"),
     scenes: int = typer.Option(20, min=0, help="cluttered: scenes"),
@@ -58,6 +59,8 @@ def run(
     from clients.replay.server import local_server
     from clients.replay.suite import cluttered_episodes, isolated_episodes, run_suite
 
+    if split not in ("test", "val", "train", "all"):
+        raise typer.BadParameter("expected test, val, train or all", param_hint="--split")
     if setting not in ("isolated", "cluttered", "both"):
         raise typer.BadParameter("expected isolated, cluttered or both", param_hint="--setting")
     for e in evaluator:
@@ -66,9 +69,9 @@ def run(
                                      param_hint="--evaluator")
     episodes = []
     if setting in ("isolated", "both"):
-        episodes += isolated_episodes(n_objects, poses, seed, objects)
+        episodes += isolated_episodes(n_objects, poses, seed, objects, split)
     if setting in ("cluttered", "both") and scenes:
-        episodes += cluttered_episodes(scenes, objects_per_scene, seed, objects)
+        episodes += cluttered_episodes(scenes, objects_per_scene, seed, objects, split)
     for ev in (evaluator if url is None else [None]):
         if url is None:
             env = {"EQUIGQ_MODEL_NAME": EVALUATORS[ev], "EQUIGQ_WARMUP": "true"}

@@ -52,9 +52,10 @@ def _seed(*parts) -> int:
 
 
 def _test_ids(object_set: str, split: str) -> list[str]:
+    """Usable ids of ``split`` ("all": every split, e.g. a mesh folder kept only for evaluation)."""
     from sim.objects import load_object_set
 
-    ids = load_object_set(object_set).usable_ids(split)
+    ids = load_object_set(object_set).usable_ids(None if split == "all" else split)
     if not ids:
         raise ValueError(f"object set {object_set!r} has no usable {split!r} objects")
     return ids
