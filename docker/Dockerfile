@@ -44,7 +44,15 @@ RUN set -eu; \
     else echo "no CPU torch wheel in ${WHEELS}/ and no TORCH_INDEX_URL: see docker/README.md" >&2; exit 1; fi; \
     /opt/venv/bin/pip install --find-links /wheels $src -c /src/docker/requirements.lock torch; \
     /opt/venv/bin/python -c "import torch, sys; sys.exit(torch.version.cuda is not None)"
-COPY pyproject.toml README.md /src/
+# Dependencies before sources: editing the code then rebuilds only the last, small layer.
+# Every dependency pyproject.toml names except pybullet (~280 MB, used only by sim/, which the
+# service never imports), pinned by the lock file.
+COPY pyproject.toml /src/
+RUN set -eu; cd /src; \
+    /opt/venv/bin/python -c "import tomllib; print('\n'.join(d for d in tomllib.load(open('pyproject.toml','rb'))['project']['dependencies'] if not d.startswith('pybullet')))" > /tmp/requirements.txt; \
+    /opt/venv/bin/pip install --find-links /wheels -c docker/requirements.lock -r /tmp/requirements.txt; \
+    rm -rf /opt/venv/lib/python3.11/site-packages/torch/include
+COPY README.md /src/
 COPY model /src/model
 COPY planners /src/planners
 COPY service /src/service
@@ -52,22 +60,20 @@ COPY clients /src/clients
 COPY sim /src/sim
 COPY bench /src/bench
 COPY cli /src/cli
-# Every dependency pyproject.toml names except pybullet (~280 MB, used only by sim/, which the
-# service never imports), pinned by the lock file; then the project itself without dependencies.
 RUN set -eu; cd /src; \
-    /opt/venv/bin/python -c "import tomllib; print('\n'.join(d for d in tomllib.load(open('pyproject.toml','rb'))['project']['dependencies'] if not d.startswith('pybullet')))" > /tmp/requirements.txt; \
-    /opt/venv/bin/pip install --find-links /wheels -c docker/requirements.lock -r /tmp/requirements.txt; \
-    /opt/venv/bin/pip install --no-deps . ; \
-    find /opt/venv -name '__pycache__' -prune -exec rm -rf {} +; \
-    rm -rf /opt/venv/lib/python3.11/site-packages/torch/include
+    /opt/venv/bin/pip install --no-deps -c docker/requirements.lock . ; \
+    find /opt/venv -name '__pycache__' -prune -exec rm -rf {} +
 
 # ---- runtime: the venv plus the shared libraries open3d links ----------------------------------
 FROM ${BASE_IMAGE}
 ENV DEBIAN_FRONTEND=noninteractive
 # open3d links libGL/libEGL/libX11/libusb/libudev at import time; torch and open3d need libgomp.
+# Mesa's DRI drivers and the LLVM/Z3 they pull in (~160 MB) are loaded only when a GL context is
+# made, which the service never does (it renders nothing), so they are deleted in the same layer.
 RUN apt-get update \
  && apt-get install -y --no-install-recommends python3 libgomp1 libgl1 libegl1 libx11-6 libusb-1.0-0 libudev1 \
- && rm -rf /var/lib/apt/lists/*
+ && rm -rf /var/lib/apt/lists/* /usr/lib/x86_64-linux-gnu/dri /usr/lib/x86_64-linux-gnu/libLLVM-15.so* \
+           /usr/lib/x86_64-linux-gnu/libz3.so*
 COPY --from=build /opt/venv /opt/venv
 RUN useradd --system --uid 10001 --home-dir /home/equigq --create-home equigq
 USER equigq
