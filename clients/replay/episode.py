@@ -233,8 +233,9 @@ def run_episode(client: GraspClient, spec, cfg: EpisodeConfig, episode_id: str =
     finally:
         cell.close()
     removed = sum(len(a["lifted"]) for a in attempts)
+    episode_id = episode_id or f"{cfg.kind}-{spec.seed}"
     return {
-        "format": FORMAT, "episode": episode_id or f"{cfg.kind}-{spec.seed}", "cluster": cluster or episode_id,
+        "format": FORMAT, "episode": episode_id, "cluster": cluster or episode_id,
         "kind": cfg.kind, "seed": int(spec.seed), "spec": spec.to_dict(), "config": cfg.to_dict(),
         "server": {"url": client.base_url, "name": info.name, "weights_id": info.weights_id,
                    "random_init": info.random_init, "version": info.version},
