@@ -12,6 +12,7 @@ Modules, in data-flow order (each imports only those above it; none imports torc
 ``clutter``         helpers for the replay harness: isolated / cluttered scenes, remove lifted objects
 ``dataset``         sharded, resumable generation; ``load_dataset``, ``verify``, ``stats``, ``render_scene``
 ``agreement``       measures cheaper labelling rules against the full 25-trial protocol
+``visualize``       PNG of a stored scene: cloud + grasps coloured by robustness (``equigq data show``)
 ==================  =====================================================================
 
 Typical use (replay harness)::
