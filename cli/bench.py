@@ -20,8 +20,13 @@ def model(
     repeats: int = typer.Option(5, min=1),
     reencode_max_poses: int = typer.Option(64, min=1, help="re-encode at most this many poses, then scale per pose"),
     out: Optional[str] = typer.Option(None, help="write the full result as JSON"),
+    threads: Optional[int] = typer.Option(None, min=1, help="torch intra-op threads (default: torch's)"),
 ) -> None:
     """score (encode once, rotate features) vs score_reencode vs late fusion; FLOPs and GFLOP/s."""
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
     from bench.model import main
 
     precs = tuple(p.strip() for p in precision.split(","))

@@ -37,9 +37,10 @@ log = logging.getLogger(__name__)
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 #: floats of the largest intermediate per chunk (~128 MiB fp32): keeps 10,000-pose calls in memory.
 _CHUNK_FLOATS = 1 << 25
-#: grasps per chunk of the shared path: 8 x 1,024 x 512 activations (8 MiB bf16) stay in cache
-#: between the projection GEMM and the max pool (measured: 2-3x the throughput of 64-pose chunks).
-_SHARED_CHUNK = 8
+#: activations per chunk of the shared scoring path: for EquiGQNet 8 grasps x 1,024 points x 512
+#: (8 MiB bf16) stay in cache between the projection GEMM and the max pool (measured here: 2-3x
+#: the throughput of 64-grasp chunks); light late-fusion heads get thousands of grasps per chunk.
+_SHARED_CHUNK_FLOATS = 1 << 22
 
 
 @dataclass
@@ -220,7 +221,10 @@ class GraspEvaluator:
         n = self.n_points
         shared = self.config.shared_encoding and not reencode
         net, dt = self._scoring_net() if shared else (self.net, torch.float32)
-        per = _SHARED_CHUNK if shared else max(1, _CHUNK_FLOATS // (n * self.config.k * 64))
+        if shared:
+            per = max(1, _SHARED_CHUNK_FLOATS // getattr(net, "floats_per_grasp", 1024))
+        else:
+            per = max(1, _CHUNK_FLOATS // (n * self.config.k * 64))
         Rt, tt = self._tensor(R).to(dt), self._tensor(t - enc.centers[idx]).to(dt)
         it = torch.from_numpy(idx).to(self.device)
         pts = None if shared else self._tensor(enc.points)

@@ -34,6 +34,8 @@ class GraspQualityNet(nn.Module):
         self.d_late = self._pose_inputs(torch.eye(3)[None], torch.zeros(1, 3))[1].shape[-1]
         self.maf = MidLevelActionFusion(dims, self.d_action, cfg.maf_widths, cfg.proj_dim, cfg.leaky_slope)
         self.head = QualityHead(2 * cfg.proj_dim + self.d_late, cfg.head_widths, cfg.leaky_slope)
+        #: the largest activation per grasp on the shared path (the N x proj projection): sizes chunks
+        self.floats_per_grasp = cfg.n_points * cfg.proj_dim
 
     def _pose_inputs(self, R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Split the grasp pose into what enters before pooling (MAF, broadcast per point) and what
@@ -162,6 +164,7 @@ class GraspGenNet(nn.Module):
         d = cfg.pointnet_widths[-1]
         self.pose_mlp = nn.Sequential(nn.Linear(9, 128), nn.LeakyReLU(cfg.leaky_slope), nn.Linear(128, d))
         self.head = QualityHead(2 * d, cfg.head_widths, cfg.leaky_slope)
+        self.floats_per_grasp = 2 * d + sum(cfg.head_widths)
 
     def encode(self, points: torch.Tensor) -> list[torch.Tensor]:
         return [self.pointnet(points / self.cfg.crop_radius)]  # (K, D)
