@@ -46,13 +46,29 @@ def test_openapi_documents_both_transports_and_error_codes(client):
     assert ops == {"encode", "get_session", "delete_session", "score", "plan", "health", "ready", "info", "metrics"}
 
 
-def test_default_model_announces_random_init():
-    """No weights shipped yet -> a seeded random init, said loudly everywhere."""
+def test_default_model_serves_the_shipped_weights():
+    """No checkpoint configured -> the shipped default (model/weights/equigqnet.pt) when it exists,
+    never silently a random init."""
+    from model.evaluator import WEIGHTS_DIR
+
     with TestClient(create_app(small_settings(None))) as c:
         ready = c.get("/ready").json()
         info = c.get("/info").json()
+    assert info["name"] == "equigqnet"
+    if (WEIGHTS_DIR / "equigqnet.pt").exists():
+        assert ready["random_init"] is False and info["random_init"] is False
+        assert "random-init" not in ready["detail"] and len(info["weights_id"]) == 12
+    else:
+        assert ready["random_init"] is True and "random-init" in ready["detail"]
+
+
+def test_a_model_without_weights_announces_random_init():
+    """A config with no shipped checkpoint -> a seeded random init, said loudly everywhere."""
+    with TestClient(create_app(small_settings(None, model_name="h_rotmaf_dgcnn"))) as c:
+        ready = c.get("/ready").json()
+        info = c.get("/info").json()
     assert "random-init" in ready["detail"] and ready["random_init"] is True
-    assert info["random_init"] is True and "meaningless" in info["warning"] and info["name"] == "equigqnet"
+    assert info["random_init"] is True and "meaningless" in info["warning"] and info["name"] == "h_rotmaf_dgcnn"
 
 
 @pytest.fixture(scope="module")
