@@ -43,6 +43,11 @@ _CHUNK_FLOATS = 1 << 25
 _SHARED_CHUNK_FLOATS = 1 << 22
 
 
+def _encode_chunk(cfg: ModelConfig) -> int:
+    """Crops per encoder pass: bounds the (B, N, k, channels, 3) edge tensors to ~_CHUNK_FLOATS."""
+    return max(1, _CHUNK_FLOATS // (cfg.n_points * cfg.k * 64))
+
+
 @dataclass
 class EncodedCrops:
     """Per-crop cache produced by :meth:`GraspEvaluator.encode`."""
@@ -201,7 +206,7 @@ class GraspEvaluator:
         if self.config.shared_encoding:
             with torch.inference_mode():
                 x = self._tensor(crops)
-                per = max(1, _CHUNK_FLOATS // (self.n_points * self.config.k * 64))
+                per = _encode_chunk(self.config)
                 chunks = [self.net.encode(x[i : i + per]) for i in range(0, len(x), per)]
                 feats = [torch.cat([c[level] for c in chunks]).float() for level in range(len(chunks[0]))]
         return EncodedCrops(ctr, crops, n_raw, feats, self.name, time.perf_counter() - t0)
@@ -218,13 +223,9 @@ class GraspEvaluator:
 
     def _run(self, enc: EncodedCrops, R: np.ndarray, t: np.ndarray, idx: np.ndarray, reencode: bool) -> np.ndarray:
         """Logits (M, 2) for validated inputs, in chunks that bound memory."""
-        n = self.n_points
         shared = self.config.shared_encoding and not reencode
         net, dt = self._scoring_net() if shared else (self.net, torch.float32)
-        if shared:
-            per = max(1, _SHARED_CHUNK_FLOATS // getattr(net, "floats_per_grasp", 1024))
-        else:
-            per = max(1, _CHUNK_FLOATS // (n * self.config.k * 64))
+        per = max(1, _SHARED_CHUNK_FLOATS // net.floats_per_grasp) if shared else _encode_chunk(self.config)
         Rt, tt = self._tensor(R).to(dt), self._tensor(t - enc.centers[idx]).to(dt)
         it = torch.from_numpy(idx).to(self.device)
         pts = None if shared else self._tensor(enc.points)
