@@ -151,25 +151,43 @@ def _cem_plans_run(url: str, headers: dict) -> float:
     return float(text.split(key)[1].split()[0]) if key in text else 0.0
 
 
+def _slow_plan(url: str, session_id: str, api_key: str | None, iterations: int) -> threading.Thread:
+    def run():
+        with GraspClient(url, api_key=api_key, max_retries=0) as c:
+            c.plan(session_id, cem={**SLOW_PLAN, "iterations": iterations}, top_k=1)
+
+    t = threading.Thread(target=run)
+    t.start()
+    return t
+
+
 def test_micro_batching_under_concurrent_clients(server_auth, cloud):
-    """Four clients, four sessions, sent while the worker is busy: one fused forward pass."""
+    """Four clients, four sessions, sent while the worker is busy: one fused forward pass.
+
+    The worker is kept busy by a slow plan; on a fast machine it can finish before all four requests
+    are queued, so the attempt is repeated with a plan twice as long (the fusion must happen once the
+    four requests are queued together, which the depth gauge confirms).
+    """
     url, h = server_auth.url, {"X-API-Key": KEY}
     with GraspClient(url, api_key=KEY) as c:
         sessions = [c.encode(cloud + [0.1 * i, 0, 0], centers=[[0.1 * i, 0, 0]]) for i in range(4)]
         poses = [top_down_poses(np.random.default_rng(i), 3 + i, center=(0.1 * i, 0, 0)) for i in range(4)]
         alone = [c.score(s, p) for s, p in zip(sessions, poses)]
-        busy, _ = _slow_plan_in_thread(url, sessions[0].session_id, KEY)
+
+    async def clients():
+        cs = [AsyncGraspClient(url, api_key=KEY) for _ in range(4)]
+        try:
+            return await asyncio.gather(*(cl.score(s, p) for cl, s, p in zip(cs, sessions, poses)))
+        finally:
+            await asyncio.gather(*(cl.aclose() for cl in cs))
+
+    for attempt in range(4):
+        busy = _slow_plan(url, sessions[0].session_id, KEY, iterations=10 * 2**attempt)
         _wait_busy(url, h)
-
-        async def clients():
-            cs = [AsyncGraspClient(url, api_key=KEY) for _ in range(4)]
-            try:
-                return await asyncio.gather(*(cl.score(s, p) for cl, s, p in zip(cs, sessions, poses)))
-            finally:
-                await asyncio.gather(*(cl.aclose() for cl in cs))
-
         fused = asyncio.run(clients())
         busy.join()
+        if all(f.timings["batch_requests"] == 4 for f in fused):
+            break
     for f, a, p in zip(fused, alone, poses):
         assert f.timings["batch_requests"] == 4 and f.timings["batch_poses"] == sum(len(x) for x in poses)
         np.testing.assert_allclose(f.score, a.score, atol=1e-5)
