@@ -17,7 +17,9 @@ from tests.service.helpers import blob, top_down_poses, uvicorn_server
 KEY = "e2e-secret-key-1"
 POSES = top_down_poses(np.random.default_rng(3), 5, spread=0.02)
 #: A plan long enough (seconds on two CPU cores) to keep the single worker busy while other requests queue.
-SLOW_PLAN = {"iterations": 10, "samples": 1024, "seeds_per_crop": 1024}
+# Long enough (about 1-3 s with the tiny weights on 2 cores) that a request sent after _wait_busy
+# reliably finds the worker still busy; 10 x 1024 took only 0.1-0.2 s and raced on a fast CI host.
+SLOW_PLAN = {"iterations": 40, "samples": 4096, "seeds_per_crop": 1024}
 
 
 def _depth(url: str, headers: dict | None = None) -> float:
@@ -165,7 +167,7 @@ def test_micro_batching_under_concurrent_clients(server_auth, cloud):
     """Four clients, four sessions, sent while the worker is busy: one fused forward pass.
 
     The worker is kept busy by a slow plan; on a fast machine it can finish before all four requests
-    are queued, so the attempt is repeated with a plan twice as long (the fusion must happen once the
+    are queued, so the attempt is repeated with a longer plan (the fusion must happen once the
     four requests are queued together, which the depth gauge confirms).
     """
     url, h = server_auth.url, {"X-API-Key": KEY}
@@ -181,8 +183,8 @@ def test_micro_batching_under_concurrent_clients(server_auth, cloud):
         finally:
             await asyncio.gather(*(cl.aclose() for cl in cs))
 
-    for attempt in range(4):
-        busy = _slow_plan(url, sessions[0].session_id, KEY, iterations=10 * 2**attempt)
+    for iterations in (25, 50, 100):
+        busy = _slow_plan(url, sessions[0].session_id, KEY, iterations=iterations)
         _wait_busy(url, h)
         fused = asyncio.run(clients())
         busy.join()
