@@ -51,10 +51,38 @@ def evaluate_checkpoint(weights: Path, data: Path, device: str = "cpu", progress
         c.append(res.collision)
         qg.append(src.q[rows])
         cg.append(src.c[rows])
-    m = table_iii(np.concatenate(q), np.concatenate(qg), np.concatenate(c), np.concatenate(cg))
+    q, qg, c, cg = (np.concatenate(a) for a in (q, qg, c, cg))
+    m = table_iii(q, qg, c, cg)
+    m.update(supplementary_metrics(q, qg, c, cg))
     m.update(model=ev.name, weights=str(weights), weights_id=ev.weights_id, data=str(data),
              dropped_occluded=src.dropped, seconds=round(time.perf_counter() - t0, 1))
     return m
+
+
+def supplementary_metrics(q: np.ndarray, q_gt: np.ndarray, c: np.ndarray, c_gt: np.ndarray) -> dict:
+    """Not in the paper's Table III. About two thirds of the candidates collide, and a model that
+    only learns "collides -> q = 0" already ranks well overall, so two harder views are added:
+    ``*_free``: AP / AUROC of q on the collision-free grasps only (is this grasp robust?), and
+    ``auroc_score``: AUROC of the planners' ranking score q(1-c) on all grasps."""
+    from model.metrics import average_precision, binarize, roc_auc
+
+    y, free = binarize(q_gt), c_gt < 0.5
+    ok = 0 < y[free].sum() < free.sum()  # both classes present
+    return {"n_free": int(free.sum()),
+            "ap_free": average_precision(y[free], q[free]) if ok else float("nan"),
+            "auroc_free": roc_auc(y[free], q[free]) if ok else float("nan"),
+            "auroc_score": roc_auc(y, q * (1 - c))}
+
+
+def format_supplementary(rows: list[dict]) -> str:
+    def pct(x):
+        return "   n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:6.2f}"
+
+    head = f"{'Method':<16} {'AP free(%)':>10} {'AUROC free(%)':>13} {'AUROC q(1-c)(%)':>15} {'n free':>7}"
+    lines = [head, "-" * len(head)]
+    lines += [f"{r['model']:<16} {pct(r['ap_free']):>10} {pct(r['auroc_free']):>13} {pct(r['auroc_score']):>15} "
+              f"{r['n_free']:>7}" for r in rows if "auroc_free" in r]
+    return "\n".join(lines)
 
 
 def format_table(rows: list[dict], paper: bool = True) -> str:
@@ -87,6 +115,8 @@ def _table(weights: list[Path], data: Path, json_out: Path | None, device: str) 
         except ValueError as e:
             raise typer.BadParameter(str(e)) from e
     typer.echo(format_table(rows))
+    typer.echo("\nsupplementary: q on collision-free grasps only; the planners' score q(1-c) on all grasps")
+    typer.echo(format_supplementary(rows))
     if json_out is not None:
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(rows, indent=1))

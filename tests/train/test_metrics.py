@@ -62,3 +62,20 @@ def test_single_class_is_undefined_and_bad_input_is_refused():
         roc_auc([0, 1], [0.5])
     with pytest.raises(ValueError, match="NaN"):
         accuracy([0, 1], [0.5, float("nan")])
+
+
+def test_supplementary_metrics_hand_computed():
+    from cli.evaluate import supplementary_metrics
+
+    q_gt = np.array([1.0, 0.0, 0.6, 0.0, 0.0])
+    c_gt = np.array([0, 0, 0, 1, 1])
+    q = np.array([0.3, 0.4, 0.9, 0.95, 0.2])
+    c = np.array([0.1, 0.1, 0.2, 0.9, 0.5])
+    m = supplementary_metrics(q, q_gt, c, c_gt)
+    assert m["n_free"] == 3
+    # collision-free: positives q = 0.3, 0.9; negative 0.4 -> 1 of 2 pairs ordered
+    assert m["auroc_free"] == 0.5
+    # q(1-c) = .27, .36, .72, .095, .1: positives .27, .72 against .36, .095, .1 -> 5 of 6 pairs
+    assert abs(m["auroc_score"] - 5 / 6) < 1e-12
+    # AP on the free subset: ranks .9 (pos), .4 (neg), .3 (pos) -> (1 + 2/3) / 2
+    assert abs(m["ap_free"] - (1 + 2 / 3) / 2) < 1e-12
