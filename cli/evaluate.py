@@ -186,6 +186,19 @@ def ground_truth_map(spec, positions: np.ndarray, R: np.ndarray, n_trials: int, 
         world.close()
 
 
+def _cached_ground_truth(path: Path, key: dict) -> np.ndarray | None:
+    """The simulated grid of an earlier run with the same object, pose, grid and trials (the
+    simulation is seeded, so it would come out the same; it is the slow part of the map)."""
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if old.get("ground_truth") is None or any(old.get(k) != v for k, v in key.items()):
+        return None
+    typer.echo(f"ground truth reused from {path}")
+    return np.asarray(old["ground_truth"], np.float64)
+
+
 @app.command("map")
 def robustness_map(
     weights: list[Path] = _W,
@@ -232,9 +245,13 @@ def robustness_map(
         res = ev.score(ev.encode(pts, centroid[None].astype(np.float32)), np.repeat(R[None], len(P), 0), P, crop=0)
         panels.append((ev.name, res.quality.reshape(grid, grid)))
     gt = None
+    key = {"object_id": oid, "scene_seed": scene_seed, "yaw_deg": yaw_deg, "height": height, "extent": extent,
+           "gt_grid": gt_grid, "gt_trials": trials, "seed": seed}
     if not no_gt:
-        Pg = map_grid(centroid, extent, gt_grid, height)
-        gt = ground_truth_map(spec, Pg, R, trials, seed).reshape(gt_grid, gt_grid)
+        gt = _cached_ground_truth(out.with_suffix(".json"), key)
+        if gt is None:
+            Pg = map_grid(centroid, extent, gt_grid, height)
+            gt = ground_truth_map(spec, Pg, R, trials, seed).reshape(gt_grid, gt_grid)
     ncol = 1 + (gt is not None) + len(panels)
     fig, axes = plt.subplots(1, ncol, figsize=(2.6 * ncol, 2.9), squeeze=False)
     axes = axes[0]
@@ -262,8 +279,7 @@ def robustness_map(
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120, bbox_inches="tight")
     plt.close(fig)
-    side = {"object_id": oid, "scene_seed": scene_seed, "yaw_deg": yaw_deg, "height": height, "extent": extent,
-            "centroid": centroid.tolist(), "predictions": {n: m.round(4).tolist() for n, m in panels},
-            "ground_truth": gt.round(4).tolist() if gt is not None else None, "gt_trials": trials}
+    side = {**key, "centroid": centroid.tolist(), "predictions": {n: m.round(4).tolist() for n, m in panels},
+            "ground_truth": gt.round(4).tolist() if gt is not None else None}
     out.with_suffix(".json").write_text(json.dumps(side))
     typer.echo(f"wrote {out}" + ("" if gt is not None else " (predictions only: --no-gt)"))

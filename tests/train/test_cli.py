@@ -34,3 +34,11 @@ def test_train_then_eval_table_and_map(toy_data, cache_dir, tmp_path, monkeypatc
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     side = json.loads(png.with_suffix(".json").read_text())
     assert len(side["ground_truth"]) == 3 and len(side["predictions"]["graspgen"]) == 9
+    # a second map of the same grasp grid reuses the simulated ground truth; other trials do not
+    r = CliRunner().invoke(app, ["eval", "map", "--weights", str(run / "final.pt"), "--out", str(png),
+                                 "--grid", "9", "--gt-grid", "3", "--trials", "1"])
+    assert r.exit_code == 0 and "ground truth reused" in r.output, r.output
+    assert json.loads(png.with_suffix(".json").read_text())["ground_truth"] == side["ground_truth"]
+    r = CliRunner().invoke(app, ["eval", "map", "--weights", str(run / "final.pt"), "--out", str(png),
+                                 "--grid", "9", "--gt-grid", "3", "--trials", "2"])
+    assert r.exit_code == 0 and "ground truth reused" not in r.output, r.output
