@@ -59,6 +59,10 @@ def evaluate_checkpoint(weights: Path, data: Path, device: str = "cpu", progress
     return m
 
 
+def _pct(x) -> str:
+    return "   n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:6.2f}"
+
+
 def supplementary_metrics(q: np.ndarray, q_gt: np.ndarray, c: np.ndarray, c_gt: np.ndarray) -> dict:
     """Not in the paper's Table III. About two thirds of the candidates collide, and a model that
     only learns "collides -> q = 0" already ranks well overall, so two harder views are added:
@@ -75,26 +79,20 @@ def supplementary_metrics(q: np.ndarray, q_gt: np.ndarray, c: np.ndarray, c_gt: 
 
 
 def format_supplementary(rows: list[dict]) -> str:
-    def pct(x):
-        return "   n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:6.2f}"
-
     head = f"{'Method':<16} {'AP free(%)':>10} {'AUROC free(%)':>13} {'AUROC q(1-c)(%)':>15} {'n free':>7}"
     lines = [head, "-" * len(head)]
-    lines += [f"{r['model']:<16} {pct(r['ap_free']):>10} {pct(r['auroc_free']):>13} {pct(r['auroc_score']):>15} "
+    lines += [f"{r['model']:<16} {_pct(r['ap_free']):>10} {_pct(r['auroc_free']):>13} {_pct(r['auroc_score']):>15} "
               f"{r['n_free']:>7}" for r in rows if "auroc_free" in r]
     return "\n".join(lines)
 
 
 def format_table(rows: list[dict], paper: bool = True) -> str:
-    def pct(x):
-        return "   n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:6.2f}"
-
     head = f"{'Method':<16} {'Acc.(%)':>8} {'AP(%)':>8} {'AUROC(%)':>9} {'CollAcc(%)':>11} {'n':>7}"
     if paper:
         head += "   paper Acc/AP/AUROC"
     lines = [head, "-" * len(head)]
     for r in rows:
-        line = f"{r['model']:<16} {pct(r['acc']):>8} {pct(r['ap']):>8} {pct(r['auroc']):>9} {pct(r['coll_acc']):>11} {r['n']:>7}"
+        line = f"{r['model']:<16} {_pct(r['acc']):>8} {_pct(r['ap']):>8} {_pct(r['auroc']):>9} {_pct(r['coll_acc']):>11} {r['n']:>7}"
         if paper and r["model"] in PAPER:
             line += "   " + " / ".join(f"{v:.2f}" for v in PAPER[r["model"]])
         lines.append(line)

@@ -16,9 +16,8 @@ from tests.service.helpers import blob, top_down_poses, uvicorn_server
 
 KEY = "e2e-secret-key-1"
 POSES = top_down_poses(np.random.default_rng(3), 5, spread=0.02)
-#: A plan long enough (seconds on two CPU cores) to keep the single worker busy while other requests queue.
-# Long enough (about 1-3 s with the tiny weights on 2 cores) that a request sent after _wait_busy
-# reliably finds the worker still busy; 10 x 1024 took only 0.1-0.2 s and raced on a fast CI host.
+#: A plan that keeps the single worker busy while other requests queue: about 1.3 s with the tiny
+#: weights on 2 cores (10 x 1024, 0.1-0.2 s, raced on a fast CI host).
 SLOW_PLAN = {"iterations": 40, "samples": 4096, "seeds_per_crop": 1024}
 
 
@@ -34,12 +33,13 @@ def _wait_busy(url: str, headers: dict | None = None, timeout: float = 20.0) -> 
         time.sleep(0.01)
 
 
-def _slow_plan_in_thread(url: str, session_id: str, api_key: str | None = None) -> tuple[threading.Thread, dict]:
+def _slow_plan_in_thread(url: str, session_id: str, api_key: str | None = None,
+                         iterations: int = SLOW_PLAN["iterations"]) -> tuple[threading.Thread, dict]:
     result: dict = {}
 
     def run():
         with GraspClient(url, api_key=api_key, max_retries=0) as c:
-            result["plan"] = c.plan(session_id, cem=SLOW_PLAN, top_k=1)
+            result["plan"] = c.plan(session_id, cem={**SLOW_PLAN, "iterations": iterations}, top_k=1)
 
     t = threading.Thread(target=run)
     t.start()
@@ -153,22 +153,11 @@ def _cem_plans_run(url: str, headers: dict) -> float:
     return float(text.split(key)[1].split()[0]) if key in text else 0.0
 
 
-def _slow_plan(url: str, session_id: str, api_key: str | None, iterations: int) -> threading.Thread:
-    def run():
-        with GraspClient(url, api_key=api_key, max_retries=0) as c:
-            c.plan(session_id, cem={**SLOW_PLAN, "iterations": iterations}, top_k=1)
-
-    t = threading.Thread(target=run)
-    t.start()
-    return t
-
-
 def test_micro_batching_under_concurrent_clients(server_auth, cloud):
     """Four clients, four sessions, sent while the worker is busy: one fused forward pass.
 
     The worker is kept busy by a slow plan; on a fast machine it can finish before all four requests
-    are queued, so the attempt is repeated with a longer plan (the fusion must happen once the
-    four requests are queued together, which the depth gauge confirms).
+    are queued, so the attempt is repeated with a longer plan; one attempt must fuse all four.
     """
     url, h = server_auth.url, {"X-API-Key": KEY}
     with GraspClient(url, api_key=KEY) as c:
@@ -184,7 +173,7 @@ def test_micro_batching_under_concurrent_clients(server_auth, cloud):
             await asyncio.gather(*(cl.aclose() for cl in cs))
 
     for iterations in (25, 50, 100):
-        busy = _slow_plan(url, sessions[0].session_id, KEY, iterations=iterations)
+        busy, _ = _slow_plan_in_thread(url, sessions[0].session_id, KEY, iterations=iterations)
         _wait_busy(url, h)
         fused = asyncio.run(clients())
         busy.join()
