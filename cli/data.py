@@ -92,6 +92,31 @@ def agreement_cmd(
     typer.echo(json.dumps(res, indent=1))
 
 
+@app.command("freeze-agreement")
+def freeze_agreement_cmd(
+    out: Annotated[Path, typer.Option(help="JSON file to write (outcomes go next to it as .npz)")],
+    scenes: Annotated[int, typer.Option(help="cluttered held-out scenes to sample from")] = 6,
+    max_grasps: Annotated[int, typer.Option(help="collision-free grasps to label both ways")] = 400,
+    trials: Annotated[int, typer.Option(help="perturbation draws per grasp (shared by both labels)")] = 10,
+    split: Annotated[str, typer.Option(help="object split of the held-out scenes")] = "test",
+    seed: Annotated[int, typer.Option(help="scene seed base")] = 23456,
+) -> None:
+    """Measure the far-object freeze of the trials (sim/trial.py) against all-dynamic trials, same draws."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from sim.agreement import measure_freeze_agreement
+
+    if max_grasps < 1 or trials < 1 or scenes < 1:
+        raise typer.BadParameter("scenes, max-grasps and trials must be >= 1")
+    with tqdm(total=max_grasps, unit="grasp", desc="freeze vs dynamic") as bar:
+        res = measure_freeze_agreement(split=split, n_scenes=scenes, seed=seed, max_grasps=max_grasps,
+                                       n_trials=trials, progress=lambda i, n: bar.update(i - bar.n))
+    np.savez_compressed(out.with_suffix(".npz"), frozen=res.pop("outcomes_frozen"), dynamic=res.pop("outcomes_dynamic"))
+    out.write_text(json.dumps(res, indent=1))
+    typer.echo(json.dumps(res, indent=1))
+
+
 def _attach(folder: Path, res: dict) -> None:
     """Record an agreement result in a dataset manifest (do not run while that folder is generating)."""
     import os

@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import json
 import time
+from contextlib import contextmanager
 
 import numpy as np
 
-__all__ = ["trial_outcomes", "measure_agreement", "summarise"]
+__all__ = ["trial_outcomes", "measure_agreement", "summarise", "all_dynamic", "far_bodies", "compare_freeze",
+           "measure_freeze_agreement"]
 
 
 def trial_outcomes(scene, gripper, pose, target: int, rng: np.random.Generator, state: int, n: int = 25) -> np.ndarray:
@@ -77,6 +79,104 @@ def measure_agreement(split: str = "test", n_scenes: int = 4, seed: int = 12345,
     out = np.stack(rows) if rows else np.zeros((0, 25), dtype=bool)
     return {"split": split, "scenes": si + 1, "seconds": round(time.time() - t0, 1), "outcomes": out,
             "rules": [summarise(out, k, n) for k, n in ((5, 25), (0, 10), (5, 10), (3, 25))]}
+
+
+@contextmanager
+def all_dynamic():
+    """Within the block, ``label_grasp`` makes no body static (the reference for the far-object freeze).
+
+    It sets ``sim.trial.FREEZE_DISTANCE`` to infinity rather than taking an argument so that the
+    label code, and the hash every shard records (``sim.dataset.LABEL_CODE``), stays the code that
+    labelled the shards."""
+    import sim.trial as trial
+
+    old = trial.FREEZE_DISTANCE
+    trial.FREEZE_DISTANCE = float("inf")
+    try:
+        yield
+    finally:
+        trial.FREEZE_DISTANCE = old
+
+
+def far_bodies(scene, pose, target: int) -> int:
+    """How many bodies ``label_grasp`` makes static for a grasp at ``pose`` (AABB gap > FREEZE_DISTANCE)."""
+    from sim.trial import FREEZE_DISTANCE
+
+    n = 0
+    for i, b in enumerate(scene.bodies):
+        lo, hi = b.aabb()
+        gap = np.maximum(np.maximum(lo - pose.t, pose.t - hi), 0.0)
+        n += i != target and float(np.linalg.norm(gap)) > FREEZE_DISTANCE
+    return n
+
+
+def compare_freeze(frozen: np.ndarray, dynamic: np.ndarray, seconds: np.ndarray, n_far: np.ndarray) -> dict:
+    """(G, T) bool outcomes of the same perturbation draws with and without the freeze -> agreement.
+
+    ``seconds`` (G, 2) is the wall time of each grasp's T trials (frozen, dynamic); ``n_far`` (G,)
+    the number of bodies frozen."""
+    qf, qd = frozen.mean(axis=1), dynamic.mean(axis=1)
+    affected = n_far > 0
+    return {"n_grasps": int(len(qf)), "trials_per_grasp": int(frozen.shape[1]),
+            "grasps_with_frozen_bodies": round(float(affected.mean()), 4),
+            "trial_outcome_agreement": round(float((frozen == dynamic).mean()), 4),
+            "mean_abs_robustness_diff": round(float(np.abs(qf - qd).mean()), 4),
+            "mean_abs_robustness_diff_affected": round(float(np.abs(qf - qd)[affected].mean()), 4) if affected.any() else None,
+            "binary_agreement@0.5": round(float(((qf >= 0.5) == (qd >= 0.5)).mean()), 4),
+            "mean_robustness_frozen": round(float(qf.mean()), 4), "mean_robustness_dynamic": round(float(qd.mean()), 4),
+            "time_ratio_frozen_over_dynamic": round(float(seconds[:, 0].sum() / seconds[:, 1].sum()), 4)}
+
+
+def measure_freeze_agreement(split: str = "test", n_scenes: int = 6, seed: int = 23456, grasps_per_object: int = 10,
+                             max_grasps: int = 400, n_trials: int = 10, n_objects: tuple[int, int] = (6, 12),
+                             progress=None) -> dict:
+    """Label each collision-free candidate of ``n_scenes`` cluttered scenes twice with the same
+    ``n_trials`` perturbation draws: with the far-object freeze (the shipped labels) and with every
+    body dynamic (:func:`all_dynamic`)."""
+    import copy
+
+    from sim.dataset import scene_seed
+    from sim.grasps import sample_object_grasps
+    from sim.gripper import Gripper
+    from sim.objects import load_object_set
+    from sim.scene import build_scene, generate_scene
+    from sim.world import World
+
+    ids = load_object_set().usable_ids(split)
+    fro, dyn, secs, far, t0 = [], [], [], [], time.time()
+    with World() as world:
+        for si in range(n_scenes):
+            s = scene_seed(seed, split, si)
+            spec = generate_scene(s, ids, n_objects, world=world)
+            scene = build_scene(spec, world)
+            gripper = Gripper(world)
+            rng = np.random.default_rng(s)
+            cands = [c for i in range(len(spec.objects)) for c in sample_object_grasps(scene, gripper, i, grasps_per_object, rng)]
+            state = world.save_state()
+            for c in cands:
+                gripper.reset(c.pose)
+                if gripper.in_collision():
+                    continue
+                far.append(far_bodies(scene, c.pose, c.instance))
+                twin = copy.deepcopy(rng)
+                ta = time.perf_counter()
+                fro.append(trial_outcomes(scene, gripper, c.pose, c.instance, rng, state, n=n_trials))
+                tb = time.perf_counter()
+                with all_dynamic():
+                    dyn.append(trial_outcomes(scene, gripper, c.pose, c.instance, twin, state, n=n_trials))
+                secs.append((tb - ta, time.perf_counter() - tb))
+                if progress is not None:
+                    progress(len(fro), max_grasps)
+                if len(fro) >= max_grasps:
+                    break
+            world.p.removeState(state)
+            if len(fro) >= max_grasps:
+                break
+    if not fro:
+        raise ValueError("split: no collision-free candidates in the sampled scenes")
+    res = compare_freeze(np.stack(fro), np.stack(dyn), np.asarray(secs), np.asarray(far))
+    return {"split": split, "scenes": si + 1, "n_objects": list(n_objects), "seconds": round(time.time() - t0, 1),
+            **res, "outcomes_frozen": np.stack(fro), "outcomes_dynamic": np.stack(dyn)}
 
 
 if __name__ == "__main__":  # python -m sim.agreement OUT.json [n_scenes] [max_grasps]

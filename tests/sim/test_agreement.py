@@ -6,7 +6,7 @@ import copy
 
 import numpy as np
 
-from sim.agreement import summarise, trial_outcomes
+from sim.agreement import all_dynamic, compare_freeze, far_bodies, summarise, trial_outcomes
 from sim.trial import label_grasp
 
 from tests.sim.conftest import top_down
@@ -36,3 +36,41 @@ def test_summarise_known_sequences():
     s = summarise(out, early_stop=0, n_trials=10)  # a plain 10-trial prefix
     assert s["stopped_early"] == 0.0 and s["mean_trials"] == 10
     assert s["mean_abs_robustness_diff"] == round((0.0 + 0.3 + abs(5 / 10 - 13 / 25) + 0.0) / 4, 4)
+
+
+def test_compare_freeze_known_sequences():
+    frozen = np.zeros((3, 4), dtype=bool)
+    dynamic = np.zeros((3, 4), dtype=bool)
+    frozen[0] = dynamic[0] = True  # identical, q = 1
+    frozen[1, :3] = True  # q 0.75 frozen ...
+    dynamic[1, :1] = True  # ... 0.25 dynamic: a binary flip
+    frozen[2, 0] = True  # 0.25 vs 0: no flip
+    seconds = np.array([[1.0, 2.0], [1.0, 2.0], [2.0, 3.0]])
+    s = compare_freeze(frozen, dynamic, seconds, np.array([0, 2, 1]))
+    assert s["trial_outcome_agreement"] == round(9 / 12, 4)
+    assert s["mean_abs_robustness_diff"] == round((0 + 0.5 + 0.25) / 3, 4)
+    assert s["mean_abs_robustness_diff_affected"] == round((0.5 + 0.25) / 2, 4)
+    assert s["binary_agreement@0.5"] == round(2 / 3, 4)
+    assert s["grasps_with_frozen_bodies"] == round(2 / 3, 4)
+    assert s["time_ratio_frozen_over_dynamic"] == round(4 / 7, 4)
+
+
+def test_all_dynamic_freezes_nothing_and_restores():
+    """A box 0.2 m from the grasp counts as frozen with the shipped rule, not under all_dynamic
+    (label_grasp reads the same module setting), and the setting comes back afterwards."""
+    import sim.trial as trial
+    from sim.scene import ObjectSpec, SceneSpec, build_scene
+    from sim.world import CameraSpec
+    from tests.sim.conftest import BOX
+
+    far = ObjectSpec("cube_small", 1.0, (0.2, 0.0, 0.025), (0.0, 0.0, 0.0, 1.0))
+    scene = build_scene(SceneSpec(seed=0, object_set="pybullet", objects=(BOX, far), camera=CameraSpec()))
+    try:
+        pose = top_down(0.02)
+        assert far_bodies(scene, pose, 0) == 1
+        before = trial.FREEZE_DISTANCE
+        with all_dynamic():
+            assert far_bodies(scene, pose, 0) == 0
+        assert trial.FREEZE_DISTANCE == before
+    finally:
+        scene.world.close()
