@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from contextlib import contextmanager
 
 import numpy as np
@@ -129,10 +130,10 @@ def compare_freeze(frozen: np.ndarray, dynamic: np.ndarray, seconds: np.ndarray,
 
 def measure_freeze_agreement(split: str = "test", n_scenes: int = 6, seed: int = 23456, grasps_per_object: int = 10,
                              max_grasps: int = 400, n_trials: int = 10, n_objects: tuple[int, int] = (6, 12),
-                             progress=None) -> dict:
+                             progress: Callable[[int, int], None] | None = None) -> dict:
     """Label each collision-free candidate of ``n_scenes`` cluttered scenes twice with the same
     ``n_trials`` perturbation draws: with the far-object freeze (the shipped labels) and with every
-    body dynamic (:func:`all_dynamic`)."""
+    body dynamic (:func:`all_dynamic`). ``progress(done, max_grasps)`` is called after each grasp."""
     import copy
 
     from sim.dataset import scene_seed
