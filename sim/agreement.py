@@ -16,7 +16,7 @@ from contextlib import contextmanager
 
 import numpy as np
 
-__all__ = ["trial_outcomes", "measure_agreement", "summarise", "all_dynamic", "far_bodies", "compare_freeze",
+__all__ = ["trial_outcomes", "free_candidates", "measure_agreement", "summarise", "all_dynamic", "far_bodies", "compare_freeze",
            "measure_freeze_agreement"]
 
 
@@ -45,10 +45,13 @@ def summarise(outcomes: np.ndarray, early_stop: int = 5, n_trials: int = 25) -> 
             "full_positive_rate@0.5": round(float((full >= 0.5).mean()), 4)}
 
 
-def measure_agreement(split: str = "test", n_scenes: int = 4, seed: int = 12345, grasps_per_object: int = 20,
-                      max_grasps: int = 200, n_objects: tuple[int, int] = (1, 12)) -> dict:
-    """Full-protocol outcome sequences for up to ``max_grasps`` collision-free candidates of
-    ``n_scenes`` fresh scenes from ``split`` (disjoint from the train/val objects by default)."""
+def free_candidates(split: str, n_scenes: int, seed: int, grasps_per_object: int, n_objects: tuple[int, int]):
+    """Yield ``(scene_index, scene, gripper, candidate, rng, state)`` for every collision-free
+    sampled candidate of ``n_scenes`` fresh scenes from ``split``, scene by scene.
+
+    ``rng`` is the scene's generator after sampling: the caller draws its trials from it, so a
+    measurement is seeded by ``(seed, split, scene_index)`` alone. ``state`` is the settled scene
+    (restored before each trial); it is freed when the next scene starts."""
     from sim.dataset import scene_seed
     from sim.grasps import sample_object_grasps
     from sim.gripper import Gripper
@@ -57,7 +60,6 @@ def measure_agreement(split: str = "test", n_scenes: int = 4, seed: int = 12345,
     from sim.world import World
 
     ids = load_object_set().usable_ids(split)
-    rows, t0 = [], time.time()
     with World() as world:
         for si in range(n_scenes):
             s = scene_seed(seed, split, si)
@@ -69,14 +71,22 @@ def measure_agreement(split: str = "test", n_scenes: int = 4, seed: int = 12345,
             state = world.save_state()
             for c in cands:
                 gripper.reset(c.pose)
-                if gripper.in_collision():
-                    continue
-                rows.append(trial_outcomes(scene, gripper, c.pose, c.instance, rng, state))
-                if len(rows) >= max_grasps:
-                    break
+                if not gripper.in_collision():
+                    yield si, scene, gripper, c, rng, state
             world.p.removeState(state)
-            if len(rows) >= max_grasps:
-                break
+
+
+def measure_agreement(split: str = "test", n_scenes: int = 4, seed: int = 12345, grasps_per_object: int = 20,
+                      max_grasps: int = 200, n_objects: tuple[int, int] = (1, 12)) -> dict:
+    """Full-protocol outcome sequences for up to ``max_grasps`` collision-free candidates of
+    ``n_scenes`` fresh scenes from ``split`` (disjoint from the train/val objects by default)."""
+    rows, si, t0 = [], 0, time.time()
+    for si, scene, gripper, c, rng, state in free_candidates(split, n_scenes, seed, grasps_per_object, n_objects):
+        rows.append(trial_outcomes(scene, gripper, c.pose, c.instance, rng, state))
+        if len(rows) >= max_grasps:
+            break
+    else:
+        si = n_scenes - 1  # every scene was visited
     out = np.stack(rows) if rows else np.zeros((0, 25), dtype=bool)
     return {"split": split, "scenes": si + 1, "seconds": round(time.time() - t0, 1), "outcomes": out,
             "rules": [summarise(out, k, n) for k, n in ((5, 25), (0, 10), (5, 10), (3, 25))]}
@@ -136,43 +146,22 @@ def measure_freeze_agreement(split: str = "test", n_scenes: int = 6, seed: int =
     body dynamic (:func:`all_dynamic`). ``progress(done, max_grasps)`` is called after each grasp."""
     import copy
 
-    from sim.dataset import scene_seed
-    from sim.grasps import sample_object_grasps
-    from sim.gripper import Gripper
-    from sim.objects import load_object_set
-    from sim.scene import build_scene, generate_scene
-    from sim.world import World
-
-    ids = load_object_set().usable_ids(split)
-    fro, dyn, secs, far, t0 = [], [], [], [], time.time()
-    with World() as world:
-        for si in range(n_scenes):
-            s = scene_seed(seed, split, si)
-            spec = generate_scene(s, ids, n_objects, world=world)
-            scene = build_scene(spec, world)
-            gripper = Gripper(world)
-            rng = np.random.default_rng(s)
-            cands = [c for i in range(len(spec.objects)) for c in sample_object_grasps(scene, gripper, i, grasps_per_object, rng)]
-            state = world.save_state()
-            for c in cands:
-                gripper.reset(c.pose)
-                if gripper.in_collision():
-                    continue
-                far.append(far_bodies(scene, c.pose, c.instance))
-                twin = copy.deepcopy(rng)
-                ta = time.perf_counter()
-                fro.append(trial_outcomes(scene, gripper, c.pose, c.instance, rng, state, n=n_trials))
-                tb = time.perf_counter()
-                with all_dynamic():
-                    dyn.append(trial_outcomes(scene, gripper, c.pose, c.instance, twin, state, n=n_trials))
-                secs.append((tb - ta, time.perf_counter() - tb))
-                if progress is not None:
-                    progress(len(fro), max_grasps)
-                if len(fro) >= max_grasps:
-                    break
-            world.p.removeState(state)
-            if len(fro) >= max_grasps:
-                break
+    fro, dyn, secs, far, si, t0 = [], [], [], [], 0, time.time()
+    for si, scene, gripper, c, rng, state in free_candidates(split, n_scenes, seed, grasps_per_object, n_objects):
+        far.append(far_bodies(scene, c.pose, c.instance))
+        twin = copy.deepcopy(rng)
+        ta = time.perf_counter()
+        fro.append(trial_outcomes(scene, gripper, c.pose, c.instance, rng, state, n=n_trials))
+        tb = time.perf_counter()
+        with all_dynamic():
+            dyn.append(trial_outcomes(scene, gripper, c.pose, c.instance, twin, state, n=n_trials))
+        secs.append((tb - ta, time.perf_counter() - tb))
+        if progress is not None:
+            progress(len(fro), max_grasps)
+        if len(fro) >= max_grasps:
+            break
+    else:
+        si = n_scenes - 1
     if not fro:
         raise ValueError("split: no collision-free candidates in the sampled scenes")
     res = compare_freeze(np.stack(fro), np.stack(dyn), np.asarray(secs), np.asarray(far))
