@@ -197,6 +197,13 @@ def _cached_ground_truth(path: Path, key: dict) -> np.ndarray | None:
     return np.asarray(old["ground_truth"], np.float64)
 
 
+def _panel_labels(names: list[str], weights_ids: list[str]) -> list[str]:
+    """One distinct label per checkpoint (they key the JSON grids): the model name, plus the
+    weights id where two checkpoints of one model are compared, plus the position if even that repeats."""
+    labels = [n if names.count(n) == 1 else f"{n} {i[:6]}" for n, i in zip(names, weights_ids)]
+    return [lab if labels.count(lab) == 1 else f"{lab} #{k + 1}" for k, lab in enumerate(labels)]
+
+
 @app.command("map")
 def robustness_map(
     weights: list[Path] = _W,
@@ -241,7 +248,8 @@ def robustness_map(
     for w in weights:
         ev = GraspEvaluator.from_checkpoint(w)
         res = ev.score(ev.encode(pts, centroid[None].astype(np.float32)), np.repeat(R[None], len(P), 0), P, crop=0)
-        panels.append((ev.name, res.quality.reshape(grid, grid)))
+        panels.append((ev.name, ev.weights_id, res.quality.reshape(grid, grid)))
+    panels = list(zip(_panel_labels([n for n, _, _ in panels], [i for _, i, _ in panels]), (m for _, _, m in panels)))
     gt = None
     key = {"object_id": oid, "scene_seed": scene_seed, "yaw_deg": yaw_deg, "height": height, "extent": extent,
            "gt_grid": gt_grid, "gt_trials": trials, "seed": seed}

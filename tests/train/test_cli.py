@@ -42,3 +42,17 @@ def test_train_then_eval_table_and_map(toy_data, cache_dir, tmp_path, monkeypatc
     r = CliRunner().invoke(app, ["eval", "map", "--weights", str(run / "final.pt"), "--out", str(png),
                                  "--grid", "9", "--gt-grid", "3", "--trials", "2"])
     assert r.exit_code == 0 and "ground truth reused" not in r.output, r.output
+    # two checkpoints of one model get one grid each, not one overwriting the other
+    r = CliRunner().invoke(app, ["eval", "map", "--weights", str(run / "final.pt"), "--weights", str(run / "final.pt"),
+                                 "--out", str(png), "--grid", "9", "--no-gt"])
+    assert r.exit_code == 0, r.output
+    keys = list(json.loads(png.with_suffix(".json").read_text())["predictions"])
+    assert len(keys) == 2 and len(set(keys)) == 2 and all(k.startswith("graspgen ") for k in keys), keys
+
+
+def test_panel_labels_are_distinct():
+    from cli.evaluate import _panel_labels
+
+    assert _panel_labels(["a", "b"], ["111111aa", "222222bb"]) == ["a", "b"]
+    assert _panel_labels(["a", "a", "b"], ["111111aa", "222222bb", "333333cc"]) == ["a 111111", "a 222222", "b"]
+    assert _panel_labels(["a", "a"], ["111111aa", "111111aa"]) == ["a 111111 #1", "a 111111 #2"]
