@@ -244,12 +244,14 @@ def robustness_map(
     height = float(max(centroid[2], obj[:, 2].max() - 0.03))
     R = top_down_rotation(math.radians(yaw_deg))
     P = map_grid(centroid, extent, grid, height)
-    panels = []
+    names, ids, maps = [], [], []
     for w in weights:
         ev = GraspEvaluator.from_checkpoint(w)
         res = ev.score(ev.encode(pts, centroid[None].astype(np.float32)), np.repeat(R[None], len(P), 0), P, crop=0)
-        panels.append((ev.name, ev.weights_id, res.quality.reshape(grid, grid)))
-    panels = list(zip(_panel_labels([n for n, _, _ in panels], [i for _, i, _ in panels]), (m for _, _, m in panels)))
+        names.append(ev.name)
+        ids.append(ev.weights_id)
+        maps.append(res.quality.reshape(grid, grid))
+    panels = list(zip(_panel_labels(names, ids), maps))
     gt = None
     key = {"object_id": oid, "scene_seed": scene_seed, "yaw_deg": yaw_deg, "height": height, "extent": extent,
            "gt_grid": gt_grid, "gt_trials": trials, "seed": seed}
