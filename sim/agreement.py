@@ -110,7 +110,11 @@ def all_dynamic():
 
 
 def far_bodies(scene, pose, target: int) -> int:
-    """How many bodies ``label_grasp`` makes static for a grasp at ``pose`` (AABB gap > FREEZE_DISTANCE)."""
+    """How many bodies ``label_grasp`` makes static for a grasp at ``pose`` (AABB gap > FREEZE_DISTANCE).
+
+    It restates ``label_grasp``'s rule instead of calling a shared helper because moving that rule
+    into a function would change ``sim/trial.py``, and with it the label-code hash of every shard;
+    share it at the next change that relabels anyway."""
     from sim.trial import FREEZE_DISTANCE
 
     n = 0
@@ -164,9 +168,10 @@ def measure_freeze_agreement(split: str = "test", n_scenes: int = 6, seed: int =
         si = n_scenes - 1
     if not fro:
         raise ValueError("split: no collision-free candidates in the sampled scenes")
-    res = compare_freeze(np.stack(fro), np.stack(dyn), np.asarray(secs), np.asarray(far))
+    fro, dyn = np.stack(fro), np.stack(dyn)
+    res = compare_freeze(fro, dyn, np.asarray(secs), np.asarray(far))
     return {"split": split, "scenes": si + 1, "n_objects": list(n_objects), "seconds": round(time.time() - t0, 1),
-            **res, "outcomes_frozen": np.stack(fro), "outcomes_dynamic": np.stack(dyn)}
+            **res, "outcomes_frozen": fro, "outcomes_dynamic": dyn}
 
 
 if __name__ == "__main__":  # python -m sim.agreement OUT.json [n_scenes] [max_grasps]
