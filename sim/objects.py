@@ -1,6 +1,6 @@
 """Object sets, their fixed splits, and the paper's object-to-gripper scaling rule.
 
-Two kinds of set:
+Named sets (``load_object_set(name)``):
 
 * ``"pybullet"`` (default): what ``pip install pybullet`` ships in ``pybullet_data``, so it works
   offline. Ids ``random_urdfs/000`` ... ``random_urdfs/999`` (each a URDF whose collision mesh is a
@@ -8,10 +8,23 @@ Two kinds of set:
   Splits by id, fixed forever (changing them leaks test objects into training):
   train = random_urdfs 000-699 (700 objects), val = 700-849 (150), test = 850-999 (150) plus
   every named object.
-* any folder of ``.obj``/``.stl`` meshes (``MeshFolderSet``): each mesh is checked (a bad one is
-  skipped with a logged reason), decomposed into convex pieces with PyBullet's V-HACD (offline),
-  cached under ``$EQUIGQ_CACHE`` (default ``~/.cache/equigq``), and wrapped in a URDF. Split by a
-  hash of the file stem: 70 % train, 15 % val, 15 % test, stable when files are added.
+* ``"household"``: the 303 household items of ``data/objects/household`` (VGN benchmark training
+  objects via Edge-Grasp-Network, MIT; attribution in that folder's README), 417 URDFs: ids
+  ``household/pile/<name>`` (303) and ``household/packed/<name>`` (114 of the same items at
+  1.0-2.7x the size, median 1.5x). Split by ``<name>`` (``hash_split``: 70 % train, 15 % val,
+  15 % test; 217 / 41 / 45 items), so both sizes of an item always share a split. Each URDF's own convex collision pieces are used as they
+  are (no V-HACD); its mass is a placeholder like every set's (scenes set density x volume).
+* ``"mixed"``: ``"pybullet"`` + ``"household"``, each id keeping its own set's split and scale (the
+  data-generation set; drawing ids uniformly, about 30 % of train instances are household items).
+
+Any other name is a folder (``MeshFolderSet``): each ``.urdf`` in it is an object taken as it is
+(the meshes it names are not objects of their own); each other ``.obj``/``.stl`` mesh is checked
+(a bad one is skipped with a logged reason), used as its own collision geometry when it already is
+a set of closed convex pieces (a multi-object .obj such as V-HACD writes), else decomposed with
+PyBullet's V-HACD in a child process (``convex_decomposition``: a crash or a timeout skips that mesh
+instead of killing the run), cached under ``$EQUIGQ_CACHE`` (default ``~/.cache/equigq``), and
+wrapped in a URDF. Split by ``hash_split`` of the file stem, stable when files are added. A folder
+literally named like a set is reached as ``./household``.
 
 Scaling (experiment.tex): an object whose middle extent exceeds the 0.08 m opening is scaled
 uniformly so that its middle extent lies in [0.5, 0.8] x 0.08 m; the factor is drawn once per
@@ -24,6 +37,9 @@ import hashlib
 import logging
 import os
 import re
+import signal
+import subprocess
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,8 +48,9 @@ from scipy.spatial import ConvexHull, QhullError
 
 from sim.world import DATA_PATH
 
-__all__ = ["ObjectInfo", "ObjectSet", "PybulletSet", "MeshFolderSet", "load_object_set", "paper_scale",
-           "NAMED_OBJECTS", "SPLITS", "GRIPPER_OPENING"]
+__all__ = ["ObjectInfo", "ObjectSet", "PybulletSet", "HouseholdSet", "MixedSet", "MeshFolderSet", "load_object_set",
+           "paper_scale", "hash_split", "convex_decomposition", "run_vhacd", "is_convex_pieces", "NAMED_OBJECTS",
+           "SPLITS", "GRIPPER_OPENING", "HOUSEHOLD_DIR", "SET_NAMES"]
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +93,13 @@ def paper_scale(middle_extent: float, rng: np.random.Generator, opening: float =
 
 def _id_seed(object_id: str) -> int:
     return int.from_bytes(hashlib.sha256(object_id.encode()).digest()[:8], "little")
+
+
+def hash_split(key: str) -> str:
+    """70 / 15 / 15 % train / val / test from a stable hash of ``key`` (sha256, not Python's salted
+    ``hash``), so a split never depends on which other objects exist."""
+    h = _id_seed(key) % 100
+    return "train" if h < 70 else "val" if h < 85 else "test"
 
 
 def _obj_pieces(path: str) -> list[np.ndarray]:
@@ -210,6 +234,60 @@ class PybulletSet(ObjectSet):
         raise ValueError(f"object_id: {object_id!r} is not in object set 'pybullet'")
 
 
+#: data/objects/household/README.md: ``<version>_train/<name>.urdf`` for each version.
+HOUSEHOLD_DIR = Path(__file__).resolve().parent.parent / "data" / "objects" / "household"
+HOUSEHOLD_VERSIONS = ("pile", "packed")
+
+
+class HouseholdSet(ObjectSet):
+    """The household URDFs (module docstring); ``item(id)`` is the name both versions share."""
+
+    name = "household"
+
+    def __init__(self, root: str | os.PathLike = HOUSEHOLD_DIR):
+        super().__init__()
+        root = Path(root)
+        for version in HOUSEHOLD_VERSIONS:
+            for urdf in sorted((root / f"{version}_train").glob("*.urdf")):
+                self._urdfs[f"household/{version}/{urdf.stem}"] = str(urdf)
+        if not self._urdfs:
+            raise ValueError(f"root: no URDFs in {root}/{{{','.join(HOUSEHOLD_VERSIONS)}}}_train")
+
+    @staticmethod
+    def item(object_id: str) -> str:
+        return object_id.rsplit("/", 1)[-1]
+
+    def split_of(self, object_id: str) -> str:
+        if object_id not in self._urdfs:
+            raise ValueError(f"object_id: {object_id!r} is not in object set 'household'")
+        # By item, not by id: the packed copy of a validation item must not be a training object.
+        return hash_split(self.item(object_id))
+
+
+class MixedSet(ObjectSet):
+    """The union of ``parts`` (default pybullet + household); each id keeps its part's split, and its
+    scale, which is seeded by the id alone, so a mixed scene has the same objects as the parts'."""
+
+    name = "mixed"
+
+    def __init__(self, parts: tuple[ObjectSet, ...] | None = None):
+        super().__init__()
+        self.parts = parts if parts is not None else (PybulletSet(), HouseholdSet())
+        self._part_of: dict[str, ObjectSet] = {}
+        for part in self.parts:
+            for oid, urdf in part._urdfs.items():
+                if oid in self._urdfs:
+                    raise ValueError(f"parts: object id {oid!r} is in two of them")
+                self._urdfs[oid] = urdf
+                self._part_of[oid] = part
+            self.skipped.update(part.skipped)
+
+    def split_of(self, object_id: str) -> str:
+        if object_id not in self._part_of:
+            raise ValueError(f"object_id: {object_id!r} is not in object set 'mixed'")
+        return self._part_of[object_id].split_of(object_id)
+
+
 _MESH_URDF = """<?xml version="1.0"?>
 <robot name="{name}">
   <link name="base">
@@ -246,70 +324,291 @@ def check_mesh(path: str) -> str | None:
     return None
 
 
-def convex_decomposition(mesh_path: str) -> Path:
-    """V-HACD pieces of a mesh as a multi-object .obj, cached by content hash (V-HACD is slow)."""
+#: seconds one V-HACD child may run (``$EQUIGQ_VHACD_TIMEOUT`` overrides); a simple shape takes ~1-15 s.
+VHACD_TIMEOUT_S = 300.0
+#: Fault injection for tests, never set in normal use: ``"segv:<mesh file name>"`` makes the V-HACD
+#: child for that mesh kill itself with SIGSEGV before decomposing (what V-HACD itself does on some
+#: inputs), ``"hang:<mesh file name>"`` makes it sleep past any timeout.
+FAULT_ENV = "EQUIGQ_VHACD_INJECT_FAULT"
+
+# Only pybullet is imported in the child: starting it costs ~0.1 s, not the project's imports.
+_VHACD_CHILD = """
+import os, signal, sys, time
+src, out, log, fault = sys.argv[1:5]
+if fault == "segv":
+    os.kill(os.getpid(), signal.SIGSEGV)
+elif fault == "hang":
+    time.sleep(1e9)
+import pybullet as p
+p.connect(p.DIRECT)
+p.vhacd(src, out, log)
+"""
+
+
+def _vhacd_timeout(timeout: float | None) -> float:
+    name = "vhacd_timeout"
+    if timeout is None:
+        raw = os.environ.get("EQUIGQ_VHACD_TIMEOUT")
+        if raw is None:
+            return VHACD_TIMEOUT_S
+        name = "EQUIGQ_VHACD_TIMEOUT"
+        try:
+            timeout = float(raw)
+        except ValueError:
+            raise ValueError(f"{name}: expected seconds, got {raw!r}") from None
+    if not (np.isfinite(timeout) and timeout > 0):
+        raise ValueError(f"{name}: expected a positive number of seconds, got {timeout}")
+    return float(timeout)
+
+
+def _injected_fault(mesh_path: str) -> str:
+    spec = os.environ.get(FAULT_ENV, "")
+    kind, _, target = spec.partition(":")
+    if not spec:
+        return ""
+    if kind not in ("segv", "hang") or not target:
+        raise ValueError(f"{FAULT_ENV}: expected 'segv:<file name>' or 'hang:<file name>', got {spec!r}")
+    return kind if Path(mesh_path).name == target else ""
+
+
+def _read_triangles(path: str) -> tuple[np.ndarray, np.ndarray]:
     import open3d as o3d
 
-    from sim.world import World
+    mesh = o3d.io.read_triangle_mesh(str(path))
+    return np.asarray(mesh.vertices, dtype=float), np.asarray(mesh.triangles, dtype=np.int64)
 
+
+def _write_plain_obj(v: np.ndarray, f: np.ndarray, dst: Path) -> None:
+    lines = [f"v {a!r} {b!r} {c!r}\n" for a, b, c in v.tolist()]
+    lines += [f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in f.tolist()]
+    dst.write_text("".join(lines))
+
+
+def _obj_groups(path: str) -> list[tuple[np.ndarray, np.ndarray]] | None:
+    """(vertices, triangles) of each piece of an .obj, pieces cut where ``_obj_pieces`` cuts them
+    (so ``measure_urdf`` measures what PyBullet builds, one hull per ``o``/``g`` group); None when a
+    piece's faces use another piece's vertices or a piece has no faces (then they differ)."""
+    verts: list[list[float]] = []
+    groups: list[list] = [[0, []]]  # [first vertex index, triangles with global indices]
+    with open(path, errors="replace") as fh:
+        for line in fh:
+            tok = line.split()
+            if not tok:
+                continue
+            if tok[0] == "v":
+                verts.append([float(x) for x in tok[1:4]])
+            elif tok[0] in ("o", "g") and len(verts) > groups[-1][0]:
+                groups.append([len(verts), []])
+            elif tok[0] == "f":
+                idx = [int(t.split("/")[0]) for t in tok[1:]]
+                idx = [k - 1 if k > 0 else len(verts) + k for k in idx]
+                groups[-1][1] += [(idx[0], idx[j], idx[j + 1]) for j in range(1, len(idx) - 1)]
+    v = np.asarray(verts, dtype=float).reshape(-1, 3)
+    out = []
+    for g, (lo, tris) in enumerate(groups):
+        hi = groups[g + 1][0] if g + 1 < len(groups) else len(v)
+        if hi == lo and not tris:
+            continue
+        f = np.asarray(tris, dtype=np.int64).reshape(-1, 3)
+        if len(f) == 0 or f.min() < lo or f.max() >= hi:
+            return None
+        out.append((v[lo:hi], f - lo))
+    return out
+
+
+def _closed_convex(v: np.ndarray, f: np.ndarray, rtol: float) -> bool:
+    if len(v) < 4 or not np.isfinite(v).all():
+        return False
+    # Coincident vertices (seams) would read as open boundary edges.
+    uv, inv = np.unique(v, axis=0, return_inverse=True)
+    f = inv.reshape(-1)[f]
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+    if len(f) < 4:
+        return False
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    if not np.all(counts == 2):
+        return False
+    a, b, c = uv[f[:, 0]], uv[f[:, 1]], uv[f[:, 2]]
+    enclosed = abs(float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum()) / 6.0)
+    hull = _hull_volume(uv)
+    # A closed surface enclosing its whole hull is that hull: nothing V-HACD could improve.
+    return hull > 0 and abs(enclosed - hull) <= rtol * hull
+
+
+def is_convex_pieces(mesh_path: str | os.PathLike, rtol: float = 0.01) -> bool:
+    """True when every piece of the mesh (``o``/``g`` group of an .obj; the whole mesh otherwise) is a
+    closed surface whose enclosed volume is its convex hull's within ``rtol``, i.e. the mesh
+    already is what V-HACD would make of it."""
+    if not (0 <= rtol < 1):
+        raise ValueError(f"rtol: expected 0 <= rtol < 1, got {rtol}")
+    path = str(mesh_path)
+    try:
+        groups = _obj_groups(path) if path.lower().endswith(".obj") else [_read_triangles(path)]
+    except (ValueError, IndexError):  # a line this reader cannot parse: let V-HACD's reader try
+        return False
+    return bool(groups) and all(_closed_convex(v, f, rtol) for v, f in groups)
+
+
+def run_vhacd(src: str | os.PathLike, dst: str | os.PathLike, timeout: float | None = None,
+              fault: str = "") -> None:
+    """PyBullet's V-HACD on the .obj ``src`` exactly as it is, writing ``dst``, in a child process,
+    so that its crashes (it segfaults on some inputs) and hangs cost one mesh, not the run. A crash,
+    a timeout (``timeout`` s, default ``$EQUIGQ_VHACD_TIMEOUT`` or ``VHACD_TIMEOUT_S``) or an empty
+    result raises ValueError with the reason. ``fault``: see ``FAULT_ENV``."""
+    timeout = _vhacd_timeout(timeout)
+    if fault not in ("", "segv", "hang"):
+        raise ValueError(f"fault: expected '', 'segv' or 'hang', got {fault!r}")
+    dst = Path(dst)
+    tmp = dst.with_suffix(f".{os.getpid()}.tmp.obj")
+    cmd = [sys.executable, "-c", _VHACD_CHILD, str(src), str(tmp), str(dst.with_suffix(".log")), fault]
+    try:
+        try:
+            res = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, timeout=timeout)
+        except subprocess.TimeoutExpired:
+            raise ValueError(f"src: V-HACD ran past its {timeout:g} s timeout "
+                             "(EQUIGQ_VHACD_TIMEOUT sets it)") from None
+        if res.returncode != 0:
+            rc = res.returncode
+            how = (f"killed by {signal.Signals(-rc).name} (exit status {128 - rc} in a shell)" if rc < 0
+                   else f"exit status {rc}")
+            err = res.stderr.decode(errors="replace").strip().splitlines()
+            raise ValueError(f"src: V-HACD crashed: child process {how}"
+                             + (f"; stderr: {err[-1][:200]}" if err else ""))
+        if not tmp.exists() or tmp.stat().st_size == 0:
+            raise ValueError("src: V-HACD produced nothing")
+        os.replace(tmp, dst)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def convex_decomposition(mesh_path: str, timeout: float | None = None) -> Path:
+    """V-HACD pieces of a mesh as a multi-object .obj, cached by content hash (V-HACD is slow).
+    Runs through ``run_vhacd`` (a child process): a crash or a timeout raises ValueError naming
+    the mesh and the reason."""
+    timeout = _vhacd_timeout(timeout)
     data = Path(mesh_path).read_bytes()
     key = hashlib.sha256(data).hexdigest()[:16]
     out = cache_dir() / "vhacd" / f"{key}.obj"
     if out.exists() and out.stat().st_size > 0:
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
-    src = str(mesh_path)
-    if not src.lower().endswith(".obj"):  # V-HACD reads .obj only
-        src = str(out.with_suffix(".src.obj"))
-        o3d.io.write_triangle_mesh(src, o3d.io.read_triangle_mesh(str(mesh_path)))
-    tmp = out.with_suffix(f".{os.getpid()}.tmp.obj")
-    with World() as world:  # a private client: V-HACD needs no bodies
-        world.p.vhacd(src, str(tmp), str(out.with_suffix(".log")))
-    if not tmp.exists() or tmp.stat().st_size == 0:
-        raise ValueError(f"mesh_path: V-HACD produced nothing for {mesh_path}")
-    os.replace(tmp, out)
+    # V-HACD's own .obj reader segfaults on a face line that ends in a space (as every household
+    # collision mesh's does) and reads no .stl: it only ever gets a plain v/f file written here.
+    src = out.with_suffix(".src.obj")
+    _write_plain_obj(*_read_triangles(str(mesh_path)), src)
+    try:
+        run_vhacd(src, out, timeout, _injected_fault(mesh_path))
+    except ValueError as e:
+        raise ValueError(f"mesh_path: {mesh_path}: {str(e).removeprefix('src: ')}") from None
+    return out
+
+
+def _urdf_files(urdf: Path) -> set[Path]:
+    """Resolved paths of the files a URDF names (its meshes)."""
+    text = urdf.read_text(errors="replace")
+    out = set()
+    for fn in re.findall(r'filename="([^"]+)"', text):
+        fn = fn.replace("package://", "")
+        out.add((Path(fn) if os.path.isabs(fn) else urdf.parent / fn).resolve())
     return out
 
 
 class MeshFolderSet(ObjectSet):
-    """Every ``.obj``/``.stl`` under ``folder``; ids are ``<folder name>/<file stem>``."""
+    """Every ``.urdf`` and every other ``.obj``/``.stl`` under ``folder`` (module docstring); ids are
+    ``<folder name>/<file stem>``, the first file in sorted order keeping an id (a later file with
+    the same stem is skipped, keyed by its path). ``collision[id]`` says where an object's collision
+    geometry comes from: ``"urdf"`` (its own), ``"as is"`` (the mesh already is convex pieces) or
+    ``"vhacd"``. ``vhacd_timeout``: seconds per mesh (default ``$EQUIGQ_VHACD_TIMEOUT`` or 300)."""
 
-    def __init__(self, folder: str | os.PathLike):
+    def __init__(self, folder: str | os.PathLike, vhacd_timeout: float | None = None):
         super().__init__()
         folder = Path(folder)
         if not folder.is_dir():
             raise ValueError(f"folder: {folder} is not a directory")
+        self.vhacd_timeout = _vhacd_timeout(vhacd_timeout)
         self.name = str(folder.resolve())
-        for mesh in sorted(p for p in folder.rglob("*") if p.suffix.lower() in (".obj", ".stl")):
-            oid = f"{folder.name}/{mesh.stem}"
-            if mesh.name.endswith(".src.obj"):
+        self.collision: dict[str, str] = {}
+        files = sorted(p for p in folder.rglob("*") if p.is_file())
+        urdfs = [p for p in files if p.suffix.lower() == ".urdf"]
+        named: set[Path] = set()
+        for urdf in urdfs:
+            oid = f"{folder.name}/{urdf.stem}"
+            if self._taken(oid, urdf, folder):
                 continue
             try:
-                reason = check_mesh(str(mesh))
+                refs = _urdf_files(urdf)
+                named |= refs
+                missing = sorted(str(r) for r in refs if not r.is_file())
+                reason = f"names missing files: {', '.join(missing)}" if missing else None
+            except OSError as e:
+                reason = f"{type(e).__name__}: {e}"
+            if reason is None:
+                self._urdfs[oid], self.collision[oid] = str(urdf), "urdf"
+            else:
+                self.skipped[oid] = reason
+                log.warning("skipping URDF %s: %s", urdf, reason)
+        for mesh in files:
+            if mesh.suffix.lower() not in (".obj", ".stl") or mesh.name.endswith(".src.obj") \
+                    or mesh.resolve() in named:
+                continue
+            oid = f"{folder.name}/{mesh.stem}"
+            if self._taken(oid, mesh, folder):
+                continue
+            try:
+                # Convex pieces are checked piece by piece (closed, finite, with volume): checking the
+                # union as check_mesh does would call pieces that share a vertex non-manifold.
+                convex = is_convex_pieces(mesh)
+                reason = None if convex else check_mesh(str(mesh))
                 if reason is None:
-                    self._urdfs[oid] = self._make_urdf(mesh)
-            except Exception as e:  # a broken file must not stop the set from loading
+                    self._urdfs[oid], self.collision[oid] = self._make_urdf(mesh, convex)
+            except Exception as e:  # a broken file (or a V-HACD crash) must not stop the set from loading
                 reason = f"{type(e).__name__}: {e}"
             if reason is not None:
                 self.skipped[oid] = reason
                 log.warning("skipping mesh %s: %s", mesh, reason)
 
-    @staticmethod
-    def _make_urdf(mesh: Path) -> str:
-        col = convex_decomposition(str(mesh))
-        visual = str(mesh.resolve()) if mesh.suffix.lower() == ".obj" else str(col)
-        urdf = col.with_suffix(".urdf")
+    def _taken(self, oid: str, path: Path, folder: Path) -> bool:
+        if oid not in self._urdfs and oid not in self.skipped:
+            return False
+        key = str(path.relative_to(folder))
+        self.skipped[key] = f"duplicate id {oid!r}: an earlier file has the same stem"
+        log.warning("skipping %s: %s", path, self.skipped[key])
+        return True
+
+    def _make_urdf(self, mesh: Path, convex: bool) -> tuple[str, str]:
+        is_obj = mesh.suffix.lower() == ".obj"
+        if convex:
+            key = hashlib.sha256(str(mesh.resolve()).encode() + mesh.read_bytes()).hexdigest()[:16]
+            d = cache_dir() / "as_is"
+            d.mkdir(parents=True, exist_ok=True)
+            col = mesh.resolve()
+            if not is_obj:  # .obj is what measure_urdf reads and what PyBullet hulls piece by piece
+                col = d / f"{key}.obj"
+                _write_plain_obj(*_read_triangles(str(mesh)), col)
+            urdf, how = d / f"{key}.urdf", "as is"
+        else:
+            col = convex_decomposition(str(mesh), self.vhacd_timeout)
+            urdf, how = col.with_suffix(".urdf"), "vhacd"
+        visual = str(mesh.resolve()) if is_obj else str(col)
         urdf.write_text(_MESH_URDF.format(name=mesh.stem, visual=visual, collision=str(col)))
-        return str(urdf)
+        return str(urdf), how
 
     def split_of(self, object_id: str) -> str:
-        h = _id_seed(object_id.split("/", 1)[-1]) % 100
-        return "train" if h < 70 else "val" if h < 85 else "test"
+        return hash_split(object_id.split("/", 1)[-1])
+
+
+#: names ``load_object_set`` resolves before treating its argument as a folder.
+SET_NAMES = ("pybullet", "household", "mixed")
 
 
 @functools.lru_cache(maxsize=8)
 def load_object_set(name: str = "pybullet") -> ObjectSet:
-    """``"pybullet"`` or a folder path."""
+    """One of ``SET_NAMES`` or a folder path (module docstring)."""
     if name == "pybullet":
         return PybulletSet()
+    if name == "household":
+        return HouseholdSet()
+    if name == "mixed":
+        return MixedSet()
     return MeshFolderSet(name)
