@@ -15,12 +15,18 @@ EVALUATORS = {"equigqnet": "equigqnet", "early_fusion_c": "early_fusion_c", "poi
               "late_fusion": "graspgen"}
 
 
-def _planner(method: str, iterations: int | None, samples: int | None, seeds: int | None):
+#: --admissibility values -> the PlanRequest.admissibility switches (service/README.md)
+ADMISSIBILITY = {"all": None, "none": {"table": False, "free_space": False},
+                 "table": {"table": True, "free_space": False}, "free_space": {"table": False, "free_space": True}}
+
+
+def _planner(method: str, iterations: int | None, samples: int | None, seeds: int | None,
+             admissibility: str = "all", sampler: str | None = None):
     from clients.replay import PlannerConfig
 
     cem = {k: v for k, v in (("iterations", iterations), ("samples", samples), ("seeds_per_crop", seeds))
            if v is not None}
-    return PlannerConfig(method=method, cem=cem or None)
+    return PlannerConfig(method=method, cem=cem or None, admissibility=ADMISSIBILITY[admissibility], sampler=sampler)
 
 
 @app.command("run")
@@ -41,6 +47,12 @@ def run(
     cem_iterations: Optional[int] = typer.Option(None, help="default: the server's (paper: 10)"),
     cem_samples: Optional[int] = typer.Option(None, help="default: the server's (paper: 128)"),
     cem_seeds: Optional[int] = typer.Option(None, help="seeds per crop (rank: candidates); default 256"),
+    admissibility: str = typer.Option("all", help="scene tests: all (server default) | none (the paper's planner) "
+                                      "| table | free_space"),
+    sampler: Optional[str] = typer.Option(None, help="seed sampler: image_antipodal (server default) | normal_pairs"),
+    plane: str = typer.Option("table", help="table: send the cell's table plane z = 0 with each cloud; none: let "
+                              "the server fit it or fall back"),
+    random_init: bool = typer.Option(False, help="serve a seeded random-init model (the planner-only baseline)"),
     seed: int = typer.Option(0, help="suite seed: which objects, poses and scenes"),
     out: Path = typer.Option(Path("runs/replay"), help="logs go to OUT/<evaluator>/<planner>/; report to OUT"),
     clouds: bool = typer.Option(True, help="store every cloud in the logs (resend then needs no re-render)"),
@@ -56,9 +68,16 @@ def run(
 
     from clients import GraspClient
     from clients.replay import EpisodeConfig
+    from clients.replay.episode import TABLE_PLANE
     from clients.replay.server import local_server
     from clients.replay.suite import cluttered_episodes, isolated_episodes, run_suite
 
+    if admissibility not in ADMISSIBILITY:
+        raise typer.BadParameter(f"expected one of {sorted(ADMISSIBILITY)}", param_hint="--admissibility")
+    if sampler not in (None, "image_antipodal", "normal_pairs"):
+        raise typer.BadParameter("expected image_antipodal or normal_pairs", param_hint="--sampler")
+    if plane not in ("table", "none"):
+        raise typer.BadParameter("expected table or none", param_hint="--plane")
     if split not in ("test", "val", "train", "all"):
         raise typer.BadParameter("expected test, val, train or all", param_hint="--split")
     if setting not in ("isolated", "cluttered", "both"):
@@ -79,6 +98,8 @@ def run(
                 env["EQUIGQ_WEIGHTS"] = str(weights.resolve())
             if torch_threads:
                 env["EQUIGQ_TORCH_THREADS"] = str(torch_threads)
+            if random_init:
+                env["EQUIGQ_RANDOM_INIT"] = "true"
             ctx = local_server(env, nice=server_nice, log_dir=out / "server-logs")
         else:
             ctx = contextlib.nullcontext(SimpleNamespace(url=url))
@@ -88,7 +109,7 @@ def run(
             typer.echo(f"{label}: {srv.url} serves {info.name} (weights {info.weights_id}"
                        f"{', RANDOM INIT' if info.random_init else ''})")
             for method in planner:
-                pcfg = _planner(method, cem_iterations, cem_samples, cem_seeds)
+                pcfg = _planner(method, cem_iterations, cem_samples, cem_seeds, admissibility, sampler)
                 folder = out / label / method
                 t0, n = time.perf_counter(), 0
 
@@ -99,7 +120,8 @@ def run(
                                f"plan {sum(x['time']['encode_s'] + x['time']['plan_s'] for x in a):.1f} s, "
                                f"episode {rec['wall_s']['episode']:.1f} s")
 
-                for _ in run_suite(client, episodes, lambda kind: EpisodeConfig(kind, pcfg, store_clouds=clouds),
+                for _ in run_suite(client, episodes, lambda kind: EpisodeConfig(kind, pcfg, store_clouds=clouds,
+                                                                         plane=TABLE_PLANE if plane == "table" else None),
                                    folder, on_episode=show, extra={"evaluator": label}):
                     n += 1
                 typer.echo(f"  {label}/{method}: {n} episodes in {time.perf_counter() - t0:.0f} s")

@@ -20,7 +20,7 @@ __all__ = ["BaseGraspClient", "Call", "DEFAULT_TIMEOUT"]
 
 #: Connecting should be quick; answers may not be (a CEM plan on CPU takes tens of seconds).
 DEFAULT_TIMEOUT = httpx.Timeout(300.0, connect=5.0)
-_SESSION_FIELDS = ("points", "labels", "centers", "up", "crop_radius", "max_crops")
+_SESSION_FIELDS = ("points", "labels", "centers", "up", "crop_radius", "max_crops", "plane")
 
 
 @dataclass(frozen=True)
@@ -145,8 +145,10 @@ class BaseGraspClient:
     # -- calls ----------------------------------------------------------------------------------------
     @staticmethod
     def _observation(points: Any, labels: Any, centers: Any, up: Any, crop_radius: float | None,
-                     max_crops: int | None) -> dict[str, Any]:
+                     max_crops: int | None, plane: Any = None) -> dict[str, Any]:
+        """plane: optional support plane [nx, ny, nz, d], n . p = d on it, n towards the hand."""
         return _drop_none({
+            "plane": None if plane is None else [float(x) for x in np.asarray(plane, np.float64).reshape(-1)],
             "points": np.asarray(points, dtype=np.float32),
             "labels": None if labels is None else np.asarray(labels, dtype=np.int64),
             "centers": None if centers is None else np.asarray(centers, dtype=np.float32),
@@ -158,8 +160,10 @@ class BaseGraspClient:
     def _encode_call(self, observation: dict[str, Any]) -> Call:
         return Call("POST", "/encode", observation, lambda d: _session_from(d, observation))
 
-    def _score_call(self, session_id: str, poses: Any, positions: Any, quaternions: Any, crop: Any) -> Call:
+    def _score_call(self, session_id: str, poses: Any, positions: Any, quaternions: Any, crop: Any,
+                    admissibility: Mapping[str, Any] | None = None) -> Call:
         body = _drop_none({
+            "admissibility": None if admissibility is None else dict(admissibility),
             "session_id": session_id,
             "poses": None if poses is None else _poses(poses, "poses"),
             "positions": None if positions is None else np.asarray(positions, dtype=np.float64),
@@ -168,8 +172,10 @@ class BaseGraspClient:
         })
 
         def parse(d: dict) -> Scores:
+            adm = d.get("admissible")
             return Scores(np.asarray(d["quality"], np.float32), np.asarray(d["collision"], np.float32),
-                          np.asarray(d["score"], np.float32), dict(d.get("timings", {})), d["session_id"])
+                          np.asarray(d["score"], np.float32), dict(d.get("timings", {})), d["session_id"],
+                          None if adm is None else np.asarray(adm, bool), d.get("rejected_by"))
 
         return Call("POST", "/score", body, parse)
 
@@ -193,17 +199,23 @@ class BaseGraspClient:
                 handle = session
             else:
                 handle = d["session_id"]
+            plane = d.get("plane")
             return Plan([Grasp.from_wire(g) for g in d["grasps"]], d["method"], int(d["evaluations"]),
-                        int(d.get("candidates", 0)), d.get("reason"), dict(d.get("timings", {})), handle)
+                        int(d.get("candidates", 0)), d.get("reason"), dict(d.get("timings", {})), handle,
+                        {k: int(v) for k, v in (d.get("dropped") or {}).items()}, dict(d.get("seeds") or {}),
+                        None if plane is None else np.asarray(plane, np.float64), d.get("plane_source", "none"))
 
         return Call("POST", "/plan", body, parse)
 
     @staticmethod
     def _get_session_call(session_id: str) -> Call:
         def parse(d: dict) -> SessionInfo:
+            plane = d.get("plane")
             return SessionInfo(d["session_id"], [CropInfo.from_wire(c) for c in d["crops"]], d["crop_source"],
                                np.asarray(d["up"], np.float64), int(d["bytes"]), float(d["age_s"]),
-                               float(d["idle_s"]), float(d["expires_in_s"]), d["weights_id"])
+                               float(d["idle_s"]), float(d["expires_in_s"]), d["weights_id"],
+                               None if plane is None else np.asarray(plane, np.float64), d.get("plane_source", "none"),
+                               int(d.get("scene_points", 0)))
 
         return Call("GET", f"/sessions/{session_id}", None, parse)
 
@@ -233,8 +245,8 @@ class BaseGraspClient:
     @staticmethod
     def _plan_options(method: str, candidates: Any, candidate_positions: Any, candidate_quaternions: Any, crop: Any,
                       cem: Mapping[str, Any] | None, max_approach_deg: float, top_k: int | None, seed: int | None,
-                      up: Any) -> dict[str, Any]:
-        return {"method": method, "candidates": candidates, "candidate_positions": candidate_positions,
+                      up: Any, admissibility: Mapping[str, Any] | None = None, sampler: str | None = None) -> dict[str, Any]:
+        return {"admissibility": None if admissibility is None else dict(admissibility), "sampler": sampler,"method": method, "candidates": candidates, "candidate_positions": candidate_positions,
                 "candidate_quaternions": candidate_quaternions, "crop": crop,
                 "cem": dict(cem) if cem is not None else None, "max_approach_deg": float(max_approach_deg),
                 "top_k": top_k, "seed": seed, "up": None if up is None else [float(x) for x in up]}

@@ -69,23 +69,26 @@ class AsyncGraspClient(BaseGraspClient):
 
     # -- API ----------------------------------------------------------------------------------------
     async def encode(self, points: Any, *, labels: Any = None, centers: Any = None, up: Any = None,
-                     crop_radius: float | None = None, max_crops: int | None = None) -> Session:
+                     crop_radius: float | None = None, max_crops: int | None = None, plane: Any = None) -> Session:
         return await self._request(self._encode_call(self._observation(points, labels, centers, up, crop_radius,
-                                                                       max_crops)))
+                                                                       max_crops, plane)))
 
     async def score(self, session: Session | str, poses: Any = None, *, positions: Any = None,
-                    quaternions: Any = None, crop: Any = None) -> Scores:
-        return await self._with_session(session, lambda sid: self._score_call(sid, poses, positions, quaternions, crop))
+                    quaternions: Any = None, crop: Any = None, admissibility: Mapping[str, Any] | None = None) -> Scores:
+        return await self._with_session(session, lambda sid: self._score_call(sid, poses, positions, quaternions, crop,
+                                                                                     admissibility))
 
     async def plan(self, session: Session | str | None = None, *, points: Any = None, labels: Any = None,
                    centers: Any = None, up: Any = None, method: str = "cem", candidates: Any = None,
                    candidate_positions: Any = None, candidate_quaternions: Any = None, crop: Any = None,
                    cem: Mapping[str, Any] | None = None, max_approach_deg: float = 45.0, top_k: int | None = None,
-                   seed: int | None = 0) -> Plan:
+                   seed: int | None = 0, plane: Any = None, admissibility: Mapping[str, Any] | None = None,
+             sampler: str | None = None) -> Plan:
         opts = self._plan_options(method, candidates, candidate_positions, candidate_quaternions, crop, cem,
-                                  max_approach_deg, top_k, seed, up if session is not None else None)
+                                  max_approach_deg, top_k, seed, up if session is not None else None,
+                                  admissibility, sampler)
         if session is None:
-            obs = self._observation(points, labels, centers, up, None, None)
+            obs = self._observation(points, labels, centers, up, None, None, plane)
             return await self._request(self._plan_call(None, obs, None, opts))
         return await self._with_session(session, lambda sid: self._plan_call(sid, None, session, dict(opts)))
 

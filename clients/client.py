@@ -74,26 +74,37 @@ class GraspClient(BaseGraspClient):
 
     # -- API ----------------------------------------------------------------------------------------
     def encode(self, points: Any, *, labels: Any = None, centers: Any = None, up: Any = None,
-               crop_radius: float | None = None, max_crops: int | None = None) -> Session:
-        """Upload a cloud ((N, 3) metres, world frame) and encode its crops once."""
-        return self._request(self._encode_call(self._observation(points, labels, centers, up, crop_radius, max_crops)))
+               crop_radius: float | None = None, max_crops: int | None = None, plane: Any = None) -> Session:
+        """Upload a cloud ((N, 3) metres, world frame) and encode its crops once. ``plane``: the
+        support surface [nx, ny, nz, d] (n . p = d on it, n towards the hand) when the cell knows
+        it; else the server fits it (service/README.md)."""
+        return self._request(self._encode_call(self._observation(points, labels, centers, up, crop_radius, max_crops,
+                                                                plane)))
 
     def score(self, session: Session | str, poses: Any = None, *, positions: Any = None, quaternions: Any = None,
-              crop: Any = None) -> Scores:
-        """Score (M, 4, 4) ``poses`` (or ``positions`` + xyzw ``quaternions``) against a session."""
-        return self._with_session(session, lambda sid: self._score_call(sid, poses, positions, quaternions, crop))
+              crop: Any = None, admissibility: Mapping[str, Any] | None = None) -> Scores:
+        """Score (M, 4, 4) ``poses`` (or ``positions`` + xyzw ``quaternions``) against a session.
+        With ``admissibility`` (a dict, ``{}`` for the defaults) the answer also has
+        ``admissible`` / ``rejected_by`` per pose."""
+        return self._with_session(session, lambda sid: self._score_call(sid, poses, positions, quaternions, crop,
+                                                                                     admissibility))
 
     def plan(self, session: Session | str | None = None, *, points: Any = None, labels: Any = None,
              centers: Any = None, up: Any = None, method: str = "cem", candidates: Any = None,
              candidate_positions: Any = None, candidate_quaternions: Any = None, crop: Any = None,
              cem: Mapping[str, Any] | None = None, max_approach_deg: float = 45.0, top_k: int | None = None,
-             seed: int | None = 0) -> Plan:
+             seed: int | None = 0, plane: Any = None, admissibility: Mapping[str, Any] | None = None,
+             sampler: str | None = None) -> Plan:
         """Plan on a session, or on an inline cloud (``points``; the returned ``plan.session`` is a
-        handle for further calls)."""
+        handle for further calls). ``admissibility``: scene tests, e.g. ``{"table": False,
+        "free_space": False}`` for the paper's planner (defaults: service/README.md); ``sampler``:
+        ``image_antipodal`` (default) or ``normal_pairs``. ``plan.dropped`` counts rejected
+        candidates by test."""
         opts = self._plan_options(method, candidates, candidate_positions, candidate_quaternions, crop, cem,
-                                  max_approach_deg, top_k, seed, up if session is not None else None)
+                                  max_approach_deg, top_k, seed, up if session is not None else None,
+                                  admissibility, sampler)
         if session is None:
-            obs = self._observation(points, labels, centers, up, None, None)
+            obs = self._observation(points, labels, centers, up, None, None, plane)
             return self._request(self._plan_call(None, obs, None, opts))
         return self._with_session(session, lambda sid: self._plan_call(sid, None, session, dict(opts)))
 

@@ -58,6 +58,9 @@ class SessionInfo:
     idle_s: float
     expires_in_s: float
     weights_id: str
+    plane: np.ndarray | None = None  # (4,) support plane [nx, ny, nz, d] the planners use
+    plane_source: str = "none"  # given | fitted | lowest_point | none
+    scene_points: int = 0  # points the server kept of the observation (voxel-downsampled)
 
 
 @dataclass(frozen=True)
@@ -69,6 +72,8 @@ class Scores:
     score: np.ndarray  # (M,) float32 q (1 - c)
     timings: dict[str, float]
     session_id: str
+    admissible: np.ndarray | None = None  # (M,) bool, when ``admissibility`` was asked for
+    rejected_by: list[str | None] | None = None  # (M,) first failed scene test (table | collision_points | empty)
 
     def __len__(self) -> int:
         return len(self.score)
@@ -103,6 +108,10 @@ class Plan:
     reason: str | None
     timings: dict[str, float]
     session: Session | str  # the session planned on (a handle when the client encoded inline)
+    dropped: dict[str, int] = field(default_factory=dict)  # candidates per first failed test
+    seeds: dict[str, Any] = field(default_factory=dict)  # sampler, antipodal_pairs, admissible_seeds per crop
+    plane: np.ndarray | None = None  # (4,) support plane the tests used
+    plane_source: str = "none"
 
     def __len__(self) -> int:
         return len(self.grasps)

@@ -21,10 +21,12 @@ from typing import Callable
 import numpy as np
 
 from model.pose import approach_angle, gram_schmidt
+from planners.admissibility import REASONS, AdmissibilityParams, count_reasons, pose_masks
+from planners.hand import FINGER_DEPTH, FINGER_WIDTH, MAX_OPENING
 from planners.result import Grasp, PlanResult, grasps_from_arrays
-from planners.seeds import sample_seeds
+from planners.seeds import SAMPLERS, Seeds, draw_seeds
 
-__all__ = ["CEMParams", "CEMTrace", "cem_search", "plan_cem", "admissible", "estimate_widths"]
+__all__ = ["CEMParams", "CEMTrace", "cem_search", "plan_cem", "admissible", "admissible_seeds", "estimate_widths"]
 
 #: Floors of the per-dimension spread used to standardise (metres for t, unit-vector components
 #: for r1, r2): when all seeds agree on a coordinate (e.g. exactly top-down r2 before noise) the
@@ -186,17 +188,18 @@ def admissible(
     return ok
 
 
-def estimate_widths(R: np.ndarray, t: np.ndarray, crop_points: np.ndarray, crop: np.ndarray) -> np.ndarray:
-    """Opening (m) needed to close on the crop points between the fingers, NaN where none.
+def estimate_widths(R: np.ndarray, t: np.ndarray, crop_points, crop: np.ndarray) -> np.ndarray:
+    """Opening (m) needed to close on the points between the fingers, NaN where none.
 
-    R (M,3,3), t (M,3), crop_points (K, P, 3) world frame, crop (M,). The closing region is the box
-    |x| <= 0.04 (max opening / 2), |y| <= 0.01 (half a Panda finger pad), z in [-0.05, 0.005]
-    (finger depth behind the TCP, plus 5 mm for points the fingertips touch).
+    R (M,3,3), t (M,3), crop_points: per crop index a (P, 3) world-frame array (the crop's points,
+    or the whole observed scene for every crop), crop (M,). The closing region is
+    ``planners.hand.closing_region`` plus 5 mm beyond the fingertips for points they touch.
     """
     out = np.full(len(R), np.nan)
+    hx, hy = MAX_OPENING / 2, FINGER_WIDTH / 2
     for i in range(len(R)):
-        pg = (crop_points[crop[i]] - t[i]) @ R[i]  # (P, 3) in the grasp frame: R^T (p - t)
-        inside = (np.abs(pg[:, 0]) <= 0.04) & (np.abs(pg[:, 1]) <= 0.01) & (pg[:, 2] >= -0.05) & (pg[:, 2] <= 0.005)
+        pg = (np.asarray(crop_points[crop[i]], np.float64) - t[i]) @ R[i]  # (P, 3) in the grasp frame: R^T (p - t)
+        inside = (np.abs(pg[:, 0]) <= hx) & (np.abs(pg[:, 1]) <= hy) & (pg[:, 2] >= -FINGER_DEPTH) & (pg[:, 2] <= 0.005)
         if inside.any():
             xs = pg[inside, 0]
             out[i] = float(xs.max() - xs.min())
@@ -232,28 +235,52 @@ def top_per_crop(order_score: np.ndarray, crop: np.ndarray, K: int, top_k: int |
     return out
 
 
+#: Seeds drawn per kept seed when scene tests are on: the admissible ones are kept first, so CEM
+#: starts from poses the robot can execute.
+SEED_OVERSAMPLE = 4
+
+
+def admissible_seeds(seeds: Seeds, n: int, ok: np.ndarray) -> tuple[Seeds, np.ndarray]:
+    """Keep ``n`` seeds per crop, admissible ones first (in draw order, which is random), the
+    rest filled with inadmissible ones so that every crop keeps ``n``. ok: (K, S) bool.
+    Returns the kept seeds and (K,) how many of them are admissible."""
+    K = seeds.rotations.shape[0]
+    idx = np.argsort(~ok, axis=1, kind="stable")[:, :n]
+    take = lambda a: np.take_along_axis(a, idx.reshape(K, n, *([1] * (a.ndim - 2))), axis=1)
+    kept = Seeds(take(seeds.rotations), take(seeds.translations), take(seeds.widths), seeds.antipodal_pairs,
+                 seeds.reason)
+    return kept, np.minimum(ok.sum(1), n)
+
+
 def plan_cem(
     ev,
     enc,
     *,
+    scene=None,
     up=(0.0, 0.0, 1.0),
     params: CEMParams = CEMParams(),
     max_approach_deg: float = 45.0,
     top_k: int = 5,
     seed: int | None = 0,
+    admissibility: AdmissibilityParams = AdmissibilityParams(),
+    sampler: str = SAMPLERS[0],
+    instances: np.ndarray | None = None,
 ) -> PlanResult:
     """Refine grasps on every encoded crop with CEM, scored by ``ev``.
 
     ev: a ``model.GraspEvaluator``; enc: its ``EncodedCrops`` (K crops, world frame centres).
-    Seeds come from the encoded crop points themselves (enc.points + enc.centers), so no raw
-    cloud is needed. Returns the best ``top_k`` admissible grasps per crop and overall; candidates
-    breaking the approach or radius limit get quality 0 (and are never returned). One
-    ``np.random.default_rng(seed)`` drives seeds and CEM: same inputs + seed -> same plan.
+    scene: the observation (``planners.scene.ObservedScene``) for the seed sampler and the scene
+    tests (``planners.admissibility``); None: seeds from the crop points, only the paper's tests.
+    Candidates failing a test get quality 0 (and are never returned); ``PlanResult.dropped``
+    counts them by first failing test. One ``np.random.default_rng(seed)`` drives seeds and CEM:
+    same inputs + seed -> same plan. instances: (K,) instance label per crop (-1: unknown).
     Timings: "sample", "cem_seeds", "cem_iter_<i>", "cem", "select", "total" (seconds).
     """
     t_start = time.perf_counter()
     if not isinstance(params, CEMParams):
         raise ValueError(f"params: expected CEMParams, got {type(params).__name__}")
+    if not isinstance(admissibility, AdmissibilityParams):
+        raise ValueError(f"admissibility: expected AdmissibilityParams, got {type(admissibility).__name__}")
     u = _check_common(up, max_approach_deg, top_k, allow_none_top_k=False)
     _check_seed(seed)
     K = len(enc)
@@ -265,37 +292,52 @@ def plan_cem(
     crop_points = np.asarray(enc.points, dtype=np.float64) + centers[:, None, :]  # (K, P, 3) world
     r_c = float(ev.crop_radius)
 
+    def masks_of(R, t, g):
+        return pose_masks(R, t, g, centers, up=u, max_approach_deg=max_approach_deg, crop_radius=r_c, scene=scene,
+                          params=admissibility)
+
     t0 = time.perf_counter()
-    seeds = sample_seeds(crop_points, n=params.seeds_per_crop, up=u, noise_deg=params.seed_noise_deg, rng=rng)
+    n_seed = params.seeds_per_crop
+    scene_tests = scene is not None and admissibility.any
+    seeds = draw_seeds(sampler, crop_points=crop_points, centers=centers, scene=scene, crop_radius=r_c,
+                       instances=instances, n=n_seed * (SEED_OVERSAMPLE if scene_tests else 1), up=u,
+                       noise_deg=params.seed_noise_deg, rng=rng, clearance=admissibility.clearance)
+    S = seeds.rotations.shape[1]
+    seed_ok = masks_of(seeds.rotations.reshape(-1, 3, 3), seeds.translations.reshape(-1, 3),
+                       np.repeat(np.arange(K), S))["ok"].reshape(K, S)
+    seeds, n_adm_seeds = admissible_seeds(seeds, n_seed, seed_ok)
     t_sample = time.perf_counter() - t0
 
-    qs, cs, n_eval = [], [], [0]
+    qs, cs, oks, n_eval = [], [], [], [0]
+    dropped = {r: 0 for r in REASONS}
 
     def score_fn(R: np.ndarray, t: np.ndarray, g: np.ndarray) -> np.ndarray:
         q = np.zeros(len(R), dtype=np.float32)
         c = np.zeros(len(R), dtype=np.float32)
         sc = np.zeros(len(R), dtype=np.float32)
-        ok = admissible(R, t, centers, g, up=u, max_approach_deg=max_approach_deg, crop_radius=r_c)
+        m = masks_of(R, t, g)
+        ok = m["ok"]
+        for r, v in count_reasons(m).items():
+            dropped[r] += v
         if ok.any():
             out = ev.score(enc, R[ok].astype(np.float32), t[ok].astype(np.float32), crop=g[ok])
             q[ok], c[ok], sc[ok] = out.quality, out.collision, out.score
             n_eval[0] += int(ok.sum())
-        qs.append(q), cs.append(c)
+        qs.append(q), cs.append(c), oks.append(ok)
         return sc
 
     trace = cem_search(score_fn, seeds.rotations, seeds.translations, params=params, rng=rng)
 
     t0 = time.perf_counter()
-    q_all, c_all = np.concatenate(qs), np.concatenate(cs)
+    q_all, c_all, ok = np.concatenate(qs), np.concatenate(cs), np.concatenate(oks)
     s_all = trace.score
-    ok = admissible(trace.rotations, trace.translations, centers, trace.group, up=u,
-                    max_approach_deg=max_approach_deg, crop_radius=r_c)
     # Inadmissible candidates rank below every admissible one, even one scoring exactly 0.
     rank = np.where(ok, s_all, -1.0)
     picks = top_per_crop(rank, trace.group, K, top_k)
     picks = [p[ok[p]] for p in picks]
     flat = np.concatenate(picks) if picks else np.zeros(0, dtype=np.int64)
-    widths = estimate_widths(trace.rotations[flat], trace.translations[flat], crop_points, trace.group[flat])
+    width_pts = [scene.points] * K if scene is not None else crop_points
+    widths = estimate_widths(trace.rotations[flat], trace.translations[flat], width_pts, trace.group[flat])
     all_grasps = grasps_from_arrays(trace.rotations[flat], trace.translations[flat], q_all[flat], c_all[flat],
                                     s_all[flat], trace.group[flat], widths)
     per_crop: list[list[Grasp]] = []
@@ -311,4 +353,8 @@ def plan_cem(
         reasons.append(f"no admissible grasp found in crop(s) {empty}")
     timings = {"sample": t_sample, **trace.timings, "select": time.perf_counter() - t0,
                "total": time.perf_counter() - t_start}
-    return PlanResult(overall, per_crop, n_eval[0], len(s_all), timings, "; ".join(reasons) or None)
+    info = {"sampler": sampler, "antipodal_pairs": [int(v) for v in seeds.antipodal_pairs],
+            "admissible_seeds": [int(v) for v in n_adm_seeds], "admissibility": admissibility.to_dict() if
+            scene_tests else None, "plane_source": None if scene is None else scene.plane_source}
+    return PlanResult(overall, per_crop, n_eval[0], len(s_all), timings, "; ".join(reasons) or None,
+                      {k: v for k, v in dropped.items() if v}, info)

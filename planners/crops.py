@@ -44,13 +44,19 @@ MIN_CLUSTER_POINTS = 20
 class CropCenters:
     """centers: (K, 3) float32 world frame; source: where they came from; reason: why K is 0 or
     why some were dropped (else None); timings: seconds per phase; sizes: (K,) points per crop's
-    instance/cluster (explicit centres: 0)."""
+    instance/cluster (explicit centres: 0); instances: (K,) the instance label each crop is centred
+    on (labels source; -1 otherwise)."""
 
     centers: np.ndarray
     source: Literal["labels", "explicit", "clusters"]
     reason: str | None = None
     timings: dict[str, float] = field(default_factory=dict)
     sizes: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    instances: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.instances is None:
+            self.instances = np.full(len(self.centers), -1, dtype=np.int64)
 
     def __len__(self) -> int:
         return len(self.centers)
@@ -193,7 +199,8 @@ def find_crop_centers(
         cents = sums / counts[:, None]
         groups = [pts[fg][inv == i] for i in range(len(ids))]
         timings["labels"] = time.perf_counter() - t_start
-        return _select(cents, counts, groups, crop_radius, max_crops, min_points, "labels", "instance", done)
+        return _select(cents, counts, groups, crop_radius, max_crops, min_points, "labels", "instance", done,
+                       instance_ids=ids)
 
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
@@ -236,7 +243,8 @@ def find_crop_centers(
     return res
 
 
-def _select(cents, counts, groups, crop_radius, max_crops, min_points, source, what, done) -> CropCenters:
+def _select(cents, counts, groups, crop_radius, max_crops, min_points, source, what, done,
+            instance_ids=None) -> CropCenters:
     """Keep groups with >= min_points points and a point within r_c of their centroid (a
     ring-shaped object can have none), largest first, at most max_crops."""
     order = np.argsort(-counts, kind="stable")
@@ -260,4 +268,7 @@ def _select(cents, counts, groups, crop_radius, max_crops, min_points, source, w
     reason = "; ".join(notes) if notes else None
     if not keep:
         reason = f"no {what} found" + (f": {reason}" if reason else "")
-    return done(cents[keep] if keep else np.zeros((0, 3)), source, reason, counts[keep] if keep else [])
+    res = done(cents[keep] if keep else np.zeros((0, 3)), source, reason, counts[keep] if keep else [])
+    if instance_ids is not None:
+        res.instances = np.asarray(instance_ids, dtype=np.int64)[np.asarray(keep, dtype=np.int64)]
+    return res

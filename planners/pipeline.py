@@ -10,10 +10,13 @@ from typing import Literal
 
 import numpy as np
 
+from planners.admissibility import AdmissibilityParams
 from planners.cem import CEMParams, plan_cem
 from planners.crops import find_crop_centers
 from planners.ranking import rank_candidates
 from planners.result import PlanResult
+from planners.scene import observe_scene
+from planners.seeds import SAMPLERS
 
 __all__ = ["plan_cloud"]
 
@@ -33,14 +36,18 @@ def plan_cloud(
     max_crops: int = 16,
     top_k: int | None = 5,
     seed: int | None = 0,
+    plane=None,
+    admissibility: AdmissibilityParams = AdmissibilityParams(),
+    sampler: str = SAMPLERS[0],
 ) -> PlanResult:
     """Plan on a raw cloud.
 
     points (N, 3) world frame; labels/centers as in :func:`find_crop_centers`; method "cem"
     (:func:`plan_cem` with ``params``) or "rank" (:func:`rank_candidates` on ``rotations``,
     ``translations`` (M, 3, 3), (M, 3), or on our own seeds when both are None).
-    No crop found -> an empty PlanResult whose reason says why. Timings add "crop" and "encode"
-    to the planner's own, and "total" covers everything.
+    plane: optional support plane [nx, ny, nz, d] (else fitted, ``planners.scene``); admissibility,
+    sampler: as in :func:`plan_cem`. No crop found -> an empty PlanResult whose reason says why.
+    Timings add "crop", "scene" and "encode" to the planner's own, and "total" covers everything.
     """
     t_start = time.perf_counter()
     if method not in ("cem", "rank"):
@@ -51,17 +58,20 @@ def plan_cloud(
     if len(cc) == 0:
         return PlanResult(reason=cc.reason, timings={"crop": t_crop, "total": time.perf_counter() - t_start})
     t0 = time.perf_counter()
+    scene = observe_scene(points, labels, up=up, plane=plane, seed=seed)
+    t_scene = time.perf_counter() - t0
+    t0 = time.perf_counter()
     enc = ev.encode(np.asarray(points, dtype=np.float32), cc.centers)
     t_enc = time.perf_counter() - t0
+    common = dict(scene=scene, up=up, max_approach_deg=max_approach_deg, seed=seed, admissibility=admissibility,
+                  sampler=sampler, instances=cc.instances)
     if method == "cem":
-        res = plan_cem(ev, enc, up=up, params=params, max_approach_deg=max_approach_deg,
-                       top_k=5 if top_k is None else top_k, seed=seed)
+        res = plan_cem(ev, enc, params=params, top_k=5 if top_k is None else top_k, **common)
     else:
-        res = rank_candidates(ev, enc, rotations, translations, up=up, max_approach_deg=max_approach_deg,
-                              top_k=top_k, seed=seed, n_per_crop=params.seeds_per_crop,
-                              noise_deg=params.seed_noise_deg)
-    res.timings = {"crop": t_crop, "encode": t_enc, **{k: v for k, v in res.timings.items() if k != "total"},
-                   "total": time.perf_counter() - t_start}
+        res = rank_candidates(ev, enc, rotations, translations, top_k=top_k, n_per_crop=params.seeds_per_crop,
+                              noise_deg=params.seed_noise_deg, **common)
+    res.timings = {"crop": t_crop, "scene": t_scene, "encode": t_enc,
+                   **{k: v for k, v in res.timings.items() if k != "total"}, "total": time.perf_counter() - t_start}
     notes = [r for r in (cc.reason, res.reason) if r]
     res.reason = "; ".join(notes) or None
     return res

@@ -3,7 +3,9 @@ per object in the paper), drop those over the tilt limit, return best first by q
 
 Candidates whose TCP lies farther than r_c from their crop centre are dropped too: the crop holds
 no geometry there, so the network's number would be an extrapolation, and CEM applies the same
-limit. Without candidates, our own antipodal seed sampler generates them.
+limit. Without candidates, our own seed sampler generates them. With the observed scene, the scene tests
+of ``planners.admissibility`` drop candidates a robot cannot execute (table, observed points in
+the hand, nothing between the fingers).
 """
 from __future__ import annotations
 
@@ -12,9 +14,10 @@ import time
 import numpy as np
 
 from model.pose import check_rotations, check_translations
-from planners.cem import _check_common, _check_seed, admissible, estimate_widths, top_per_crop
+from planners.admissibility import AdmissibilityParams, count_reasons, pose_masks
+from planners.cem import SEED_OVERSAMPLE, _check_common, _check_seed, admissible_seeds, estimate_widths, top_per_crop
 from planners.result import PlanResult, grasps_from_arrays
-from planners.seeds import sample_seeds
+from planners.seeds import SAMPLERS, draw_seeds
 
 __all__ = ["rank_candidates", "resolve_crops"]
 
@@ -46,6 +49,7 @@ def rank_candidates(
     rotations=None,
     translations=None,
     *,
+    scene=None,
     crop=None,
     up=(0.0, 0.0, 1.0),
     max_approach_deg: float = 45.0,
@@ -53,37 +57,61 @@ def rank_candidates(
     seed: int | None = 0,
     n_per_crop: int = 256,
     noise_deg: float = 15.0,
+    admissibility: AdmissibilityParams = AdmissibilityParams(),
+    sampler: str = SAMPLERS[0],
+    instances: np.ndarray | None = None,
 ) -> PlanResult:
     """Score and sort candidates.
 
     rotations (M, 3, 3), translations (M, 3): ``T_world_grasp`` candidates, world frame, or both
-    None to draw ``n_per_crop`` antipodal seeds per crop (``noise_deg`` perturbation, ``seed``).
-    crop: None (nearest crop centre), an int, or (M,) crop indices. Admissible = approach within
-    ``max_approach_deg`` of -up and TCP within r_c of its crop centre; only those are scored, in
-    one ``ev.score`` call, and returned best first (all of them when ``top_k`` is None).
-    ``Grasp.index`` is the candidate's row in the input. Timings: "sample", "score", "total".
+    None to draw ``n_per_crop`` seeds per crop from ``sampler`` (``noise_deg`` perturbation,
+    ``seed``; admissible ones kept first, as in CEM). crop: None (nearest crop centre), an int, or
+    (M,) crop indices. Admissible = approach within ``max_approach_deg`` of -up, TCP within r_c of
+    its crop centre, and the scene tests of ``admissibility`` when a ``scene`` is given; only those
+    are scored, in one ``ev.score`` call, and returned best first (all of them when ``top_k`` is
+    None). ``PlanResult.dropped`` counts the others by first failing test. ``Grasp.index`` is the
+    candidate's row in the input. Timings: "sample", "admissibility", "score", "total".
     """
     t_start = time.perf_counter()
     u = _check_common(up, max_approach_deg, top_k, allow_none_top_k=True)
     _check_seed(seed)
+    if not isinstance(admissibility, AdmissibilityParams):
+        raise ValueError(f"admissibility: expected AdmissibilityParams, got {type(admissibility).__name__}")
     K = len(enc)
     timings: dict[str, float] = {}
     if (rotations is None) != (translations is None):
         raise ValueError("rotations, translations: give both or neither (neither = use the seed sampler)")
     centers = np.asarray(enc.centers, dtype=np.float64)
     crop_points = np.asarray(enc.points, dtype=np.float64) + centers[:, None, :] if K else None
+    r_c = float(ev.crop_radius)
+    scene_tests = scene is not None and admissibility.any
+
+    def masks_of(R, t, g):
+        return pose_masks(R, t, g, centers, up=u, max_approach_deg=max_approach_deg, crop_radius=r_c, scene=scene,
+                          params=admissibility)
+
+    info: dict = {"admissibility": admissibility.to_dict() if scene_tests else None,
+                  "plane_source": None if scene is None else scene.plane_source}
     if rotations is None:
         if crop is not None:
             raise ValueError("crop: only meaningful with given candidates (seeds are drawn per crop)")
         if K == 0:
             return PlanResult(reason="no crops to plan on (0 crop centres)", timings={"total": time.perf_counter() - t_start})
         t0 = time.perf_counter()
-        sd = sample_seeds(crop_points, n=n_per_crop, up=u, noise_deg=noise_deg, seed=seed)
+        rng = np.random.default_rng(seed)
+        sd = draw_seeds(sampler, crop_points=crop_points, centers=centers, scene=scene, crop_radius=r_c,
+                        instances=instances, n=n_per_crop * (SEED_OVERSAMPLE if scene_tests else 1), up=u,
+                        noise_deg=noise_deg, rng=rng, clearance=admissibility.clearance)
+        S = sd.rotations.shape[1]
+        ok0 = masks_of(sd.rotations.reshape(-1, 3, 3), sd.translations.reshape(-1, 3), np.repeat(np.arange(K), S))["ok"]
+        sd, n_adm = admissible_seeds(sd, n_per_crop, ok0.reshape(K, S))
         R = sd.rotations.reshape(-1, 3, 3)
         t = sd.translations.reshape(-1, 3)
         cidx = np.repeat(np.arange(K), n_per_crop)
         timings["sample"] = time.perf_counter() - t0
         reasons = [sd.reason] if sd.reason else []
+        info.update(sampler=sampler, antipodal_pairs=[int(v) for v in sd.antipodal_pairs],
+                    admissible_seeds=[int(v) for v in n_adm])
     else:
         if np.size(rotations) == 0 and np.size(translations) == 0:
             return PlanResult(per_crop=[[] for _ in range(K)], reason="no candidates given",
@@ -96,18 +124,23 @@ def rank_candidates(
         cidx = resolve_crops(crop, t, centers)
         reasons = []
     M = len(R)
-    tilt_ok = admissible(R, t, centers, cidx, up=u, max_approach_deg=max_approach_deg, crop_radius=np.inf)
-    ok = tilt_ok & admissible(R, t, centers, cidx, up=u, max_approach_deg=180.0, crop_radius=float(ev.crop_radius))
-    n_tilt, n_far = int((~tilt_ok).sum()), int((tilt_ok & ~ok).sum())
-    if n_tilt:
-        reasons.append(f"{n_tilt} of {M} candidate(s) over the {max_approach_deg:g} deg tilt limit dropped")
-    if n_far:
-        reasons.append(f"{n_far} of {M} candidate(s) farther than r_c={ev.crop_radius:g} m from their crop centre dropped")
+    t0 = time.perf_counter()
+    m = masks_of(R, t, cidx)
+    timings["admissibility"] = time.perf_counter() - t0
+    ok = m["ok"]
+    dropped = {k: v for k, v in count_reasons(m).items() if v}
+    what = {"tilt": f"over the {max_approach_deg:g} deg tilt limit",
+            "outside_crop": f"farther than r_c={ev.crop_radius:g} m from their crop centre",
+            "table": f"closer than {admissibility.clearance:g} m to the support plane",
+            "collision_points": "with observed points inside the hand or its approach",
+            "empty": "with nothing between the fingers"}
+    for r, v in dropped.items():
+        reasons.append(f"{v} of {M} candidate(s) {what[r]} dropped")
     keep = np.flatnonzero(ok)
     if keep.size == 0:
         timings["total"] = time.perf_counter() - t_start
         return PlanResult(per_crop=[[] for _ in range(K)], candidates=M, timings=timings,
-                          reason="no admissible candidate: " + "; ".join(reasons))
+                          reason="no admissible candidate: " + "; ".join(reasons), dropped=dropped, info=info)
     t0 = time.perf_counter()
     out = ev.score(enc, R[keep].astype(np.float32), t[keep].astype(np.float32), crop=cidx[keep])
     timings["score"] = time.perf_counter() - t0
@@ -117,11 +150,13 @@ def rank_candidates(
     # Widths only for what is returned: the overall list and each crop's list share most rows.
     need = np.unique(np.concatenate([sel, *picks]))
     widths = np.full(len(keep), np.nan)
-    widths[need] = estimate_widths(R[keep][need], t[keep][need], crop_points, cidx[keep][need])
+    width_pts = [scene.points] * K if scene is not None else crop_points
+    widths[need] = estimate_widths(R[keep][need], t[keep][need], width_pts, cidx[keep][need])
 
     def build(ix: np.ndarray):
         return grasps_from_arrays(R[keep][ix], t[keep][ix], out.quality[ix], out.collision[ix], out.score[ix],
                                   cidx[keep][ix], widths[ix], keep[ix])
 
     timings["total"] = time.perf_counter() - t_start
-    return PlanResult(build(sel), [build(p) for p in picks], int(keep.size), M, timings, "; ".join(reasons) or None)
+    return PlanResult(build(sel), [build(p) for p in picks], int(keep.size), M, timings, "; ".join(reasons) or None,
+                      dropped, info)

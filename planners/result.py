@@ -59,7 +59,10 @@ class PlanResult:
     evaluations: candidates the network actually scored (inadmissible ones get zero quality
     without a forward pass, hence "up to" 1,536 per crop with paper defaults); candidates: all
     candidates generated or given, admissible or not; timings: seconds per phase;
-    reason: why the result is empty or partial, else None.
+    reason: why the result is empty or partial, else None; dropped: candidates that failed a test,
+    by the first test they failed (``planners.admissibility.REASONS``), so "nothing admissible"
+    can be told from "nothing good"; info: sampler, antipodal pairs and admissible seeds per crop,
+    the scene tests applied and where the support plane came from.
     """
 
     grasps: list[Grasp] = field(default_factory=list)
@@ -68,6 +71,8 @@ class PlanResult:
     candidates: int = 0
     timings: dict[str, float] = field(default_factory=dict)
     reason: str | None = None
+    dropped: dict[str, int] = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return {
@@ -77,6 +82,8 @@ class PlanResult:
             "candidates": int(self.candidates),
             "timings": {k: float(v) for k, v in self.timings.items()},
             "reason": self.reason,
+            "dropped": {k: int(v) for k, v in self.dropped.items()},
+            "info": dict(self.info),
         }
 
 

@@ -18,12 +18,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from model.pose import as_points
+from planners.hand import MAX_OPENING
 
 __all__ = ["Seeds", "sample_seeds", "axis_angle_to_matrix", "perturb_rotations", "estimate_normals",
-           "MAX_OPENING", "FRICTION_COEF"]
+           "MAX_OPENING", "FRICTION_COEF", "SAMPLERS", "draw_seeds"]
 
-#: Franka Panda hand, CONVENTIONS.md.
-MAX_OPENING = 0.08
 #: Dex-Net 2.0's friction coefficient for its antipodality test (cone half-angle atan(0.5) = 26.6 deg).
 FRICTION_COEF = 0.5
 #: Contacts closer than this are one surface sampled twice (FPS + resampling with replacement
@@ -199,3 +198,26 @@ def sample_seeds(
     if fallback:
         reason = f"no antipodal pair in crop(s) {fallback}: seeded with random top-down grasps there"
     return Seeds(R, t, w, counts, reason)
+
+
+#: Seed samplers a planner can be asked for; the first is the default.
+SAMPLERS = ("image_antipodal", "normal_pairs")
+
+
+def draw_seeds(sampler: str, *, crop_points: np.ndarray, centers: np.ndarray, scene=None, crop_radius: float = 0.1,
+               instances: np.ndarray | None = None, n: int = 256, up=(0.0, 0.0, 1.0), noise_deg: float = 15.0,
+               rng: np.random.Generator, clearance: float = 0.005) -> Seeds:
+    """``n`` seeds per crop from ``sampler``: ``image_antipodal`` (``planners.image_seeds``, on the
+    observed scene; without one, on the crops' own points) or ``normal_pairs`` (3-D normal pairs
+    on the crop points, :func:`sample_seeds`)."""
+    if sampler == "normal_pairs":
+        return sample_seeds(crop_points, n=n, up=up, noise_deg=noise_deg, rng=rng)
+    if sampler != "image_antipodal":
+        raise ValueError(f"sampler: expected one of {list(SAMPLERS)}, got {sampler!r}")
+    from planners.image_seeds import sample_image_seeds
+    from planners.scene import observe_scene
+
+    if scene is None:
+        scene = observe_scene(np.concatenate(list(crop_points)), up=up, fit_plane=False, lowest_point_fallback=False)
+    return sample_image_seeds(scene, centers, crop_radius=crop_radius, instances=instances, n=n, noise_deg=noise_deg,
+                              rng=rng, clearance=clearance)

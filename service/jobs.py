@@ -13,7 +13,7 @@ from service.sessions import Session, SessionStore
 from service.settings import Settings
 from service.worker import InferenceWorker, JobStats
 
-__all__ = ["encode_observation", "check_crop", "crops_public", "timings", "warmup"]
+__all__ = ["encode_observation", "check_crop", "crops_public", "timings", "warmup", "plan_on_worker", "score_admissibility"]
 
 
 def timings(t0: float, stats: JobStats | None, **extra: float) -> Timings:
@@ -44,8 +44,8 @@ def check_crop(crop: int | np.ndarray | None, n_crops: int, field: str = "crop")
                            f"(valid: 0..{n_crops - 1})", field=field)
 
 
-def _encode_on_worker(ev: Any, req: ObservationFields, max_crops: int) -> tuple[Any, Any, int, dict[str, float]]:
-    from planners import find_crop_centers
+def _encode_on_worker(ev: Any, req: ObservationFields, max_crops: int) -> tuple[Any, Any, Any, int, dict[str, float]]:
+    from planners import find_crop_centers, observe_scene
 
     t0 = time.perf_counter()
     cc = find_crop_centers(req.points, labels=req.labels, centers=req.centers, up=req.up,
@@ -53,9 +53,12 @@ def _encode_on_worker(ev: Any, req: ObservationFields, max_crops: int) -> tuple[
     t1 = time.perf_counter()
     if len(cc) == 0:
         raise NoCrops(f"points: no crop to encode ({cc.reason or 'no points near any centre'})", field="points")
+    scene = observe_scene(req.points, req.labels, up=req.up, plane=req.plane)
+    t2 = time.perf_counter()
     enc = ev.encode(req.points, cc.centers)
     # nbytes reads torch tensor sizes: done here so that not even that touches torch on the event loop
-    return cc, enc, int(enc.nbytes), {"crops_ms": 1e3 * (t1 - t0), "encode_ms": 1e3 * (time.perf_counter() - t1)}
+    return cc, scene, enc, int(enc.nbytes) + scene.nbytes, {
+        "crops_ms": 1e3 * (t1 - t0), "scene_ms": 1e3 * (t2 - t1), "encode_ms": 1e3 * (time.perf_counter() - t2)}
 
 
 async def encode_observation(req: ObservationFields, store: SessionStore, worker: InferenceWorker,
@@ -66,27 +69,41 @@ async def encode_observation(req: ObservationFields, store: SessionStore, worker
         raise InvalidInput(f"crop_radius: this model was trained on r_c = {ev.crop_radius:g} m; crops of "
                            f"{req.crop_radius:g} m would give wrong scores", field="crop_radius")
     max_crops = req.max_crops or min(16, settings.max_crops)
-    (cc, enc, nbytes, phases), stats = await worker.call(lambda e: _encode_on_worker(e, req, max_crops), label="encode")
+    (cc, scene, enc, nbytes, phases), stats = await worker.call(lambda e: _encode_on_worker(e, req, max_crops),
+                                                                label="encode")
     up = np.asarray(req.up, dtype=np.float64)
     session = Session(encoded=enc, centers=np.asarray(enc.centers, np.float32), n_raw=np.asarray(enc.n_raw),
                       crop_source=cc.source, up=up / np.linalg.norm(up), weights_id=ev.weights_id,
-                      nbytes=nbytes)
+                      nbytes=nbytes, scene=scene, instances=np.asarray(cc.instances, np.int64))
     store.add(session)
     return session, stats, phases
 
 
-def plan_on_worker(ev: Any, enc: Any, req: PlanRequest, up: np.ndarray) -> Any:
-    """``plan_cem`` or ``rank_candidates`` with the request's parameters (runs on the worker)."""
+def plan_on_worker(ev: Any, s: Session, req: PlanRequest, up: np.ndarray) -> Any:
+    """``plan_cem`` or ``rank_candidates`` on a session with the request's parameters (runs on the worker)."""
     from planners import CEMParams, plan_cem, rank_candidates
 
     p = req.cem
+    common = dict(scene=s.scene, up=up, max_approach_deg=req.max_approach_deg, seed=req.seed,
+                  admissibility=req.admissibility.params(), sampler=req.sampler, instances=s.instances)
     if req.method == "cem":
         params = CEMParams(iterations=p.iterations, samples=p.samples, elite_frac=p.elite_frac,
                            seeds_per_crop=p.seeds_per_crop, seed_noise_deg=p.seed_noise_deg)
-        return plan_cem(ev, enc, up=up, params=params, max_approach_deg=req.max_approach_deg,
-                        top_k=req.top_k or 5, seed=req.seed)
-    return rank_candidates(ev, enc, req.candidate_rotations, req.candidate_translations, crop=req.crop, up=up, max_approach_deg=req.max_approach_deg,
-                           top_k=req.top_k, seed=req.seed, n_per_crop=p.seeds_per_crop, noise_deg=p.seed_noise_deg)
+        return plan_cem(ev, s.encoded, params=params, top_k=req.top_k or 5, **common)
+    return rank_candidates(ev, s.encoded, req.candidate_rotations, req.candidate_translations, crop=req.crop,
+                           top_k=req.top_k, n_per_crop=p.seeds_per_crop, noise_deg=p.seed_noise_deg, **common)
+
+
+def score_admissibility(s: Session, R: np.ndarray, t: np.ndarray, adm: Any) -> tuple[list[bool], list[str | None]]:
+    """Per pose: passes the scene tests?, and the first one it fails (``/score`` when asked)."""
+    from planners import check_admissibility
+
+    a = check_admissibility(R, t, s.scene, adm.params())
+    first: list[str | None] = []
+    for i in range(len(R)):
+        first.append("table" if a.table[i] else "collision_points" if a.collision_points[i] else
+                     "empty" if a.empty[i] else None)
+    return [bool(v) for v in a.ok], first
 
 
 def warmup(ev: Any) -> None:

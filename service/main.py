@@ -78,7 +78,7 @@ def _load(settings: Settings):
     from model import GraspEvaluator
 
     ev = GraspEvaluator.load(settings.weights, config=None if settings.weights else settings.model_name,
-                             seed=settings.seed)
+                             seed=settings.seed, random_init=settings.random_init)
     log.info("loaded %s (weights %s, %d parameters, device %s)", ev.name, ev.weights_id, ev.n_parameters, ev.device)
     return ev
 

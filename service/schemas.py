@@ -17,7 +17,7 @@ from model.pose import as_points, check_translations, poses_to_rt, quat_to_matri
 
 __all__ = [
     "EncodeRequest", "EncodeResponse", "CropPublic", "SessionPublic", "ScoreRequest", "ScoreResponse",
-    "CEMParamsPublic", "PlanRequest", "PlanResponse", "GraspPublic", "InfoResponse", "HealthResponse",
+    "CEMParamsPublic", "AdmissibilityPublic", "PlanRequest", "PlanResponse", "GraspPublic", "InfoResponse", "HealthResponse",
     "ReadyResponse", "ErrorResponse", "Timings",
 ]
 
@@ -129,6 +129,41 @@ CropSel = Annotated[int | np.ndarray | None, PlainValidator(_crop_sel),
 Vec3 = Annotated[tuple[float, float, float], Field(description="3-vector")]
 
 
+def _plane(v: Any, info: ValidationInfo) -> np.ndarray:
+    from planners.scene import check_plane
+
+    return check_plane(_as_float_array(v, info.field_name), info.field_name)
+
+
+Plane = _array_type(_plane, {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 4})
+
+
+class AdmissibilityPublic(BaseModel):
+    """Scene tests a planned grasp must pass (planners/admissibility.py); all on by default.
+    `table: false, free_space: false` is the paper's unconstrained planner."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    table: bool = Field(True, description="fingers and palm, at the grasp and along the pre-grasp approach, at "
+                        "least `clearance_m` above the support plane")
+    free_space: bool = Field(True, description="at most `max_hand_points` observed points inside the fingers or "
+                             "palm swept along the approach, and at least `min_closing_points` between the fingers")
+    clearance_m: float = Field(0.005, ge=0, le=0.1, description="metres between the hand and the support plane")
+    max_hand_points: int = Field(2, ge=0, le=10_000, description="observed points tolerated inside the hand "
+                                 "(sensor speckle)")
+    min_closing_points: int = Field(5, ge=0, le=10_000, description="observed points needed between the open "
+                                    "fingers")
+    pre_grasp_m: float = Field(0.05, ge=0, le=0.5, description="straight approach swept behind the grasp "
+                               "(the cell's pre-grasp distance)")
+
+    def params(self):
+        from planners.admissibility import AdmissibilityParams
+
+        return AdmissibilityParams(table=self.table, free_space=self.free_space, clearance=self.clearance_m,
+                                   max_hand_points=self.max_hand_points, min_closing_points=self.min_closing_points,
+                                   pre_grasp=self.pre_grasp_m)
+
+
 class _Schema(BaseModel):
     model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
 
@@ -171,10 +206,18 @@ class ObservationFields(_Schema):
                                       "the model's r_c (GET /info), which is what the network was trained on")
     max_crops: int | None = Field(None, ge=1, le=1024, description="most crops chosen from clusters/labels; "
                                   "default min(16, the server's max_crops)")
+    plane: Plane | None = Field(None, description="support plane [nx, ny, nz, d] in the world frame: n . p = d on "
+                                "the surface, n pointing into the free half-space (towards the hand). Wins over "
+                                "the plane fitted to the cloud; without either, the plane perpendicular to up "
+                                "through the lowest observed point is used (plan responses say which: "
+                                "plane_source). `up` still sets the approach-angle limit")
 
     @model_validator(mode="after")
     def _check_observation(self, info: ValidationInfo) -> "ObservationFields":
-        _check_up(self.up)
+        u = _check_up(self.up)
+        if self.plane is not None and float(self.plane[:3] @ u) <= 0.1:
+            raise ValueError(f"plane: its normal {np.round(self.plane[:3], 4).tolist()} must point into the free "
+                             f"half-space, the side `up` {list(self.up)} points to (n . up > 0.1)")
         if self.points is not None and self.labels is not None and len(self.labels) != len(self.points):
             raise ValueError(f"labels: {len(self.labels)} labels for {len(self.points)} points")
         limit = _limit(info, "max_crops", 32)
@@ -219,7 +262,10 @@ class SessionPublic(_Schema):
     crops: list[CropPublic]
     crop_source: str
     up: tuple[float, float, float]
-    bytes: int = Field(..., description="memory held by the cached crops")
+    bytes: int = Field(..., description="memory held by the cached crops and the observed scene")
+    plane: list[float] | None = Field(None, description="support plane [nx, ny, nz, d] used by the planners")
+    plane_source: str = Field("none", description="given | fitted | lowest_point | none")
+    scene_points: int = Field(0, description="points kept of the observation (voxel-downsampled)")
     age_s: float
     idle_s: float
     expires_in_s: float
@@ -237,6 +283,8 @@ class ScoreRequest(_Schema):
                                                               "zero norm rejected")
     crop: CropSel = Field(None, description="crop index for all poses, or (M,) one per pose; "
                                                            "default: the crop with the nearest centre")
+    admissibility: AdmissibilityPublic | None = Field(None, description="when given, the response also says which "
+                                                      "poses pass these scene tests (scores are the model's either way)")
     _R: np.ndarray = PrivateAttr()
     _t: np.ndarray = PrivateAttr()
 
@@ -264,6 +312,10 @@ class ScoreResponse(_Schema):
     quality: FloatArray = Field(..., description="(M,) robustness q in [0, 1], request order")
     collision: FloatArray = Field(..., description="(M,) collision probability c in [0, 1]")
     score: FloatArray = Field(..., description="(M,) ranking score q * (1 - c)")
+    admissible: list[bool] | None = Field(None, description="(M,) passes the requested scene tests (only when "
+                                          "`admissibility` was sent)")
+    rejected_by: list[str | None] | None = Field(None, description="(M,) first failed test: table | "
+                                                 "collision_points | empty, or null")
     timings: Timings
 
 
@@ -290,6 +342,13 @@ class PlanRequest(ObservationFields):
     candidate_quaternions: Quaternions | None = Field(None, description="rank: (M, 4) xyzw orientations")
     crop: CropSel = Field(None, description="rank: crop for all or each candidate; default nearest")
     max_approach_deg: float = Field(45.0, ge=0, le=180, description="angle limit between approach axis and -up")
+    admissibility: AdmissibilityPublic = Field(default_factory=AdmissibilityPublic, description="scene tests "
+                                               "applied inside CEM (failing samples get quality 0), to ranked "
+                                               "candidates and to the final pick")
+    sampler: Literal["image_antipodal", "normal_pairs"] = Field("image_antipodal", description="seed sampler: "
+                                                                 "`image_antipodal` (top view of each object, "
+                                                                 "Dex-Net 2.0 style) or `normal_pairs` (3-D normal "
+                                                                 "pairs on the crop points, the earlier sampler)")
     top_k: int | None = Field(None, ge=1, le=20_000, description="grasps returned; default 5 (cem), all (rank)")
     seed: int | None = Field(0, ge=0, description="planner seed (same seed + session -> same grasps); null = random")
     _R: np.ndarray | None = PrivateAttr(None)
@@ -301,6 +360,9 @@ class PlanRequest(ObservationFields):
             raise ValueError("session_id: give either session_id or an inline observation (points), exactly one")
         if self.session_id is not None and (self.labels is not None or self.centers is not None):
             raise ValueError("labels: labels/centers describe an inline observation; not allowed with session_id")
+        if self.session_id is not None and self.plane is not None:
+            raise ValueError("plane: the support plane belongs to an observation (sent with /encode or inline "
+                             "points); a session keeps the one it was encoded with")
         rt = _rt_from(self.candidates, self.candidate_positions, self.candidate_quaternions,
                       ("candidates", "candidate_positions", "candidate_quaternions"))
         if self.method == "rank":
@@ -349,6 +411,12 @@ class PlanResponse(_Schema):
     evaluations: int = Field(..., description="candidates the network scored (inadmissible ones are not)")
     candidates: int = Field(..., description="candidates generated or given")
     reason: str | None = Field(None, description="why fewer grasps than asked (e.g. all over the tilt limit)")
+    dropped: dict[str, int] = Field(default_factory=dict, description="candidates that failed a test, by the first "
+                                    "one failed: tilt | outside_crop | table | collision_points | empty")
+    seeds: dict[str, Any] = Field(default_factory=dict, description="seed sampler used, antipodal pairs and "
+                                  "admissible seeds per crop")
+    plane: list[float] | None = Field(None, description="support plane [nx, ny, nz, d] the tests used")
+    plane_source: str = Field("none", description="given | fitted | lowest_point | none")
     timings: Timings
 
 

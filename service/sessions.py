@@ -1,8 +1,10 @@
 """In-memory encoder sessions: LRU eviction by a byte budget plus an idle TTL.
 
 A session holds the ``EncodedCrops`` of one observation (crops resampled and centred; the
-equivariant features are recomputed cheaply per request by the evaluator or cached inside it —
-either way ``EncodedCrops.nbytes`` is what counts against the budget). Touching a session (score,
+equivariant features are recomputed cheaply per request by the evaluator or cached inside it)
+and the observed scene the planners need (``planners.ObservedScene``: a voxel-downsampled copy of
+the cloud with its labels, and the support plane); ``EncodedCrops.nbytes + scene.nbytes`` is what
+counts against the budget. Touching a session (score,
 plan, GET) refreshes both its LRU position and its TTL. Only the event loop calls the store; the
 lock is there so that a future caller on another thread cannot corrupt the order silently.
 """
@@ -32,7 +34,9 @@ class Session:
     crop_source: str
     up: np.ndarray  # (3,) unit up vector given at encode time
     weights_id: str
-    nbytes: int
+    nbytes: int  # encoded crops + scene
+    scene: Any = None  # planners.ObservedScene: voxel copy of the cloud, labels, support plane
+    instances: np.ndarray | None = None  # (K,) instance label each crop is centred on (-1: none)
     id: str = field(default_factory=lambda: secrets.token_urlsafe(16))
     created_at: float = 0.0
     last_used: float = 0.0

@@ -26,6 +26,8 @@ class Settings(BaseSettings):
                                                     "or a seeded random-init model when none ship")
     model_name: str = Field("equigqnet", description="model config name used when no checkpoint is loaded")
     seed: int = Field(0, description="seed of the random-init model (reproducible scores in tests)")
+    random_init: bool = Field(False, description="serve a seeded random-init model even where weights ship: "
+                              "the planner-only baseline (its scores are noise)")
     torch_threads: int | None = Field(None, ge=1, le=256, description="intra-op threads of the inference worker; None = torch default")
     warmup: bool = Field(True, description="run one encode + score before reporting ready (first-call latency)")
 

@@ -18,14 +18,12 @@ import tempfile
 import numpy as np
 
 from model.pose import Pose
+# The hand's numbers live in planners.hand, shared with the planners and the service.
+from planners.hand import FINGER_DEPTH, MAX_OPENING, TCP_OFFSET
 from sim.world import DATA_PATH, Body, World, pose_to_pq
 
 __all__ = ["Gripper", "MAX_OPENING", "FINGER_DEPTH", "TCP_OFFSET"]
 
-MAX_OPENING = 0.08  # m, the Panda hand
-FINGER_DEPTH = 0.05  # m, pad length usable for grasping (the mesh is 0.054 m long)
-#: flange -> fingertip along the hand's z: finger joint origin 0.0584 + finger mesh length 0.0538.
-TCP_OFFSET = 0.0584 + 0.0538
 _FINGER_JOINT_Z = 0.0584 - TCP_OFFSET  # finger joint origin in the TCP frame
 
 _URDF = """<?xml version="1.0"?>

@@ -25,13 +25,14 @@ from enum import IntEnum
 import numpy as np
 
 from model.pose import Pose
+from planners.hand import PRE_GRASP_DISTANCE
 from sim.gripper import Gripper
 from sim.scene import Scene
 
 __all__ = ["Outcome", "TrialResult", "Perturbation", "Label", "run_trial", "execute_grasp", "label_grasp",
            "PREGRASP_BACKOFF", "LIFT", "LIFT_SUCCESS", "PERTURBATION"]
 
-PREGRASP_BACKOFF = 0.05  # m behind the grasp along -z: clears the finger depth
+PREGRASP_BACKOFF = PRE_GRASP_DISTANCE  # m behind the grasp along -z: clears the finger depth
 LIFT = 0.17  # m the hand rises; a little above LIFT_SUCCESS so an object may settle in the fingers
 LIFT_SUCCESS = 0.15  # m an object must rise (paper)
 LIFT_SPEED = 0.5  # m/s

@@ -3,7 +3,8 @@
 Per attempt (CONVENTIONS.md, "Evaluation protocol"; issue 7)::
 
     render depth -> cloud + instance labels        sim (Scene.render; the table is not in the cloud)
-    POST /encode (points, labels, up)              SDK -> service: one crop per visible object
+    POST /encode (points, labels, up, plane)       SDK -> service: one crop per visible object; the
+                                                   cell's table plane (z = 0), as a calibrated cell knows it
     POST /plan   (cem | rank, seed)                SDK -> service: best grasp first
     execute the best grasp                         sim.trial.execute_grasp: pre-grasp 5 cm back along
                                                    the approach, straight approach, close, lift
@@ -37,6 +38,8 @@ FORMAT = "equigq-replay/1"
 #: ``sim.trial.Outcome`` names, plus the harness's own: the planner returned no grasp.
 OUTCOMES = ("success", "collision", "empty", "slipped", "no_grasp")
 UP = (0.0, 0.0, 1.0)
+#: The simulated table (sim.world: the plane z = 0), as [nx, ny, nz, d].
+TABLE_PLANE = (0.0, 0.0, 1.0, 0.0)
 #: Where the hand waits between attempts: far above the camera's view and the workspace.
 PARK_Z = 5.0
 #: Simulated seconds the remaining objects get to come to rest after an attempt (a failed grasp
@@ -53,6 +56,8 @@ class PlannerConfig:
     cem: dict[str, Any] | None = None
     top_k: int = 1
     max_approach_deg: float = 45.0
+    admissibility: dict[str, Any] | None = None  # None: the server's defaults (all scene tests on)
+    sampler: str | None = None  # None: the server's default (image_antipodal)
 
     def __post_init__(self):
         if self.method not in ("cem", "rank"):
@@ -66,6 +71,9 @@ class EpisodeConfig:
     max_failures: int = 2  # consecutive failed attempts that end a cluttered episode (paper)
     max_attempts: int | None = None  # None: 1 isolated, 2 x objects + 2 cluttered
     store_clouds: bool = True
+    #: The support plane sent with each observation: the simulated table z = 0, known to the cell
+    #: as a calibrated cell knows its table. None: the server fits it or falls back (planners.scene).
+    plane: tuple[float, float, float, float] | None = TABLE_PLANE
 
     def __post_init__(self):
         if self.kind not in ("isolated", "cluttered"):
@@ -78,6 +86,8 @@ class EpisodeConfig:
     def from_dict(cls, d: dict) -> "EpisodeConfig":
         d = dict(d)
         d["planner"] = PlannerConfig(**d["planner"])
+        # logs written before the plane was sent had none
+        d["plane"] = tuple(d["plane"]) if d.get("plane") is not None else None
         return cls(**d)
 
 
@@ -143,6 +153,10 @@ def _plan_request(cfg: PlannerConfig, seed: int) -> dict[str, Any]:
            "seed": int(seed)}
     if cfg.cem is not None:
         req["cem"] = dict(cfg.cem)
+    if cfg.admissibility is not None:
+        req["admissibility"] = dict(cfg.admissibility)
+    if cfg.sampler is not None:
+        req["sampler"] = cfg.sampler
     return req
 
 
@@ -151,13 +165,14 @@ def _grasp_dict(g) -> dict[str, Any]:
             "score": g.score, "crop": g.crop, "width": g.width}
 
 
-def _ask(client: GraspClient, points, labels, plan_req: dict) -> tuple[dict, dict, float, float]:
+def _ask(client: GraspClient, points, labels, plan_req: dict, plane=None) -> tuple[dict, dict, float, float]:
     """encode + plan through the SDK; (encode record, plan record, encode s, plan s) wall time."""
     t0 = time.perf_counter()
-    session = client.encode(points, labels=labels, up=UP)
+    session = client.encode(points, labels=labels, up=UP, plane=plane)
     t1 = time.perf_counter()
     plan = client.plan(session, method=plan_req["method"], cem=plan_req.get("cem"), top_k=plan_req["top_k"],
-                       max_approach_deg=plan_req["max_approach_deg"], seed=plan_req["seed"])
+                       max_approach_deg=plan_req["max_approach_deg"], seed=plan_req["seed"],
+                       admissibility=plan_req.get("admissibility"), sampler=plan_req.get("sampler"))
     t2 = time.perf_counter()
     try:
         client.delete_session(session)  # one observation per session: free the server's cache now
@@ -167,7 +182,8 @@ def _ask(client: GraspClient, points, labels, plan_req: dict) -> tuple[dict, dic
            "crops": [{"index": c.index, "center": np.asarray(c.center, np.float32), "n_points": c.n_points}
                      for c in session.crops], "timings": dict(session.timings)}
     pl = {"method": plan.method, "evaluations": plan.evaluations, "candidates": plan.candidates,
-          "reason": plan.reason, "timings": dict(plan.timings), "grasps": [_grasp_dict(g) for g in plan.grasps]}
+          "reason": plan.reason, "timings": dict(plan.timings), "grasps": [_grasp_dict(g) for g in plan.grasps],
+          "dropped": dict(plan.dropped), "seeds": dict(plan.seeds), "plane_source": plan.plane_source}
     return enc, pl, t1 - t0, t2 - t1
 
 
@@ -196,11 +212,12 @@ def run_episode(client: GraspClient, spec, cfg: EpisodeConfig, episode_id: str =
                 end = "nothing_visible"
                 break
             plan_req = _plan_request(cfg.planner, attempt_seed(spec.seed, k))
-            enc, pl, enc_s, plan_s = _ask(client, points, labels, plan_req)
+            enc, pl, enc_s, plan_s = _ask(client, points, labels, plan_req, cfg.plane)
             att: dict[str, Any] = {
                 "index": k, "cloud_sha256": cloud_digest(points, labels), "n_points": int(len(points)),
                 "visible": sorted(int(v) for v in np.unique(labels)),
-                "encode": {"request": {"up": list(UP), **({"points": points, "labels": labels}
+                "encode": {"request": {"up": list(UP), "plane": None if cfg.plane is None else list(cfg.plane),
+                                       **({"points": points, "labels": labels}
                                                            if cfg.store_clouds else {})}, "response": enc},
                 "plan": {"request": plan_req, "response": pl},
                 "time": {"encode_s": enc_s, "plan_s": plan_s, "sim_s": 0.0},
@@ -314,7 +331,7 @@ def resend_episode(log: dict[str, Any], client: GraspClient, object_set=None) ->
             req = att["encode"]["request"]
             if "points" in req:
                 points, labels = req["points"], req["labels"]
-            enc, pl, enc_s, plan_s = _ask(client, points, labels, att["plan"]["request"])
+            enc, pl, enc_s, plan_s = _ask(client, points, labels, att["plan"]["request"], req.get("plane"))
             old = att["plan"]["response"]["grasps"]
             new = pl["grasps"]
             row: dict[str, Any] = {"index": att["index"], "logged_grasps": len(old), "grasps": len(new),

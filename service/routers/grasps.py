@@ -1,6 +1,7 @@
 """Grasps: ``POST /score`` (micro-batched across sessions) and ``POST /plan`` (CEM or ranking)."""
 from __future__ import annotations
 
+import asyncio
 import time
 
 import numpy as np
@@ -8,7 +9,7 @@ from fastapi import APIRouter, Request, Response
 
 from service.deps import ApiKey, SettingsDep, StoreDep, WorkerDep
 from service.errors import InvalidInput
-from service.jobs import check_crop, crops_public, encode_observation, plan_on_worker, timings
+from service.jobs import check_crop, crops_public, encode_observation, plan_on_worker, score_admissibility, timings
 from service.routers._responses import errors
 from service.schemas import GraspPublic, PlanRequest, PlanResponse, ScoreRequest, ScoreResponse
 from service.transport import body_openapi, parse_body, respond
@@ -27,7 +28,12 @@ async def score(request: Request, settings: SettingsDep, store: StoreDep, worker
     s = store.get(req.session_id)
     check_crop(req.crop, s.n_crops)
     out, stats = await worker.score(s.encoded, req.rotations, req.translations, req.crop)
-    body = ScoreResponse(session_id=s.id, quality=out.quality, collision=out.collision, score=out.score,
+    flags: dict = {}
+    if req.admissibility is not None:
+        # numpy only, a few ms per thousand poses: not worth a trip through the torch worker
+        adm, first = await asyncio.to_thread(score_admissibility, s, req.rotations, req.translations, req.admissibility)
+        flags = {"admissible": adm, "rejected_by": first}
+    body = ScoreResponse(session_id=s.id, quality=out.quality, collision=out.collision, score=out.score, **flags,
                          timings=timings(t0, stats, parse_ms=parse_ms))
     return await respond(request, body, large=len(out.quality) > 4096)
 
@@ -57,13 +63,16 @@ async def plan(request: Request, settings: SettingsDep, store: StoreDep, worker:
                            field="cem")
     check_crop(req.crop, s.n_crops)
     up = np.asarray(req.up, np.float64) if "up" in req.model_fields_set else s.up
-    res, stats = await worker.call(lambda ev: plan_on_worker(ev, s.encoded, req, up), label=f"plan_{req.method}")
+    res, stats = await worker.call(lambda ev: plan_on_worker(ev, s, req, up), label=f"plan_{req.method}")
     grasps = [GraspPublic(matrix=g.matrix, position=g.position, quaternion=g.quaternion, quality=g.quality,
                           collision=g.collision, score=g.score, crop=g.crop, width=g.width, index=g.index)
               for g in res.grasps]
     planner_ms = {f"planner_{k}_ms": 1e3 * v for k, v in res.timings.items() if k in ("sample", "cem", "score", "total")}
     body = PlanResponse(session_id=s.id, crops=crops_public(s), crop_source=s.crop_source,
                         expires_in_s=store.expires_in(s), weights_id=s.weights_id, method=req.method, grasps=grasps, evaluations=int(res.evaluations),
-                        candidates=int(res.candidates), reason=res.reason,
+                        candidates=int(res.candidates), reason=res.reason, dropped=res.dropped,
+                        seeds={k: v for k, v in res.info.items() if k in ("sampler", "antipodal_pairs", "admissible_seeds")},
+                        plane=None if s.scene is None or s.scene.plane is None else [float(v) for v in s.scene.plane],
+                        plane_source="none" if s.scene is None else s.scene.plane_source,
                         timings=timings(t0, stats, parse_ms=parse_ms, **extra, **planner_ms))
     return await respond(request, body)

@@ -8,6 +8,7 @@ from fastapi import APIRouter, Depends, Response
 from fastapi.responses import JSONResponse
 
 from clients import wire
+from planners import hand
 from service.deps import ApiKey, EvaluatorDep, MetricsDep, SettingsDep, WorkerDep
 from service.routers._responses import errors
 from service.schemas import HealthResponse, InfoResponse, ReadyResponse
@@ -17,8 +18,10 @@ router = APIRouter(tags=["operations"])
 #: CONVENTIONS.md, "The gripper".
 GRIPPER = {
     "type": "parallel_jaw",
-    "max_opening_m": 0.08,
-    "finger_depth_m": 0.05,
+    "max_opening_m": hand.MAX_OPENING,
+    "finger_depth_m": hand.FINGER_DEPTH,
+    "pre_grasp_distance_m": hand.PRE_GRASP_DISTANCE,
+    "boxes": hand.describe(),
     "model": "Franka Panda hand",
     "frame": "T_world_grasp: x = closing axis, z = approach (hand -> object), y = z x x; t = TCP between fingertips",
     "quaternion_order": "xyzw",

@@ -35,7 +35,11 @@ async def get_session(session_id: str, request: Request, store: StoreDep) -> Res
     """A session's crops and memory; reading it refreshes its idle TTL."""
     s = store.get(session_id)
     body = SessionPublic(session_id=s.id, crops=crops_public(s), crop_source=s.crop_source,
-                         up=tuple(float(x) for x in s.up), bytes=s.nbytes, age_s=store.age(s), idle_s=store.idle(s),
+                         up=tuple(float(x) for x in s.up), bytes=s.nbytes,
+                         plane=None if s.scene is None or s.scene.plane is None else [float(v) for v in s.scene.plane],
+                         plane_source="none" if s.scene is None else s.scene.plane_source,
+                         scene_points=0 if s.scene is None else len(s.scene.points),
+                         age_s=store.age(s), idle_s=store.idle(s),
                          expires_in_s=store.expires_in(s), weights_id=s.weights_id)
     return await respond(request, body)
 

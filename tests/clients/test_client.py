@@ -11,7 +11,7 @@ import pytest
 from clients import (AsyncGraspClient, GraspClient, InvalidInput, NoCrops, Plan, Scores, Session, SessionNotFound,
                      Unauthorized)
 from model.pose import Pose, matrix_to_quat
-from tests.service.helpers import top_down_poses
+from tests.service.helpers import NO_SCENE_TESTS, top_down_poses
 
 POSES = top_down_poses(np.random.default_rng(3), 5, spread=0.02)
 
@@ -32,10 +32,11 @@ def test_encode_score_plan_typed(sdk, cloud):
     via_pose_objects = sdk.score(s, [Pose.from_matrix(T) for T in POSES])
     np.testing.assert_allclose(via_quat.score, out.score, atol=2e-5)
     np.testing.assert_allclose(via_pose_objects.score, out.score, atol=2e-5)
-    plan = sdk.plan(s, method="rank", candidates=POSES)
+    plan = sdk.plan(s, method="rank", candidates=POSES, admissibility=NO_SCENE_TESTS)
     assert isinstance(plan, Plan) and plan.session is s
     assert [g.index for g in plan.grasps] == list(np.argsort(-out.score, kind="stable"))
-    cem = sdk.plan(s, cem={"iterations": 1, "samples": 4, "seeds_per_crop": 8}, top_k=2)
+    cem = sdk.plan(s, cem={"iterations": 1, "samples": 4, "seeds_per_crop": 8}, top_k=2,
+                   admissibility=NO_SCENE_TESTS)
     assert 1 <= len(cem) <= 2 and cem.grasps[0].matrix.shape == (4, 4) and cem.evaluations > 0
     info = sdk.get_session(s)
     assert info.session_id == s.session_id and info.bytes > 0
@@ -60,7 +61,7 @@ def test_reencode_after_session_loss(sdk, cloud):
     assert s.reencodes == 1 and s.session_id != first_id
     np.testing.assert_allclose(after.score, before.score, atol=1e-6)
     sdk.delete_session(s)
-    plan = sdk.plan(s, method="rank", candidates=POSES)  # /plan re-encodes too
+    plan = sdk.plan(s, method="rank", candidates=POSES, admissibility=NO_SCENE_TESTS)  # /plan re-encodes too
     assert s.reencodes == 2 and plan.session is s
     with pytest.raises(SessionNotFound):  # a bare id carries no cloud: nothing to re-encode
         sdk.score(first_id, POSES)
@@ -109,7 +110,7 @@ def test_async_client_same_api(app_client, cloud):
             await c.delete_session(s)
             again = await c.score(s, POSES)
             info = await c.info()
-            plan = await c.plan(s, method="rank", candidates=POSES)
+            plan = await c.plan(s, method="rank", candidates=POSES, admissibility=NO_SCENE_TESTS)
             return outs, again, s, info, plan
 
     outs, again, s, info, plan = asyncio.run(main())

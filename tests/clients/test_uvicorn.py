@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from clients import AsyncGraspClient, GraspClient, NoCrops, Overloaded, PayloadTooLarge, SessionNotFound, wire
-from tests.service.helpers import blob, top_down_poses, uvicorn_server
+from tests.service.helpers import NO_SCENE_TESTS, blob, top_down_poses, uvicorn_server
 
 KEY = "e2e-secret-key-1"
 POSES = top_down_poses(np.random.default_rng(3), 5, spread=0.02)
@@ -78,9 +78,10 @@ def test_every_endpoint_with_auth(server_auth, cloud, binary):
         s = c.encode(cloud, centers=[[0, 0, 0], [0.02, 0, 0]])
         out = c.score(s, POSES)
         assert out.score.shape == (5,) and out.timings["batch_poses"] == 5
-        ranked = c.plan(s, method="rank", candidates=POSES)
+        ranked = c.plan(s, method="rank", candidates=POSES, admissibility=NO_SCENE_TESTS)
         assert [g.index for g in ranked.grasps] == list(np.argsort(-out.score, kind="stable"))
-        plan = c.plan(s, cem={"iterations": 1, "samples": 4, "seeds_per_crop": 8}, top_k=2)
+        plan = c.plan(s, cem={"iterations": 1, "samples": 4, "seeds_per_crop": 8}, top_k=2,
+                   admissibility=NO_SCENE_TESTS)
         assert 1 <= len(plan) <= 2
         assert c.get_session(s).session_id == s.session_id
         assert 'route="/score"' in c.metrics()

@@ -19,6 +19,11 @@ from model.pose import rt_to_poses
 ROOT = Path(__file__).resolve().parents[2]
 
 
+#: PlanRequest.admissibility with the scene tests off: the paper's planner. Tests of the model's
+#: ranking on synthetic blobs (no graspable object) use it.
+NO_SCENE_TESTS = {"table": False, "free_space": False}
+
+
 def box_on_table(rng: np.random.Generator, center=(0.0, 0.0), n_table: int = 1500, n_box: int = 800,
                  size=(0.04, 0.06, 0.05)) -> np.ndarray:
     """A table patch (z = 0) with one box on it: a cloud that clustering turns into one crop."""

@@ -8,7 +8,7 @@ import pytest
 
 from clients import wire
 from model.pose import matrix_to_quat
-from tests.service.helpers import top_down_poses
+from tests.service.helpers import NO_SCENE_TESTS, top_down_poses
 
 
 def _score(client, body, binary=False):
@@ -124,7 +124,8 @@ def test_ten_thousand_poses_in_one_request(client, session_id):
 
 
 def test_plan_cem_small(client, session_id):
-    body = {"session_id": session_id, "method": "cem", "top_k": 3, "seed": 1,
+    # the blob fixture is no graspable object: scene tests off, this checks CEM's mechanics
+    body = {"session_id": session_id, "method": "cem", "top_k": 3, "seed": 1, "admissibility": NO_SCENE_TESTS,
             "cem": {"iterations": 2, "samples": 8, "seeds_per_crop": 16}}
     r = client.post("/plan", json=body)
     assert r.status_code == 200, r.text
@@ -143,7 +144,8 @@ def test_plan_cem_small(client, session_id):
 
 
 def test_plan_rank_matches_score(client, session_id, poses):
-    r = client.post("/plan", json={"session_id": session_id, "method": "rank", "candidates": poses.tolist()})
+    r = client.post("/plan", json={"session_id": session_id, "method": "rank", "candidates": poses.tolist(),
+                                   "admissibility": NO_SCENE_TESTS})
     assert r.status_code == 200, r.text
     d = r.json()
     _, s = _score(client, {"session_id": session_id, "poses": poses})
@@ -173,6 +175,13 @@ def test_plan_inline_observation_creates_a_session(client, cloud):
         ({"method": "cem", "seed": -1}, "seed"),
         ({"method": "cem", "candidates": [np.eye(4).tolist()]}, "candidates"),
         ({"method": "rank", "candidates": [np.eye(4).tolist()], "crop": 7}, "crop"),
+        ({"method": "cem", "admissibility": {"clearance_m": -0.01}}, "admissibility.clearance_m"),
+        ({"method": "cem", "admissibility": {"max_hand_points": -1}}, "admissibility.max_hand_points"),
+        ({"method": "cem", "admissibility": {"min_closing_points": 1.5}}, "admissibility.min_closing_points"),
+        ({"method": "cem", "admissibility": {"table": "maybe"}}, "admissibility.table"),
+        ({"method": "cem", "admissibility": {"walls": True}}, "admissibility.walls"),
+        ({"method": "cem", "sampler": "magic"}, "sampler"),
+        ({"method": "cem", "plane": [0, 0, 1, 0]}, "plane"),
     ],
 )
 def test_plan_invalid_is_422(client, session_id, body, field):

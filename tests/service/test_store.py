@@ -76,7 +76,11 @@ def test_eviction_through_the_app(tiny_weights, cloud, client, session_id):
     from service.main import create_app
     from tests.service.conftest import small_settings
 
-    size = client.get(f"/sessions/{session_id}").json()["bytes"] // 2  # that session has two crops
+    # a one-crop session of the same cloud: its crop plus the observed scene
+    one = client.post("/encode", json={"points": cloud.tolist(), "centers": [[0, 0, 0]]}).json()["session_id"]
+    size = client.get(f"/sessions/{one}").json()["bytes"]
+    two = client.get(f"/sessions/{session_id}").json()["bytes"]
+    assert 0 < two - size < size  # the second crop adds its bytes, the scene is counted once
     with TestClient(create_app(small_settings(tiny_weights, session_budget_mb=2.5 * size / 2**20))) as c:
         body = {"points": cloud.tolist(), "centers": [[0, 0, 0]]}
         first = c.post("/encode", json=body).json()

@@ -1,0 +1,179 @@
+"""Which poses a robot can execute in the observed scene, before any network is asked.
+
+The paper's planners only limit the approach angle and keep the TCP inside the crop. A cell also
+needs the hand to stay above the table and out of what the camera sees (issue 11):
+
+* **table**: every corner of the fingers and palm, at the grasp and along the straight pre-grasp
+  approach (``planners.hand``), lies at least ``clearance`` above the support plane;
+* **collision_points**: at most ``max_hand_points`` observed points inside the finger or palm
+  volume swept by that approach (a small count tolerates sensor speckle);
+* **empty**: at least ``min_closing_points`` observed points between the open fingers, i.e.
+  there is something to close on.
+
+The observed points are the session's voxel-downsampled scene (``planners.scene``), not the
+crop: a finger can hit a neighbour that lies outside r_c. Points within ``clearance`` of the
+plane belong to the table test, so a table seen by the camera does not count twice.
+The test is one batched transform of the scene into each grasp frame (cost: bench/RESULTS.md).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from planners import hand
+
+__all__ = ["AdmissibilityParams", "Admissibility", "check_admissibility", "pose_masks", "REASONS", "count_reasons"]
+
+#: Why a candidate is dropped, in the order they are tested (a pose counts under its first).
+REASONS = ("tilt", "outside_crop", "table", "collision_points", "empty")
+#: Elements of one (poses x points x 3) block: bounds the test's memory at ~50 MB.
+_BLOCK = 4_000_000
+
+
+@dataclass(frozen=True)
+class AdmissibilityParams:
+    """On by default; ``table=False, free_space=False`` is the paper's unconstrained planner."""
+
+    table: bool = True  # hand above the support plane
+    free_space: bool = True  # no observed point in the hand; something between the fingers
+    clearance: float = 0.005  # m between the hand and the plane
+    max_hand_points: int = 2  # observed points tolerated inside the swept finger/palm volume
+    min_closing_points: int = 5  # observed points needed between the open fingers
+    pre_grasp: float = hand.PRE_GRASP_DISTANCE  # m of straight approach swept behind the grasp
+
+    def __post_init__(self) -> None:
+        for name in ("table", "free_space"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
+        for name, lo, hi in (("clearance", 0.0, 0.1), ("pre_grasp", 0.0, 0.5)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)) or not (np.isfinite(v) and lo <= v <= hi):
+                raise ValueError(f"{name}: expected metres in [{lo}, {hi}], got {v!r}")
+        for name in ("max_hand_points", "min_closing_points"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+                raise ValueError(f"{name}: expected an integer >= 0, got {v!r}")
+
+    @property
+    def any(self) -> bool:
+        return bool(self.table or self.free_space)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Admissibility:
+    """Per-pose masks (M,) bool, True = the pose fails that test; ``ok`` = fails none.
+    hand_points / closing_points: (M,) counts (-1 where the test did not run)."""
+
+    table: np.ndarray
+    collision_points: np.ndarray
+    empty: np.ndarray
+    hand_points: np.ndarray
+    closing_points: np.ndarray
+
+    @property
+    def ok(self) -> np.ndarray:
+        return ~(self.table | self.collision_points | self.empty)
+
+
+def _box_arrays(boxes) -> tuple[np.ndarray, np.ndarray]:
+    return np.stack([b[0] for b in boxes]).astype(np.float32), np.stack([b[1] for b in boxes]).astype(np.float32)
+
+
+_SWEPT_CACHE: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _swept(pre_grasp: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(B, 3) lo, (B, 3) hi of the swept hand boxes and their (B * 8, 3) corners."""
+    if pre_grasp not in _SWEPT_CACHE:
+        boxes = hand.swept_boxes(hand.MAX_OPENING, pre_grasp)
+        lo, hi = _box_arrays(boxes)
+        corners = np.concatenate([hand.box_corners(a, b) for a, b in boxes])
+        _SWEPT_CACHE[pre_grasp] = (lo, hi, corners)
+    return _SWEPT_CACHE[pre_grasp]
+
+
+def check_admissibility(R: np.ndarray, t: np.ndarray, scene, params: AdmissibilityParams = AdmissibilityParams()
+                        ) -> Admissibility:
+    """R (M, 3, 3), t (M, 3) ``T_world_grasp``; scene: ``planners.scene.ObservedScene`` (or None:
+    every test passes). A test whose input is missing passes: no plane -> no table test."""
+    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    t = np.asarray(t, dtype=np.float64).reshape(-1, 3)
+    M = len(R)
+    false = np.zeros(M, dtype=bool)
+    out = Admissibility(false.copy(), false.copy(), false.copy(), np.full(M, -1), np.full(M, -1))
+    if scene is None or M == 0:
+        return out
+    lo, hi, corners = _swept(float(params.pre_grasp))
+    pts = scene.points.astype(np.float64)
+    if params.table and scene.plane is not None:
+        n, d = scene.plane[:3], scene.plane[3]
+        # corner heights: n . (t + R c) - d, for every corner c of every swept box
+        h = (t @ n - d)[:, None] + np.einsum("mij,ci,j->mc", R, corners, n)
+        out.table = h.min(1) < params.clearance
+        pts = pts[scene.height(pts) > params.clearance]
+    if params.free_space:
+        c_lo, c_hi = hand.closing_region()
+        c_lo, c_hi = c_lo.astype(np.float32), c_hi.astype(np.float32)
+        P = pts.astype(np.float32)
+        hand_n = np.zeros(M, dtype=np.int64)
+        close_n = np.zeros(M, dtype=np.int64)
+        step = max(1, _BLOCK // max(1, 3 * len(P)))
+        Rf, tf = R.astype(np.float32), t.astype(np.float32)
+        for s in range(0, M, step):
+            e = min(M, s + step)
+            # grasp-frame coordinates R^T (p - t) of every point, for poses s..e
+            g = np.einsum("mpj,mjk->mpk", P[None, :, :] - tf[s:e, None, :], Rf[s:e])
+            inside = np.zeros(g.shape[:2], dtype=bool)
+            for b in range(len(lo)):
+                inside |= np.all((g >= lo[b]) & (g <= hi[b]), axis=2)
+            hand_n[s:e] = inside.sum(1)
+            close_n[s:e] = np.all((g >= c_lo) & (g <= c_hi), axis=2).sum(1)
+        out.hand_points, out.closing_points = hand_n, close_n
+        out.collision_points = hand_n > params.max_hand_points
+        out.empty = close_n < params.min_closing_points
+    return out
+
+
+def count_reasons(masks: dict[str, np.ndarray]) -> dict[str, int]:
+    """{reason: (M,) bool failing} -> {reason: poses whose FIRST failing test it is} (REASONS order)."""
+    counts: dict[str, int] = {}
+    taken = None
+    for r in REASONS:
+        m = masks.get(r)
+        if m is None:
+            continue
+        m = np.asarray(m, dtype=bool)
+        first = m if taken is None else (m & ~taken)
+        counts[r] = int(first.sum())
+        taken = m if taken is None else (taken | m)
+    return counts
+
+
+def pose_masks(R: np.ndarray, t: np.ndarray, crop: np.ndarray, centers: np.ndarray, *, up: np.ndarray,
+               max_approach_deg: float, crop_radius: float, scene=None,
+               params: AdmissibilityParams = AdmissibilityParams()) -> dict[str, np.ndarray]:
+    """Every test the planners apply, as {reason: (M,) bool failing} plus "ok". The paper's two
+    (approach within ``max_approach_deg`` of -up; TCP within r_c of its crop centre; a float32
+    slack of 1e-6 keeps the boundary admissible) always run; the scene tests run, per
+    ``params``, only on poses that pass those two, since nothing else will be scored."""
+    from model.pose import approach_angle
+
+    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    t = np.asarray(t, dtype=np.float64).reshape(-1, 3)
+    tilt = approach_angle(R, up) > np.deg2rad(max_approach_deg) + 1e-6
+    far = np.linalg.norm(t - np.asarray(centers, np.float64)[crop], axis=1) > crop_radius + 1e-6
+    masks = {"tilt": tilt, "outside_crop": far}
+    live = np.flatnonzero(~(tilt | far))
+    for r in ("table", "collision_points", "empty"):
+        masks[r] = np.zeros(len(R), dtype=bool)
+    if scene is not None and params.any and live.size:
+        adm = check_admissibility(R[live], t[live], scene, params)
+        masks["table"][live] = adm.table
+        masks["collision_points"][live] = adm.collision_points
+        masks["empty"][live] = adm.empty
+    masks["ok"] = ~(masks["tilt"] | masks["outside_crop"] | masks["table"] | masks["collision_points"] | masks["empty"])
+    return masks
