@@ -7,8 +7,12 @@ needs the hand to stay above the table and out of what the camera sees (issue 11
   approach (``planners.hand``), lies at least ``clearance`` above the support plane;
 * **collision_points**: at most ``max_hand_points`` observed points inside the finger or palm
   volume swept by that approach (a small count tolerates sensor speckle);
-* **empty**: at least ``min_closing_points`` observed points between the open fingers, i.e.
-  there is something to close on.
+* **empty**: at least ``min_closing_points`` observed points between the open fingers and at
+  least ``min_depth`` behind the fingertips, i.e. there is something to close on, deep enough
+  in the pads to hold (the dataset's grasps hold their contacts 5-40 mm deep, data/README.md);
+* **two_objects** (labelled clouds): the points between the fingers belong to one instance (a
+  second one holds at most ``max_hand_points``): a grasp that spans two objects is not a pick,
+  and in clutter it is where the unseen side of a neighbour gets hit.
 
 The observed points are the session's voxel-downsampled scene (``planners.scene``), not the
 crop: a finger can hit a neighbour that lies outside r_c. Points within ``clearance`` of the
@@ -26,7 +30,7 @@ from planners import hand
 __all__ = ["AdmissibilityParams", "Admissibility", "check_admissibility", "pose_masks", "REASONS", "count_reasons"]
 
 #: Why a candidate is dropped, in the order they are tested (a pose counts under its first).
-REASONS = ("tilt", "outside_crop", "table", "collision_points", "empty")
+REASONS = ("tilt", "outside_crop", "table", "collision_points", "empty", "two_objects")
 #: Elements of one (poses x points x 3) block: bounds the test's memory at ~50 MB.
 _BLOCK = 4_000_000
 
@@ -39,14 +43,15 @@ class AdmissibilityParams:
     free_space: bool = True  # no observed point in the hand; something between the fingers
     clearance: float = 0.005  # m between the hand and the plane
     max_hand_points: int = 2  # observed points tolerated inside the swept finger/palm volume
-    min_closing_points: int = 5  # observed points needed between the open fingers
+    min_closing_points: int = 5  # observed points needed between the open fingers ...
+    min_depth: float = 0.01  # m ... at least this far inside the pads (behind the fingertips)
     pre_grasp: float = hand.PRE_GRASP_DISTANCE  # m of straight approach swept behind the grasp
 
     def __post_init__(self) -> None:
         for name in ("table", "free_space"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
-        for name, lo, hi in (("clearance", 0.0, 0.1), ("pre_grasp", 0.0, 0.5)):
+        for name, lo, hi in (("clearance", 0.0, 0.1), ("pre_grasp", 0.0, 0.5), ("min_depth", 0.0, hand.FINGER_DEPTH)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)) or not (np.isfinite(v) and lo <= v <= hi):
                 raise ValueError(f"{name}: expected metres in [{lo}, {hi}], got {v!r}")
@@ -71,12 +76,13 @@ class Admissibility:
     table: np.ndarray
     collision_points: np.ndarray
     empty: np.ndarray
+    two_objects: np.ndarray
     hand_points: np.ndarray
     closing_points: np.ndarray
 
     @property
     def ok(self) -> np.ndarray:
-        return ~(self.table | self.collision_points | self.empty)
+        return ~(self.table | self.collision_points | self.empty | self.two_objects)
 
 
 def _box_arrays(boxes) -> tuple[np.ndarray, np.ndarray]:
@@ -104,23 +110,30 @@ def check_admissibility(R: np.ndarray, t: np.ndarray, scene, params: Admissibili
     t = np.asarray(t, dtype=np.float64).reshape(-1, 3)
     M = len(R)
     false = np.zeros(M, dtype=bool)
-    out = Admissibility(false.copy(), false.copy(), false.copy(), np.full(M, -1), np.full(M, -1))
+    out = Admissibility(false.copy(), false.copy(), false.copy(), false.copy(), np.full(M, -1), np.full(M, -1))
     if scene is None or M == 0:
         return out
     lo, hi, corners = _swept(float(params.pre_grasp))
     pts = scene.points.astype(np.float64)
+    labels = scene.labels
     if params.table and scene.plane is not None:
         n, d = scene.plane[:3], scene.plane[3]
         # corner heights: n . (t + R c) - d, for every corner c of every swept box
         h = (t @ n - d)[:, None] + np.einsum("mij,ci,j->mc", R, corners, n)
         out.table = h.min(1) < params.clearance
-        pts = pts[scene.height(pts) > params.clearance]
+        above = scene.height(pts) > params.clearance
+        pts, labels = pts[above], labels[above]
     if params.free_space:
         c_lo, c_hi = hand.closing_region()
+        c_hi = c_hi.copy()
+        c_hi[2] = -params.min_depth  # a surface only touched by the fingertips is no grasp
         c_lo, c_hi = c_lo.astype(np.float32), c_hi.astype(np.float32)
         P = pts.astype(np.float32)
         hand_n = np.zeros(M, dtype=np.int64)
         close_n = np.zeros(M, dtype=np.int64)
+        second = np.zeros(M, dtype=np.int64)
+        ids = np.unique(labels[labels >= 0])
+        onehot = (labels[:, None] == ids[None, :]).astype(np.float32) if len(ids) > 1 else None
         step = max(1, _BLOCK // max(1, 3 * len(P)))
         Rf, tf = R.astype(np.float32), t.astype(np.float32)
         for s in range(0, M, step):
@@ -131,10 +144,15 @@ def check_admissibility(R: np.ndarray, t: np.ndarray, scene, params: Admissibili
             for b in range(len(lo)):
                 inside |= np.all((g >= lo[b]) & (g <= hi[b]), axis=2)
             hand_n[s:e] = inside.sum(1)
-            close_n[s:e] = np.all((g >= c_lo) & (g <= c_hi), axis=2).sum(1)
+            closing = np.all((g >= c_lo) & (g <= c_hi), axis=2)
+            close_n[s:e] = closing.sum(1)
+            if onehot is not None:
+                per = np.sort(closing.astype(np.float32) @ onehot, axis=1)  # (m, instances) points each
+                second[s:e] = per[:, -2].astype(np.int64)
         out.hand_points, out.closing_points = hand_n, close_n
         out.collision_points = hand_n > params.max_hand_points
         out.empty = close_n < params.min_closing_points
+        out.two_objects = second > params.max_hand_points
     return out
 
 
@@ -168,12 +186,12 @@ def pose_masks(R: np.ndarray, t: np.ndarray, crop: np.ndarray, centers: np.ndarr
     far = np.linalg.norm(t - np.asarray(centers, np.float64)[crop], axis=1) > crop_radius + 1e-6
     masks = {"tilt": tilt, "outside_crop": far}
     live = np.flatnonzero(~(tilt | far))
-    for r in ("table", "collision_points", "empty"):
+    scene_reasons = ("table", "collision_points", "empty", "two_objects")
+    for r in scene_reasons:
         masks[r] = np.zeros(len(R), dtype=bool)
     if scene is not None and params.any and live.size:
         adm = check_admissibility(R[live], t[live], scene, params)
-        masks["table"][live] = adm.table
-        masks["collision_points"][live] = adm.collision_points
-        masks["empty"][live] = adm.empty
-    masks["ok"] = ~(masks["tilt"] | masks["outside_crop"] | masks["table"] | masks["collision_points"] | masks["empty"])
+        for r in scene_reasons:
+            masks[r][live] = getattr(adm, r)
+    masks["ok"] = ~np.any([masks[r] for r in REASONS], axis=0)
     return masks

@@ -133,7 +133,8 @@ def rank_candidates(
             "outside_crop": f"farther than r_c={ev.crop_radius:g} m from their crop centre",
             "table": f"closer than {admissibility.clearance:g} m to the support plane",
             "collision_points": "with observed points inside the hand or its approach",
-            "empty": "with nothing between the fingers"}
+            "empty": "with nothing (deep enough) between the fingers",
+            "two_objects": "closing on two objects at once"}
     for r, v in dropped.items():
         reasons.append(f"{v} of {M} candidate(s) {what[r]} dropped")
     keep = np.flatnonzero(ok)

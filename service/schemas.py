@@ -147,12 +147,14 @@ class AdmissibilityPublic(BaseModel):
     table: bool = Field(True, description="fingers and palm, at the grasp and along the pre-grasp approach, at "
                         "least `clearance_m` above the support plane")
     free_space: bool = Field(True, description="at most `max_hand_points` observed points inside the fingers or "
-                             "palm swept along the approach, and at least `min_closing_points` between the fingers")
+                             "palm swept along the approach, at least `min_closing_points` between the fingers, "
+                             "and (labelled clouds) those of one instance only")
     clearance_m: float = Field(0.005, ge=0, le=0.1, description="metres between the hand and the support plane")
     max_hand_points: int = Field(2, ge=0, le=10_000, description="observed points tolerated inside the hand "
                                  "(sensor speckle)")
     min_closing_points: int = Field(5, ge=0, le=10_000, description="observed points needed between the open "
-                                    "fingers")
+                                    "fingers, at least `min_depth_m` behind the fingertips")
+    min_depth_m: float = Field(0.01, ge=0, le=0.05, description="how deep (m) the object must reach into the pads")
     pre_grasp_m: float = Field(0.05, ge=0, le=0.5, description="straight approach swept behind the grasp "
                                "(the cell's pre-grasp distance)")
 
@@ -161,7 +163,7 @@ class AdmissibilityPublic(BaseModel):
 
         return AdmissibilityParams(table=self.table, free_space=self.free_space, clearance=self.clearance_m,
                                    max_hand_points=self.max_hand_points, min_closing_points=self.min_closing_points,
-                                   pre_grasp=self.pre_grasp_m)
+                                   min_depth=self.min_depth_m, pre_grasp=self.pre_grasp_m)
 
 
 class _Schema(BaseModel):
@@ -315,7 +317,7 @@ class ScoreResponse(_Schema):
     admissible: list[bool] | None = Field(None, description="(M,) passes the requested scene tests (only when "
                                           "`admissibility` was sent)")
     rejected_by: list[str | None] | None = Field(None, description="(M,) first failed test: table | "
-                                                 "collision_points | empty, or null")
+                                                 "collision_points | empty | two_objects, or null")
     timings: Timings
 
 
@@ -412,7 +414,7 @@ class PlanResponse(_Schema):
     candidates: int = Field(..., description="candidates generated or given")
     reason: str | None = Field(None, description="why fewer grasps than asked (e.g. all over the tilt limit)")
     dropped: dict[str, int] = Field(default_factory=dict, description="candidates that failed a test, by the first "
-                                    "one failed: tilt | outside_crop | table | collision_points | empty")
+                                    "one failed: tilt | outside_crop | table | collision_points | empty | two_objects")
     seeds: dict[str, Any] = Field(default_factory=dict, description="seed sampler used, antipodal pairs and "
                                   "admissible seeds per crop")
     plane: list[float] | None = Field(None, description="support plane [nx, ny, nz, d] the tests used")
