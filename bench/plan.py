@@ -127,7 +127,9 @@ def _time_cem(ev, pts, centers, params, seed, repeats) -> tuple[list[float], obj
         t0 = time.perf_counter()
         enc = ev.encode(pts, centers)
         t_enc = time.perf_counter() - t0
-        res = plan_cem(ev, enc, params=params, seed=seed + r)
+        # the paper's planner (no scene tests, its 3-D normal-pair seeds), as the paper's figure
+        # times it; what the scene tests add is `equigq bench admissibility`
+        res = plan_cem(ev, enc, params=params, seed=seed + r, sampler="normal_pairs")
         totals.append(time.perf_counter() - t0)
     return totals, res, t_enc
 

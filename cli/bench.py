@@ -48,6 +48,21 @@ def plan(
     main(n_q=_ints(n_q), n_g=_ints(n_g), out=out)
 
 
+@app.command("admissibility")
+def admissibility(
+    n_q: int = typer.Option(5, min=1, help="crops (objects) per observation"),
+    repeats: int = typer.Option(3, min=1),
+    weights: Optional[str] = typer.Option(None, help="checkpoint; default the shipped weights of --config"),
+    config: str = typer.Option("equigqnet"),
+    threads: Optional[int] = typer.Option(None, min=1, help="torch intra-op threads"),
+    out: Optional[str] = typer.Option(None, help="write the result as JSON"),
+) -> None:
+    """Cost of the planner's scene tests: per 1,000 poses, and CEM at N_q with them on vs the paper's planner."""
+    from bench.admissibility import main
+
+    main(n_q=n_q, repeats=repeats, weights=weights, config=config, threads=threads, out=out)
+
+
 @app.command("service")
 def service(
     poses: int = typer.Option(1536, min=1),

@@ -17,7 +17,10 @@ needs the hand to stay above the table and out of what the camera sees (issue 11
 The observed points are the session's voxel-downsampled scene (``planners.scene``), not the
 crop: a finger can hit a neighbour that lies outside r_c. Points within ``clearance`` of the
 plane belong to the table test, so a table seen by the camera does not count twice.
-The test is one batched transform of the scene into each grasp frame (cost: bench/RESULTS.md).
+The test transforms the points near each pose (a KD-tree query per hand box) into its grasp frame;
+the hand boxes (>= 21 mm thick) are tested against the scene at ``COARSE_VOXEL``, the closing
+region against the full 3 mm cloud, whose point count its threshold refers to (cost:
+bench/RESULTS.md).
 """
 from __future__ import annotations
 
@@ -31,8 +34,6 @@ __all__ = ["AdmissibilityParams", "Admissibility", "check_admissibility", "pose_
 
 #: Why a candidate is dropped, in the order they are tested (a pose counts under its first).
 REASONS = ("tilt", "outside_crop", "table", "collision_points", "empty", "two_objects")
-#: Elements of one (poses x points x 3) block: bounds the test's memory at ~50 MB.
-_BLOCK = 4_000_000
 
 
 @dataclass(frozen=True)
@@ -114,46 +115,75 @@ def check_admissibility(R: np.ndarray, t: np.ndarray, scene, params: Admissibili
     if scene is None or M == 0:
         return out
     lo, hi, corners = _swept(float(params.pre_grasp))
-    pts = scene.points.astype(np.float64)
-    labels = scene.labels
+    keep = None
     if params.table and scene.plane is not None:
         n, d = scene.plane[:3], scene.plane[3]
         # corner heights: n . (t + R c) - d, for every corner c of every swept box
         h = (t @ n - d)[:, None] + np.einsum("mij,ci,j->mc", R, corners, n)
         out.table = h.min(1) < params.clearance
-        above = scene.height(pts) > params.clearance
-        pts, labels = pts[above], labels[above]
+        keep = float(params.clearance)
     if params.free_space:
         c_lo, c_hi = hand.closing_region()
         c_hi = c_hi.copy()
         c_hi[2] = -params.min_depth  # a surface only touched by the fingertips is no grasp
-        c_lo, c_hi = c_lo.astype(np.float32), c_hi.astype(np.float32)
-        P = pts.astype(np.float32)
-        hand_n = np.zeros(M, dtype=np.int64)
-        close_n = np.zeros(M, dtype=np.int64)
-        second = np.zeros(M, dtype=np.int64)
-        ids = np.unique(labels[labels >= 0])
-        onehot = (labels[:, None] == ids[None, :]).astype(np.float32) if len(ids) > 1 else None
-        step = max(1, _BLOCK // max(1, 3 * len(P)))
-        Rf, tf = R.astype(np.float32), t.astype(np.float32)
-        for s in range(0, M, step):
-            e = min(M, s + step)
-            # grasp-frame coordinates R^T (p - t) of every point, for poses s..e
-            g = np.einsum("mpj,mjk->mpk", P[None, :, :] - tf[s:e, None, :], Rf[s:e])
-            inside = np.zeros(g.shape[:2], dtype=bool)
-            for b in range(len(lo)):
-                inside |= np.all((g >= lo[b]) & (g <= hi[b]), axis=2)
-            hand_n[s:e] = inside.sum(1)
-            closing = np.all((g >= c_lo) & (g <= c_hi), axis=2)
-            close_n[s:e] = closing.sum(1)
-            if onehot is not None:
-                per = np.sort(closing.astype(np.float32) @ onehot, axis=1)  # (m, instances) points each
-                second[s:e] = per[:, -2].astype(np.int64)
+        hand_n, close_n, second = _free_space_counts(scene, keep, R, t, list(zip(lo, hi)), (c_lo, c_hi))
         out.hand_points, out.closing_points = hand_n, close_n
         out.collision_points = hand_n > params.max_hand_points
         out.empty = close_n < params.min_closing_points
         out.two_objects = second > params.max_hand_points
     return out
+
+
+def _in_box(pts: np.ndarray, R: np.ndarray, t: np.ndarray, lo: np.ndarray, hi: np.ndarray, tree
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """(pose, point) index pairs with the point inside box [lo, hi] of the pose's grasp frame.
+
+    One KD-tree join of the poses' box centres with the points (the box's bounding sphere) keeps
+    the exact test to the points near each pose: the whole scene per pose costs seconds per
+    thousand poses once the table is in view."""
+    from scipy.spatial import cKDTree
+
+    centre = (lo + hi) / 2
+    radius = float(np.linalg.norm(hi - lo) / 2) + 1e-6
+    sdm = cKDTree(t + R @ centre).sparse_distance_matrix(tree, radius, output_type="ndarray")
+    pose, idx = sdm["i"].astype(np.int64), sdm["j"].astype(np.int64)
+    if len(pose) == 0:
+        return pose, idx
+    Rp = R.astype(np.float32)[pose]
+    d = pts[idx] - t.astype(np.float32)[pose]
+    g = d[:, 0, None] * Rp[:, 0, :] + d[:, 1, None] * Rp[:, 1, :] + d[:, 2, None] * Rp[:, 2, :]  # R^T (p - t)
+    inside = np.all((g >= lo.astype(np.float32)) & (g <= hi.astype(np.float32)), axis=1)
+    return pose[inside], idx[inside]
+
+
+def _free_space_counts(scene, keep: float | None, R: np.ndarray, t: np.ndarray, boxes, closing
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per pose: observed points inside any hand box (on the scene's coarse cloud), inside the
+    closing region (on its full voxel cloud), and the closing-region points of the second most
+    represented instance. keep: only points higher than this above the plane (None: all)."""
+    M = len(R)
+    hand_n, close_n, second = (np.zeros(M, dtype=np.int64) for _ in range(3))
+    fine, labels, fine_tree = scene.cloud(keep)
+    if len(fine) == 0:
+        return hand_n, close_n, second
+    coarse, _, coarse_tree = scene.cloud(keep, coarse=True)
+    keys = []
+    for lo, hi in boxes:
+        pose, idx = _in_box(coarse, R, t, np.asarray(lo, np.float64), np.asarray(hi, np.float64), coarse_tree)
+        keys.append(pose * len(coarse) + idx)
+    inside = np.unique(np.concatenate(keys))  # a point in two overlapping boxes counts once
+    hand_n = np.bincount(inside // len(coarse), minlength=M)
+    pose, idx = _in_box(fine, R, t, np.asarray(closing[0], np.float64), np.asarray(closing[1], np.float64),
+                        fine_tree)
+    close_n = np.bincount(pose, minlength=M)
+    ids = np.unique(labels[labels >= 0])
+    if len(ids) > 1 and len(pose):
+        per = np.zeros((M, len(ids) + 1), dtype=np.int64)  # last column: unlabelled points
+        lab = labels[idx]
+        col = np.where(lab >= 0, np.searchsorted(ids, lab), len(ids))
+        np.add.at(per, (pose, col), 1)
+        second = np.sort(per[:, :-1], axis=1)[:, -2]
+    return hand_n, close_n, second
 
 
 def count_reasons(masks: dict[str, np.ndarray]) -> dict[str, int]:

@@ -22,12 +22,19 @@ import numpy as np
 
 from model.pose import as_points
 
-__all__ = ["ObservedScene", "observe_scene", "check_plane", "voxel_downsample", "SCENE_VOXEL"]
+__all__ = ["ObservedScene", "observe_scene", "check_plane", "voxel_downsample", "SCENE_VOXEL", "COARSE_VOXEL"]
 
 #: m. 3 mm keeps every pixel of a 320x240 camera at 1 m (3.5 mm apart) and bounds a 640x480 frame
 #: to what the free-space test can afford; the hand's boxes are 10+ mm thick, so no point slips
 #: through.
 SCENE_VOXEL = 0.003
+#: m. The hand-collision test's cloud: every hand box is at least 21 mm thick, so an observed
+#: surface crossing one shows there at 6 mm as well, with a quarter of the points to transform.
+COARSE_VOXEL = 0.006
+#: A fitted plane is a support only when at most this share of the points lies more than
+#: BELOW_TOL (m) beneath it (sensor noise and the table's own edge).
+MAX_BELOW_FRAC = 0.05
+BELOW_TOL = 0.01
 
 
 @dataclass
@@ -44,6 +51,25 @@ class ObservedScene:
     voxel: float
     n_input: int
     timings: dict[str, float] = field(default_factory=dict)
+    _clouds: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def cloud(self, min_height: float | None = None, coarse: bool = False):
+        """(points (P, 3) float32, labels (P,), cKDTree) of the scene points higher than
+        ``min_height`` above the plane (None: all), at the scene's voxel or at ``COARSE_VOXEL``.
+        Built once per session and kept: the planners ask again on every CEM round."""
+        key = (min_height, coarse)
+        if key not in self._clouds:
+            from scipy.spatial import cKDTree
+
+            p, lab = self.points, self.labels
+            if min_height is not None and self.plane is not None:
+                m = self.height(p) > min_height
+                p, lab = p[m], lab[m]
+            if coarse:
+                p, lab = voxel_downsample(p.astype(np.float64), lab, max(COARSE_VOXEL, self.voxel))
+            p = np.ascontiguousarray(p, dtype=np.float32)
+            self._clouds[key] = (p, lab, cKDTree(p) if len(p) else None)
+        return self._clouds[key]
 
     @property
     def has_labels(self) -> bool:
@@ -123,7 +149,9 @@ def observe_scene(points, labels=None, *, up=(0.0, 0.0, 1.0), plane=None, voxel:
             from planners.crops import fit_table_plane
 
             fit = fit_table_plane(vp.astype(np.float64), u, np.random.default_rng(seed))
-            if fit is not None:
+            # A support has (almost) nothing beneath it: a horizontal slab through the middle of
+            # a lump of points can hold enough inliers, a table cannot have half the scene below it.
+            if fit is not None and np.mean(vp @ fit[0] - fit[1] < -BELOW_TOL) <= MAX_BELOW_FRAC:
                 pl, source = np.array([*fit[0], fit[1]]), "fitted"
         if pl is None and lowest_point_fallback:
             pl, source = np.array([*u, float((vp @ u).min())]), "lowest_point"

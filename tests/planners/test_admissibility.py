@@ -1,0 +1,210 @@
+"""Scene tests of planners/admissibility.py on hand-built scenes with known answers."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from planners import hand
+from planners.admissibility import AdmissibilityParams, check_admissibility, count_reasons, pose_masks
+from planners.scene import observe_scene
+from planners.seeds import top_down_frames
+
+UP = np.array([0.0, 0.0, 1.0])
+TABLE = [0.0, 0.0, 1.0, 0.0]
+
+
+def box_points(size=(0.04, 0.06, 0.05), center=(0.0, 0.0), spacing=0.003, label=0) -> tuple[np.ndarray, np.ndarray]:
+    """Points on the five faces of a box standing on z = 0 (the bottom is on the table)."""
+    sx, sy, sz = size
+    g = lambda a, b: np.arange(a, b + 1e-9, spacing)
+    X, Y = np.meshgrid(g(-sx / 2, sx / 2), g(-sy / 2, sy / 2))
+    top = np.c_[X.ravel(), Y.ravel(), np.full(X.size, sz)]
+    Y2, Z = np.meshgrid(g(-sy / 2, sy / 2), g(0, sz))
+    sides_x = [np.c_[np.full(Y2.size, s * sx / 2), Y2.ravel(), Z.ravel()] for s in (-1, 1)]
+    X2, Z2 = np.meshgrid(g(-sx / 2, sx / 2), g(0, sz))
+    sides_y = [np.c_[X2.ravel(), np.full(X2.size, s * sy / 2), Z2.ravel()] for s in (-1, 1)]
+    p = np.vstack([top, *sides_x, *sides_y]) + [center[0], center[1], 0.0]
+    return p.astype(np.float32), np.full(len(p), label)
+
+
+def grasp(x_dir=(1.0, 0.0, 0.0), tcp=(0.0, 0.0, 0.03)) -> tuple[np.ndarray, np.ndarray]:
+    R = top_down_frames(np.asarray([x_dir], dtype=np.float64), UP)
+    return R, np.asarray([tcp], dtype=np.float64)
+
+
+@pytest.fixture(scope="module")
+def box_scene():
+    p, lab = box_points()
+    return observe_scene(p, lab, plane=TABLE)
+
+
+def test_a_good_grasp_across_the_box_is_admissible(box_scene):
+    R, t = grasp((1, 0, 0), (0, 0, 0.03))  # closing across the 4 cm side, fingertips 3 cm up, 2 cm deep
+    a = check_admissibility(R, t, box_scene)
+    assert a.ok[0], (a.table, a.collision_points, a.empty, a.hand_points, a.closing_points)
+    assert a.hand_points[0] == 0 and a.closing_points[0] > 50
+
+
+def test_a_pose_through_the_table_is_rejected(box_scene):
+    R, t = grasp((1, 0, 0), (0, 0, 0.002))  # fingertips 2 mm above the table: under the 5 mm clearance
+    a = check_admissibility(R, t, box_scene)
+    assert a.table[0]
+    R, t = grasp((1, 0, 0), (0, 0, -0.01))  # into the table
+    assert check_admissibility(R, t, box_scene).table[0]
+    # the same low pose with the table test off is not rejected for the table
+    assert not check_admissibility(R, t, box_scene, AdmissibilityParams(table=False)).table[0]
+
+
+def test_the_palm_and_a_tilted_finger_count_for_the_table(box_scene):
+    # 30 deg tilt about the approach-perpendicular y axis swings a fingertip corner 0.066 * sin 30 = 33 mm down
+    th = np.deg2rad(30)
+    Ry = np.array([[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]])
+    R, t = grasp((1, 0, 0), (0, 0, 0.02))
+    a = check_admissibility(R @ Ry, t, box_scene, AdmissibilityParams(free_space=False))
+    assert a.table[0]
+    assert not check_admissibility(R, t, box_scene, AdmissibilityParams(free_space=False)).table[0]
+
+
+def test_a_pose_whose_finger_contains_a_point_is_rejected(box_scene):
+    # closing across the 6 cm side with the hand shifted 3 cm: one finger lands on the box top
+    R, t = grasp((0, 1, 0), (0, 0.03, 0.03))
+    a = check_admissibility(R, t, box_scene)
+    assert a.collision_points[0] and a.hand_points[0] > AdmissibilityParams().max_hand_points
+    # one or two stray points inside a finger are tolerated (sensor speckle), three are not; they
+    # lie 12 mm apart along the finger, so they stay three points in the hand test's 6 mm cloud
+    R, t = grasp((1, 0, 0), (0.3, 0.0, 0.03))
+    along = np.array([[0.053, 0.0, -0.005 - 0.012 * i] for i in range(3)])
+    for n_pts, rejected in ((1, False), (2, False), (3, True)):
+        stray = t[0] + along[:n_pts] @ R[0].T
+        pts = np.vstack([box_points()[0], stray,
+                         # something to close on, so only the finger test can fail
+                         box_points(size=(0.02, 0.02, 0.06), center=(0.3, 0.0))[0]])
+        sc = observe_scene(pts, plane=TABLE, voxel=0.0)
+        assert check_admissibility(R, t, sc).collision_points[0] == rejected, n_pts
+
+
+def test_the_approach_path_counts(box_scene):
+    # a small patch 2 cm behind the palm's back: hit on the way in from the pre-grasp, not at the grasp
+    R, t = grasp((1, 0, 0), (0.3, 0.0, 0.03))
+    patch = np.array([[0.012 * i, 0.0, hand.PALM_BOX[0][2] - 0.02] for i in range(-2, 3)])
+    behind = t[0] + patch @ R[0].T
+    pts = np.vstack([box_points(size=(0.02, 0.02, 0.06), center=(0.3, 0.0))[0], behind])
+    sc = observe_scene(pts, plane=TABLE, voxel=0.0)
+    assert check_admissibility(R, t, sc).collision_points[0]
+    assert not check_admissibility(R, t, sc, AdmissibilityParams(pre_grasp=0.0)).collision_points[0]
+
+
+def test_an_empty_closing_region_is_rejected(box_scene):
+    R, t = grasp((1, 0, 0), (0.15, 0.0, 0.03))  # 15 cm beside the box: nothing between the fingers
+    a = check_admissibility(R, t, box_scene)
+    assert a.empty[0] and a.closing_points[0] == 0 and not a.collision_points[0]
+    # fingertips only skimming the top (5 mm deep into the pads... of which min_depth = 10 mm is needed)
+    R, t = grasp((1, 0, 0), (0, 0, 0.046))
+    assert check_admissibility(R, t, box_scene).empty[0]
+    assert not check_admissibility(R, t, box_scene, AdmissibilityParams(min_depth=0.0)).empty[0]
+
+
+def test_a_grasp_spanning_two_objects_is_rejected():
+    a_pts, a_lab = box_points(size=(0.02, 0.02, 0.04), center=(-0.015, 0.0), label=1)
+    b_pts, b_lab = box_points(size=(0.02, 0.02, 0.04), center=(0.015, 0.0), label=2)
+    sc = observe_scene(np.vstack([a_pts, b_pts]), np.r_[a_lab, b_lab], plane=TABLE)
+    R, t = grasp((1, 0, 0), (0, 0, 0.02))  # between the two, closing across both
+    adm = check_admissibility(R, t, sc)
+    assert adm.two_objects[0]
+    # unlabelled, the same cloud is one object to the test
+    assert not check_admissibility(R, t, observe_scene(np.vstack([a_pts, b_pts]), plane=TABLE)).two_objects[0]
+
+
+def test_switches_turn_each_test_off(box_scene):
+    R = np.concatenate([grasp((1, 0, 0), (0, 0, -0.01))[0], grasp((0, 1, 0), (0, 0.03, 0.03))[0],
+                        grasp((1, 0, 0), (0.15, 0, 0.03))[0]])
+    t = np.array([[0, 0, -0.01], [0, 0.03, 0.03], [0.15, 0, 0.03]])
+    on = check_admissibility(R, t, box_scene)
+    assert on.table[0] and on.collision_points[1] and on.empty[2] and not on.ok.any()
+    no_table = check_admissibility(R, t, box_scene, AdmissibilityParams(table=False))
+    assert not no_table.table.any() and no_table.collision_points[1] and no_table.empty[2]
+    no_free = check_admissibility(R, t, box_scene, AdmissibilityParams(free_space=False))
+    assert no_free.table[0] and not (no_free.collision_points.any() or no_free.empty.any())
+    off = check_admissibility(R, t, box_scene, AdmissibilityParams(table=False, free_space=False))
+    assert off.ok.all()
+    assert check_admissibility(R, t, None).ok.all()  # no scene: nothing to test against
+
+
+def test_reasons_are_counted_by_first_failure(box_scene):
+    R = np.concatenate([grasp((1, 0, 0), (0, 0, -0.01))[0], grasp((1, 0, 0), (0.5, 0, 0.03))[0],
+                        grasp((1, 0, 0), (0, 0, 0.03))[0]])
+    t = np.array([[0, 0, -0.01], [0.5, 0, 0.03], [0, 0, 0.03]])
+    m = pose_masks(R, t, np.zeros(3, int), np.zeros((1, 3)), up=UP, max_approach_deg=45, crop_radius=0.1,
+                   scene=box_scene)
+    assert m["ok"].tolist() == [False, False, True]
+    c = count_reasons(m)
+    assert c["table"] == 1 and c["outside_crop"] == 1 and sum(c.values()) == 2
+
+
+@pytest.mark.parametrize("kw, name", [({"clearance": -0.001}, "clearance"), ({"max_hand_points": -1}, "max_hand_points"),
+                                      ({"min_closing_points": 2.5}, "min_closing_points"), ({"table": 1}, "table"),
+                                      ({"min_depth": 0.2}, "min_depth"), ({"pre_grasp": float("nan")}, "pre_grasp")])
+def test_bad_parameters_name_the_argument(kw, name):
+    with pytest.raises(ValueError, match=name):
+        AdmissibilityParams(**kw)
+
+
+def test_cost_per_thousand_poses_is_small(box_scene):
+    """The test must stay cheap next to a network pass (bench/RESULTS.md has the measured figure)."""
+    import time
+
+    rng = np.random.default_rng(0)
+    yaw = rng.uniform(0, np.pi, 1000)
+    R = top_down_frames(np.c_[np.cos(yaw), np.sin(yaw), np.zeros(1000)], UP)
+    t = np.c_[rng.normal(0, 0.01, (1000, 2)), rng.uniform(0.01, 0.05, 1000)]
+    check_admissibility(R, t, box_scene)
+    t0 = time.perf_counter()
+    a = check_admissibility(R, t, box_scene)
+    dt = time.perf_counter() - t0
+    assert len(box_scene.points) > 500 and a.ok.any() and (~a.ok).any()
+    assert dt < 2.0, f"{dt:.2f} s for 1,000 poses against {len(box_scene.points)} points"
+
+
+def test_hand_geometry_matches_conventions():
+    assert hand.MAX_OPENING == 0.08 and hand.FINGER_DEPTH == 0.05 and hand.PRE_GRASP_DISTANCE == 0.05
+    (l_lo, l_hi), (r_lo, r_hi) = hand.finger_boxes()
+    assert l_lo[0] == pytest.approx(0.04) and r_hi[0] == pytest.approx(-0.04)  # pads at +-opening/2
+    lo, hi = hand.closing_region()
+    assert lo[2] == pytest.approx(-0.05) and hi[2] == 0.0 and hi[0] == pytest.approx(0.04)
+    # the palm sits behind the fingers' roots
+    assert hand.PALM_BOX[1][2] < 0 and hand.PALM_BOX[1][2] > -hand.FINGER_LENGTH
+
+
+def test_the_culled_test_counts_what_a_brute_force_test_counts():
+    """KD-tree culling must not lose a point: compare with transforming every point for every pose."""
+    from planners.admissibility import _swept
+
+    rng = np.random.default_rng(5)
+    p1, l1 = box_points(size=(0.05, 0.03, 0.07), center=(0.0, 0.0), label=1)
+    p2, l2 = box_points(size=(0.03, 0.03, 0.04), center=(0.05, 0.02), label=2)
+    scene = observe_scene(np.vstack([p1, p2]), np.r_[l1, l2], plane=TABLE)
+    M = 300
+    yaw = rng.uniform(0, np.pi, M)
+    from planners.seeds import perturb_rotations
+
+    R = perturb_rotations(top_down_frames(np.c_[np.cos(yaw), np.sin(yaw), np.zeros(M)], UP), np.deg2rad(20), rng)
+    t = np.c_[rng.uniform(-0.04, 0.08, (M, 2)), rng.uniform(0.01, 0.08, M)]
+    params = AdmissibilityParams()
+    a = check_admissibility(R, t, scene, params)
+    lo, hi, _ = _swept(params.pre_grasp)
+    fine, _, _ = scene.cloud(params.clearance)
+    coarse, _, _ = scene.cloud(params.clearance, coarse=True)
+    c_lo, c_hi = hand.closing_region()
+    c_hi = c_hi.copy()
+    c_hi[2] = -params.min_depth
+    for i in range(M):
+        g = (coarse.astype(np.float64) - t[i]) @ R[i]
+        in_hand = np.zeros(len(g), bool)
+        for b in range(len(lo)):
+            in_hand |= np.all((g >= lo[b] - 1e-6) & (g <= hi[b] + 1e-6), axis=1)
+        gf = (fine.astype(np.float64) - t[i]) @ R[i]
+        in_close = np.all((gf >= c_lo - 1e-6) & (gf <= c_hi + 1e-6), axis=1)
+        # float32 inside the test: a point exactly on a face may fall either way
+        assert abs(a.hand_points[i] - in_hand.sum()) <= 1, i
+        assert abs(a.closing_points[i] - in_close.sum()) <= 1, i
+    assert (a.hand_points > 0).sum() > 30 and (a.closing_points > 0).sum() > 30  # the poses exercise both

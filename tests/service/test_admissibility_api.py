@@ -1,0 +1,89 @@
+"""The planner's scene tests through the HTTP API: plane in, reasons out, switches, 422s."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tests.service.helpers import NO_SCENE_TESTS, box_on_table, top_down_poses
+
+
+@pytest.fixture(scope="module")
+def table_box() -> np.ndarray:
+    return box_on_table(np.random.default_rng(3), n_table=3000, n_box=1500)
+
+
+def _encode(client, **body):
+    r = client.post("/encode", json={k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in body.items()})
+    assert r.status_code == 200, r.text
+    sid = r.json()["session_id"]
+    return sid, client.get(f"/sessions/{sid}").json()
+
+
+def test_the_support_plane_is_given_fitted_or_the_lowest_point(client, table_box, cloud):
+    _, s = _encode(client, points=table_box)  # the table is in this cloud
+    assert s["plane_source"] == "fitted"
+    np.testing.assert_allclose(s["plane"], [0, 0, 1, 0], atol=0.01)
+    _, s = _encode(client, points=table_box, plane=[0, 0, 2, 0.02])  # given wins, normalised
+    assert s["plane_source"] == "given" and s["plane"] == pytest.approx([0, 0, 1, 0.01])
+    _, s = _encode(client, points=cloud, centers=[[0, 0, 0]])  # a blob: no table to fit
+    assert s["plane_source"] == "lowest_point"
+    assert s["plane"][3] == pytest.approx(float(cloud[:, 2].min()), abs=1e-6)
+    assert 0 < s["scene_points"] <= len(cloud)
+
+
+@pytest.mark.parametrize("plane", ["[0, 0, 0, 1]", "[0, 0, 1]", "[0, 0, 1, 0, 0]", "[0, 0, -1, 0]", "[1, 0, 0, 0]",
+                                   '["a", 0, 1, 0]', "[0, 0, 1e400, 0]", "[0, 0, 1, 1e400]", "5"])
+def test_bad_planes_are_422_naming_the_field(client, cloud, plane):
+    points = json.dumps(cloud[:100].tolist())
+    for path in ("/encode", "/plan"):
+        r = client.post(path, content=f'{{"points": {points}, "plane": {plane}}}',
+                        headers={"Content-Type": "application/json"})
+        assert r.status_code == 422, (path, plane, r.text)
+        assert r.json()["field"] == "plane", r.json()
+
+
+def test_plan_reports_what_was_dropped_and_keeps_only_admissible_grasps(client, table_box):
+    sid, _ = _encode(client, points=table_box, plane=[0, 0, 1, 0])
+    body = {"session_id": sid, "method": "cem", "top_k": 5, "seed": 0,
+            "cem": {"iterations": 2, "samples": 32, "seeds_per_crop": 64}}
+    r = client.post("/plan", json=body)
+    assert r.status_code == 200, r.text
+    d = r.json()
+    assert d["plane_source"] == "given" and d["seeds"]["sampler"] == "image_antipodal"
+    assert d["seeds"]["antipodal_pairs"][0] > 0 and d["seeds"]["admissible_seeds"][0] > 0
+    assert set(d["dropped"]) <= {"tilt", "outside_crop", "table", "collision_points", "empty", "two_objects"}
+    assert sum(d["dropped"].values()) + d["evaluations"] == d["candidates"]
+    assert d["grasps"], d["reason"]
+    poses = np.asarray([g["matrix"] for g in d["grasps"]])
+    s = client.post("/score", json={"session_id": sid, "poses": poses.tolist(), "admissibility": {}}).json()
+    assert all(s["admissible"]) and s["rejected_by"] == [None] * len(poses)
+    for g in d["grasps"]:  # fingertips above the table by the clearance, on a 5 cm box
+        assert g["position"][2] > 0.005 and g["position"][2] < 0.05
+
+
+def test_switching_the_tests_off_is_the_papers_planner(client, table_box):
+    sid, _ = _encode(client, points=table_box, plane=[0, 0, 1, 0])
+    body = {"session_id": sid, "method": "cem", "top_k": 5, "seed": 0, "sampler": "normal_pairs",
+            "admissibility": NO_SCENE_TESTS, "cem": {"iterations": 1, "samples": 16, "seeds_per_crop": 32}}
+    d = client.post("/plan", json=body).json()
+    assert not set(d["dropped"]) & {"table", "collision_points", "empty", "two_objects"}
+    assert d["seeds"]["sampler"] == "normal_pairs"
+
+
+def test_score_flags_poses_when_asked_and_stays_a_model_call(client, table_box):
+    sid, _ = _encode(client, points=table_box, plane=[0, 0, 1, 0])
+    P = top_down_poses(np.random.default_rng(1), 3, center=(0.0, 0.0, 0.03))
+    P[1, 2, 3] = -0.01  # into the table
+    P[2, :2, 3] = (0.2, 0.2)  # over bare table: nothing between the fingers
+    plain = client.post("/score", json={"session_id": sid, "poses": P.tolist()}).json()
+    assert "admissible" not in plain or plain["admissible"] is None
+    flagged = client.post("/score", json={"session_id": sid, "poses": P.tolist(),
+                                          "admissibility": {"min_closing_points": 3}}).json()
+    assert flagged["score"] == pytest.approx(plain["score"], abs=1e-6)  # the scores are the model's either way
+    assert flagged["admissible"][1:] == [False, False]
+    assert flagged["rejected_by"][1:] == ["table", "empty"]
+    off = client.post("/score", json={"session_id": sid, "poses": P.tolist(),
+                                      "admissibility": {"table": False, "free_space": False}}).json()
+    assert off["admissible"] == [True, True, True]
