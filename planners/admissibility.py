@@ -119,7 +119,7 @@ def check_admissibility(R: np.ndarray, t: np.ndarray, scene, params: Admissibili
     if params.table and scene.plane is not None:
         n, d = scene.plane[:3], scene.plane[3]
         # corner heights: n . (t + R c) - d, for every corner c of every swept box
-        h = (t @ n - d)[:, None] + np.einsum("mij,ci,j->mc", R, corners, n)
+        h = (t @ n - d)[:, None] + np.einsum("mij,cj,i->mc", R, corners, n)
         out.table = h.min(1) < params.clearance
         keep = float(params.clearance)
     if params.free_space:

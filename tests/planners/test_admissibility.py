@@ -65,6 +65,20 @@ def test_the_palm_and_a_tilted_finger_count_for_the_table(box_scene):
     assert not check_admissibility(R, t, box_scene, AdmissibilityParams(free_space=False)).table[0]
 
 
+def test_table_clearance_is_the_lowest_hand_corner_for_any_orientation(box_scene):
+    """Corner heights n . (t + R c) - d against an explicit loop, for random (non-symmetric) rotations."""
+    from model.pose import random_rotations
+
+    rng = np.random.default_rng(11)
+    R = random_rotations(200, rng).astype(np.float64)
+    t = np.c_[rng.uniform(-0.3, 0.3, (200, 2)), rng.uniform(0.0, 0.3, 200)]
+    corners = np.concatenate([hand.box_corners(a, b) for a, b in hand.swept_boxes()])
+    low = np.array([min(float(t[i, 2] + (R[i] @ c)[2]) for c in corners) for i in range(200)])
+    a = check_admissibility(R, t, box_scene, AdmissibilityParams(free_space=False))
+    np.testing.assert_array_equal(a.table, low < 0.005)
+    assert 20 < a.table.sum() < 180
+
+
 def test_a_pose_whose_finger_contains_a_point_is_rejected(box_scene):
     # closing across the 6 cm side with the hand shifted 3 cm: one finger lands on the box top
     R, t = grasp((0, 1, 0), (0, 0.03, 0.03))
