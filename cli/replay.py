@@ -152,6 +152,26 @@ def report(out: Path = typer.Argument(Path("runs/replay"), help="folder of logs 
     _report(out)
 
 
+@app.command("compare")
+def compare(runs: list[str] = typer.Argument(..., help="LABEL=FOLDER pairs, one per run (e.g. one planner change each)")) -> None:
+    """One table line per run folder: isolated and cluttered GSR, DR, outcome breakdown, planning time."""
+    from clients.replay.report import compare_markdown, load_logs, summarise
+
+    labelled = []
+    for item in runs:
+        if "=" not in item:
+            raise typer.BadParameter(f"expected LABEL=FOLDER, got {item!r}", param_hint="RUNS")
+        label, folder = item.split("=", 1)
+        if not Path(folder).is_dir():
+            raise typer.BadParameter(f"{folder} is not a folder", param_hint="RUNS")
+        logs = load_logs([Path(folder)])
+        by_setting: dict[str, list] = {}
+        for lg in logs:
+            by_setting.setdefault(lg["kind"], []).append(lg)
+        labelled.append((label, [summarise(g) for g in by_setting.values()]))
+    typer.echo(compare_markdown(labelled))
+
+
 @app.command("check")
 def check(logs: list[Path] = typer.Argument(..., help="log files or folders")) -> None:
     """Replay logged episodes without a server: rebuild each scene, execute the logged grasps and

@@ -25,7 +25,7 @@ import numpy as np
 from clients.replay.episode import OUTCOMES, load_log
 from clients.replay.stats import N_RESAMPLES, cluster_bootstrap_se, ratio
 
-__all__ = ["summarise", "group_key", "load_logs", "to_markdown", "write_report", "PAPER"]
+__all__ = ["summarise", "group_key", "load_logs", "to_markdown", "compare_markdown", "write_report", "PAPER"]
 
 #: Paper, simulation results with CEM (GSR %, DR %, planning time s at N_q = 5). Other object sets
 #: than ours (IPA-3D1K, Thingi10K, Dex-Net adversarial): context, not a target the same test measures.
@@ -140,3 +140,27 @@ def write_report(logs: list[dict[str, Any]], out_dir: str | Path, n_resamples: i
     (out_dir / "report.json").write_text(json.dumps({"rows": rows, "paper": PAPER}, indent=1, default=float) + "\n")
     (out_dir / "report.md").write_text(to_markdown(rows))
     return rows
+
+
+def compare_markdown(labelled: list[tuple[str, list[dict[str, Any]]]]) -> str:
+    """One line per labelled run (e.g. one planner change each): isolated and cluttered GSR, DR,
+    the outcome breakdown and planning time side by side. ``labelled``: (label, report rows)."""
+    keys = ("success", "collision", "empty", "slipped", "no_grasp")
+    head = ("| run | evaluator / planner | isolated GSR % | isolated " + " / ".join(keys) + " | cluttered GSR % | "
+            "DR % | cluttered " + " / ".join(keys) + " | plan s isolated / cluttered (mean) | weights |\n"
+            "|---|---|---|---|---|---|---|---|---|\n")
+    lines = []
+    for label, rows in labelled:
+        by = {r["setting"]: r for r in rows}
+        iso, clu = by.get("isolated"), by.get("cluttered")
+        any_r = iso or clu
+        if any_r is None:
+            lines.append(f"| {label} | (no logs) | | | | | | | |")
+            continue
+        bd = lambda r: " / ".join(str(r["outcomes"].get(k, 0)) for k in keys) if r else "–"
+        gsr = lambda r: _pct(r["gsr"], r["gsr_se"]) if r else "–"
+        t = lambda r: f"{r['plan_s_mean']:.2f}" if r else "–"
+        lines.append(f"| {label} | {any_r['evaluator']} / {any_r['planner']} | {gsr(iso)} | {bd(iso)} | {gsr(clu)} | "
+                     f"{_pct(clu.get('dr'), clu.get('dr_se')) if clu else '–'} | {bd(clu)} | {t(iso)} / {t(clu)} | "
+                     f"{any_r['weights_id']} |")
+    return head + "\n".join(lines) + "\n"

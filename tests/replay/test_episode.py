@@ -15,7 +15,7 @@ from clients.replay import EpisodeConfig, PlannerConfig, ReplayMismatch, load_lo
     run_episode, save_log
 from clients.replay.episode import OUTCOMES, cloud_digest
 from clients.replay.figure import plot_attempt
-from clients.replay.report import summarise, to_markdown
+from clients.replay.report import compare_markdown, summarise, to_markdown
 from clients.replay.server import local_server
 from clients.replay.suite import cluttered_episodes, isolated_episodes
 from tests.service.helpers import ROOT, tiny_checkpoint
@@ -56,6 +56,9 @@ def test_cluttered_episode_end_to_end(episode):
         assert cloud_digest(req["points"], req["labels"]) == a["cloud_sha256"]
         assert set(np.unique(req["labels"])) <= set(range(log["initial_objects"]))
         assert a["encode"]["response"]["crop_source"] == "labels"
+        assert req["plane"] == [0.0, 0.0, 1.0, 0.0]  # the cell's table, sent with the cloud
+        assert a["plan"]["response"]["plane_source"] == "given"
+        assert a["plan"]["response"]["seeds"]["sampler"] == "image_antipodal"
         assert len(a["encode"]["response"]["crops"]) == len(a["visible"])
         pr = a["plan"]["request"]
         assert pr["method"] == "cem" and pr["cem"] == CEM and pr["top_k"] == 1
@@ -109,6 +112,10 @@ def test_report_and_figure(episode, tmp_path):
     assert row["dr"] == pytest.approx(log["removed"] / log["initial_objects"])
     assert np.isnan(row["gsr_se"])  # one scene = one cluster: no SE
     assert "| tiny-test | cem | cluttered |" in to_markdown([row])
+    table = compare_markdown([("all on", [row])])
+    o = row["outcomes"]
+    assert f"| all on | tiny-test / cem | – | – | {100 * row['gsr']:.1f}" in table
+    assert f"{o['success']} / {o['collision']} / {o['empty']} / {o['slipped']} / {o['no_grasp']}" in table
     i = next((i for i, a in enumerate(log["attempts"]) if a["grasp"] is not None), 0)
     png = plot_attempt(log, i, tmp_path / "ep.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
