@@ -71,8 +71,10 @@ class AdmissibilityParams:
 
 @dataclass
 class Admissibility:
-    """Per-pose masks (M,) bool, True = the pose fails that test; ``ok`` = fails none.
-    hand_points / closing_points: (M,) counts (-1 where the test did not run)."""
+    """Per-pose masks (M,) bool, True = the pose fails that test; ``ok`` = fails none. Tests run
+    in the order table, collision_points, empty / two_objects, each only on the poses that passed
+    the ones before (a pose counts under its first failing test), so a later mask is False where
+    an earlier one is True. hand_points / closing_points: (M,) counts (-1 where not run)."""
 
     table: np.ndarray
     collision_points: np.ndarray
@@ -122,15 +124,22 @@ def check_admissibility(R: np.ndarray, t: np.ndarray, scene, params: Admissibili
         h = (t @ n - d)[:, None] + np.einsum("mij,cj,i->mc", R, corners, n)
         out.table = h.min(1) < params.clearance
         keep = float(params.clearance)
-    if params.free_space:
-        c_lo, c_hi = hand.closing_region()
-        c_hi = c_hi.copy()
-        c_hi[2] = -params.min_depth  # a surface only touched by the fingertips is no grasp
-        hand_n, close_n, second = _free_space_counts(scene, keep, R, t, list(zip(lo, hi)), (c_lo, c_hi))
-        out.hand_points, out.closing_points = hand_n, close_n
-        out.collision_points = hand_n > params.max_hand_points
-        out.empty = close_n < params.min_closing_points
-        out.two_objects = second > params.max_hand_points
+    live = np.flatnonzero(~out.table)
+    if params.free_space and live.size:
+        # cheapest first, and each test only on the poses that passed the ones before (a pose is
+        # counted under its first failing test, so the later ones need not run for it)
+        hand_n = _hand_counts(scene, keep, R[live], t[live], list(zip(lo, hi)))
+        out.hand_points[live] = hand_n
+        out.collision_points[live] = hand_n > params.max_hand_points
+        live = live[hand_n <= params.max_hand_points]
+        if live.size:
+            c_lo, c_hi = hand.closing_region()
+            c_hi = c_hi.copy()
+            c_hi[2] = -params.min_depth  # a surface only touched by the fingertips is no grasp
+            close_n, second = _closing_counts(scene, keep, R[live], t[live], (c_lo, c_hi))
+            out.closing_points[live] = close_n
+            out.empty[live] = close_n < params.min_closing_points
+            out.two_objects[live] = (close_n >= params.min_closing_points) & (second > params.max_hand_points)
     return out
 
 
@@ -156,25 +165,47 @@ def _in_box(pts: np.ndarray, R: np.ndarray, t: np.ndarray, lo: np.ndarray, hi: n
     return pose[inside], idx[inside]
 
 
-def _free_space_counts(scene, keep: float | None, R: np.ndarray, t: np.ndarray, boxes, closing
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per pose: observed points inside any hand box (on the scene's coarse cloud), inside the
-    closing region (on its full voxel cloud), and the closing-region points of the second most
-    represented instance. keep: only points higher than this above the plane (None: all)."""
+#: m. Boxes are cut into pieces about this long before the KD-tree join: a long box's bounding
+#: sphere holds many times its volume, and every point in it is a pair to test.
+PIECE = 0.06
+
+
+def _pieces(lo: np.ndarray, hi: np.ndarray, piece: float = PIECE) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Split box [lo, hi] into a grid of sub-boxes at most about ``piece`` long per axis."""
+    n = np.maximum(1, np.ceil((hi - lo) / piece - 1e-9).astype(int))
+    edges = [np.linspace(lo[k], hi[k], n[k] + 1) for k in range(3)]
+    return [(np.array([edges[0][i], edges[1][j], edges[2][k]]), np.array([edges[0][i + 1], edges[1][j + 1], edges[2][k + 1]]))
+            for i in range(n[0]) for j in range(n[1]) for k in range(n[2])]
+
+
+def _hand_counts(scene, keep: float | None, R: np.ndarray, t: np.ndarray, boxes) -> np.ndarray:
+    """Per pose: observed points (of the scene's coarse cloud) inside any hand box. keep: only
+    points higher than this above the plane (None: all)."""
     M = len(R)
-    hand_n, close_n, second = (np.zeros(M, dtype=np.int64) for _ in range(3))
-    fine, labels, fine_tree = scene.cloud(keep)
-    if len(fine) == 0:
-        return hand_n, close_n, second
-    coarse, _, coarse_tree = scene.cloud(keep, coarse=True)
+    coarse, _, tree = scene.cloud(keep, coarse=True)
+    if len(coarse) == 0:
+        return np.zeros(M, dtype=np.int64)
     keys = []
     for lo, hi in boxes:
-        pose, idx = _in_box(coarse, R, t, np.asarray(lo, np.float64), np.asarray(hi, np.float64), coarse_tree)
-        keys.append(pose * len(coarse) + idx)
+        for plo, phi in _pieces(np.asarray(lo, np.float64), np.asarray(hi, np.float64)):
+            pose, idx = _in_box(coarse, R, t, plo, phi, tree)
+            keys.append(pose * len(coarse) + idx)
     inside = np.unique(np.concatenate(keys))  # a point in two overlapping boxes counts once
-    hand_n = np.bincount(inside // len(coarse), minlength=M)
-    pose, idx = _in_box(fine, R, t, np.asarray(closing[0], np.float64), np.asarray(closing[1], np.float64),
-                        fine_tree)
+    return np.bincount(inside // len(coarse), minlength=M)
+
+
+def _closing_counts(scene, keep: float | None, R: np.ndarray, t: np.ndarray, closing) -> tuple[np.ndarray, np.ndarray]:
+    """Per pose: observed points (of the full voxel cloud) inside the closing region, and those of
+    the second most represented instance among them."""
+    M = len(R)
+    close_n, second = np.zeros(M, dtype=np.int64), np.zeros(M, dtype=np.int64)
+    fine, labels, tree = scene.cloud(keep)
+    if len(fine) == 0:
+        return close_n, second
+    found = [_in_box(fine, R, t, plo, phi, tree)
+             for plo, phi in _pieces(np.asarray(closing[0], np.float64), np.asarray(closing[1], np.float64))]
+    key = np.unique(np.concatenate([p * len(fine) + i for p, i in found]))  # pieces share their faces
+    pose, idx = key // len(fine), key % len(fine)
     close_n = np.bincount(pose, minlength=M)
     ids = np.unique(labels[labels >= 0])
     if len(ids) > 1 and len(pose):
@@ -183,7 +214,7 @@ def _free_space_counts(scene, keep: float | None, R: np.ndarray, t: np.ndarray, 
         col = np.where(lab >= 0, np.searchsorted(ids, lab), len(ids))
         np.add.at(per, (pose, col), 1)
         second = np.sort(per[:, :-1], axis=1)[:, -2]
-    return hand_n, close_n, second
+    return close_n, second
 
 
 def count_reasons(masks: dict[str, np.ndarray]) -> dict[str, int]:

@@ -20,13 +20,13 @@ from typing import Callable
 
 import numpy as np
 
-from model.pose import approach_angle, gram_schmidt
+from model.pose import gram_schmidt
 from planners.admissibility import REASONS, AdmissibilityParams, count_reasons, pose_masks
 from planners.hand import FINGER_DEPTH, FINGER_WIDTH, MAX_OPENING
 from planners.result import Grasp, PlanResult, grasps_from_arrays
 from planners.seeds import SAMPLERS, Seeds, draw_seeds
 
-__all__ = ["CEMParams", "CEMTrace", "cem_search", "plan_cem", "admissible", "admissible_seeds", "estimate_widths"]
+__all__ = ["CEMParams", "CEMTrace", "cem_search", "plan_cem", "admissible_seeds", "estimate_widths"]
 
 #: Floors of the per-dimension spread used to standardise (metres for t, unit-vector components
 #: for r1, r2): when all seeds agree on a coordinate (e.g. exactly top-down r2 before noise) the
@@ -178,16 +178,6 @@ def cem_search(
     )
 
 
-def admissible(
-    R: np.ndarray, t: np.ndarray, centers: np.ndarray, crop: np.ndarray, *, up, max_approach_deg: float, crop_radius: float
-) -> np.ndarray:
-    """(M,) bool: approach within ``max_approach_deg`` of -up and TCP within r_c of its crop centre.
-    A float32 slack of 1e-6 rad / 1e-6 m keeps the boundary itself admissible."""
-    ok = approach_angle(R, up) <= np.deg2rad(max_approach_deg) + 1e-6
-    ok &= np.linalg.norm(t - centers[crop], axis=1) <= crop_radius + 1e-6
-    return ok
-
-
 def estimate_widths(R: np.ndarray, t: np.ndarray, crop_points, crop: np.ndarray) -> np.ndarray:
     """Opening (m) needed to close on the points between the fingers, NaN where none.
 
@@ -240,16 +230,16 @@ def top_per_crop(order_score: np.ndarray, crop: np.ndarray, K: int, top_k: int |
 SEED_OVERSAMPLE = 4
 
 
-def admissible_seeds(seeds: Seeds, n: int, ok: np.ndarray) -> tuple[Seeds, np.ndarray]:
+def admissible_seeds(seeds: Seeds, n: int, ok: np.ndarray) -> tuple[Seeds, np.ndarray, np.ndarray]:
     """Keep ``n`` seeds per crop, admissible ones first (in draw order, which is random), the
     rest filled with inadmissible ones so that every crop keeps ``n``. ok: (K, S) bool.
-    Returns the kept seeds and (K,) how many of them are admissible."""
+    Returns the kept seeds, (K,) how many of them are admissible, and (K, n) the kept columns."""
     K = seeds.rotations.shape[0]
     idx = np.argsort(~ok, axis=1, kind="stable")[:, :n]
     take = lambda a: np.take_along_axis(a, idx.reshape(K, n, *([1] * (a.ndim - 2))), axis=1)
     kept = Seeds(take(seeds.rotations), take(seeds.translations), take(seeds.widths), seeds.antipodal_pairs,
                  seeds.reason)
-    return kept, np.minimum(ok.sum(1), n)
+    return kept, np.minimum(ok.sum(1), n), idx
 
 
 def plan_cem(
@@ -303,9 +293,12 @@ def plan_cem(
                        instances=instances, n=n_seed * (SEED_OVERSAMPLE if scene_tests else 1), up=u,
                        noise_deg=params.seed_noise_deg, rng=rng, clearance=admissibility.clearance)
     S = seeds.rotations.shape[1]
-    seed_ok = masks_of(seeds.rotations.reshape(-1, 3, 3), seeds.translations.reshape(-1, 3),
-                       np.repeat(np.arange(K), S))["ok"].reshape(K, S)
-    seeds, n_adm_seeds = admissible_seeds(seeds, n_seed, seed_ok)
+    seed_masks = masks_of(seeds.rotations.reshape(-1, 3, 3), seeds.translations.reshape(-1, 3),
+                          np.repeat(np.arange(K), S))
+    seeds, n_adm_seeds, kept = admissible_seeds(seeds, n_seed, seed_masks["ok"].reshape(K, S))
+    # the kept seeds' tests, so that CEM's first round (the seeds) does not run them again
+    flat_kept = (kept + S * np.arange(K)[:, None]).reshape(-1)
+    pending = [{r: v[flat_kept] for r, v in seed_masks.items()}]
     t_sample = time.perf_counter() - t0
 
     qs, cs, oks, n_eval = [], [], [], [0]
@@ -315,7 +308,7 @@ def plan_cem(
         q = np.zeros(len(R), dtype=np.float32)
         c = np.zeros(len(R), dtype=np.float32)
         sc = np.zeros(len(R), dtype=np.float32)
-        m = masks_of(R, t, g)
+        m = pending.pop() if pending else masks_of(R, t, g)
         ok = m["ok"]
         for r, v in count_reasons(m).items():
             dropped[r] += v

@@ -104,7 +104,7 @@ def rank_candidates(
                         noise_deg=noise_deg, rng=rng, clearance=admissibility.clearance)
         S = sd.rotations.shape[1]
         ok0 = masks_of(sd.rotations.reshape(-1, 3, 3), sd.translations.reshape(-1, 3), np.repeat(np.arange(K), S))["ok"]
-        sd, n_adm = admissible_seeds(sd, n_per_crop, ok0.reshape(K, S))
+        sd, n_adm, _ = admissible_seeds(sd, n_per_crop, ok0.reshape(K, S))
         R = sd.rotations.reshape(-1, 3, 3)
         t = sd.translations.reshape(-1, 3)
         cidx = np.repeat(np.arange(K), n_per_crop)

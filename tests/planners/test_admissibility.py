@@ -218,7 +218,14 @@ def test_the_culled_test_counts_what_a_brute_force_test_counts():
             in_hand |= np.all((g >= lo[b] - 1e-6) & (g <= hi[b] + 1e-6), axis=1)
         gf = (fine.astype(np.float64) - t[i]) @ R[i]
         in_close = np.all((gf >= c_lo - 1e-6) & (gf <= c_hi + 1e-6), axis=1)
-        # float32 inside the test: a point exactly on a face may fall either way
+        # float32 inside the test: a point exactly on a face may fall either way. A test runs only
+        # for poses that passed the earlier ones (-1: not run; the pose failed before it).
+        if a.table[i]:
+            assert a.hand_points[i] == -1 and a.closing_points[i] == -1
+            continue
         assert abs(a.hand_points[i] - in_hand.sum()) <= 1, i
+        if a.collision_points[i]:
+            assert a.closing_points[i] == -1
+            continue
         assert abs(a.closing_points[i] - in_close.sum()) <= 1, i
     assert (a.hand_points > 0).sum() > 30 and (a.closing_points > 0).sum() > 30  # the poses exercise both
