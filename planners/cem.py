@@ -319,7 +319,11 @@ def plan_cem(
         qs.append(q), cs.append(c), oks.append(ok)
         return sc
 
-    trace = cem_search(score_fn, seeds.rotations, seeds.translations, params=params, rng=rng)
+    try:
+        trace = cem_search(score_fn, seeds.rotations, seeds.translations, params=params, rng=rng)
+    finally:
+        if scene is not None:
+            scene.release()
 
     t0 = time.perf_counter()
     q_all, c_all, ok = np.concatenate(qs), np.concatenate(cs), np.concatenate(oks)

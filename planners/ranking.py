@@ -126,6 +126,8 @@ def rank_candidates(
     M = len(R)
     t0 = time.perf_counter()
     m = masks_of(R, t, cidx)
+    if scene is not None:
+        scene.release()
     timings["admissibility"] = time.perf_counter() - t0
     ok = m["ok"]
     dropped = {k: v for k, v in count_reasons(m).items() if v}

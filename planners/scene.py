@@ -56,7 +56,8 @@ class ObservedScene:
     def cloud(self, min_height: float | None = None, coarse: bool = False):
         """(points (P, 3) float32, labels (P,), cKDTree) of the scene points higher than
         ``min_height`` above the plane (None: all), at the scene's voxel or at ``COARSE_VOXEL``.
-        Built once per session and kept: the planners ask again on every CEM round."""
+        Kept until :meth:`release` (the planners ask on every CEM round and release when the
+        plan is done, so that what a session holds between requests is what ``nbytes`` counts)."""
         key = (min_height, coarse)
         if key not in self._clouds:
             from scipy.spatial import cKDTree
@@ -70,6 +71,10 @@ class ObservedScene:
             p = np.ascontiguousarray(p, dtype=np.float32)
             self._clouds[key] = (p, lab, cKDTree(p) if len(p) else None)
         return self._clouds[key]
+
+    def release(self) -> None:
+        """Drop the clouds and KD-trees :meth:`cloud` built (a few ms to rebuild)."""
+        self._clouds = {}
 
     @property
     def has_labels(self) -> bool:

@@ -98,7 +98,10 @@ def score_admissibility(s: Session, R: np.ndarray, t: np.ndarray, adm: Any) -> t
     """Per pose: passes the scene tests?, and the first one it fails (``/score`` when asked)."""
     from planners import check_admissibility
 
-    a = check_admissibility(R, t, s.scene, adm.params())
+    try:
+        a = check_admissibility(R, t, s.scene, adm.params())
+    finally:
+        s.scene.release()
     first: list[str | None] = []
     for i in range(len(R)):
         first.append("table" if a.table[i] else "collision_points" if a.collision_points[i] else
