@@ -63,6 +63,7 @@ def main(n_q: int = 5, repeats: int = 3, weights: str | None = None, config: str
         f"{cost['scene_points']} scene points")
     times: dict[str, list[float]] = {"paper": [], "admissible": []}
     evals: dict[str, int] = {}
+    phases: dict[str, dict] = {}
     instances = np.arange(n_q)  # bench_scene labels objects 0..n_q-1 in centre order
     for r in range(repeats + 1):  # the first round warms up both, and is not counted
         for name in ("paper", "admissible"):
@@ -77,6 +78,7 @@ def main(n_q: int = 5, repeats: int = 3, weights: str | None = None, config: str
             if r:
                 times[name].append(dt)
             evals[name] = res.evaluations
+            phases[name] = {k: round(v, 4) for k, v in res.timings.items() if not k.startswith("cem_iter")}
             say(f"  round {r} {name}: {dt:.2f} s, {res.evaluations} network evaluations, dropped {res.dropped}")
     p50 = {k: float(np.median(v)) for k, v in times.items()}
     result = {
@@ -84,9 +86,11 @@ def main(n_q: int = 5, repeats: int = 3, weights: str | None = None, config: str
         "torch": torch.__version__, "threads": torch.get_num_threads(), "weights": ev.weights_id, "n_q": n_q,
         "scene_points": cost["scene_points"], "test_cost": cost, "plan_s": times, "plan_s_p50": p50,
         "evaluations": evals, "ratio_admissible_over_paper": p50["admissible"] / p50["paper"],
+        "phases_last_round": phases,
     }
     say(f"N_q = {n_q}: paper planner {p50['paper']:.2f} s, with scene tests + image seeds {p50['admissible']:.2f} s "
-        f"(x{result['ratio_admissible_over_paper']:.2f}); network evaluations {evals}")
+        f"(x{result['ratio_admissible_over_paper']:.2f}); network evaluations {evals}; phases {phases}")
     if out:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(json.dumps(result, indent=1))
     return result

@@ -143,9 +143,11 @@ def check_admissibility(R: np.ndarray, t: np.ndarray, scene, params: Admissibili
     return out
 
 
-def _in_box(pts: np.ndarray, R: np.ndarray, t: np.ndarray, lo: np.ndarray, hi: np.ndarray, tree
-            ) -> tuple[np.ndarray, np.ndarray]:
-    """(pose, point) index pairs with the point inside box [lo, hi] of the pose's grasp frame.
+def _in_box(pts: np.ndarray, R: np.ndarray, t: np.ndarray, lo: np.ndarray, hi: np.ndarray, tree,
+            closed_hi=(True, True, True)) -> tuple[np.ndarray, np.ndarray]:
+    """(pose, point) index pairs with the point inside box [lo, hi] of the pose's grasp frame
+    (half-open at ``hi`` along the axes where ``closed_hi`` is False, so that the pieces of one
+    box count a point on their shared face once).
 
     One KD-tree join of the poses' box centres with the points (the box's bounding sphere) keeps
     the exact test to the points near each pose: the whole scene per pose costs seconds per
@@ -161,7 +163,9 @@ def _in_box(pts: np.ndarray, R: np.ndarray, t: np.ndarray, lo: np.ndarray, hi: n
     Rp = R.astype(np.float32)[pose]
     d = pts[idx] - t.astype(np.float32)[pose]
     g = d[:, 0, None] * Rp[:, 0, :] + d[:, 1, None] * Rp[:, 1, :] + d[:, 2, None] * Rp[:, 2, :]  # R^T (p - t)
-    inside = np.all((g >= lo.astype(np.float32)) & (g <= hi.astype(np.float32)), axis=1)
+    hi32 = hi.astype(np.float32)
+    upper = np.where(np.asarray(closed_hi), g <= hi32, g < hi32)
+    inside = np.all((g >= lo.astype(np.float32)) & upper, axis=1)
     return pose[inside], idx[inside]
 
 
@@ -170,12 +174,29 @@ def _in_box(pts: np.ndarray, R: np.ndarray, t: np.ndarray, lo: np.ndarray, hi: n
 PIECE = 0.06
 
 
-def _pieces(lo: np.ndarray, hi: np.ndarray, piece: float = PIECE) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Split box [lo, hi] into a grid of sub-boxes at most about ``piece`` long per axis."""
+def _pieces(lo: np.ndarray, hi: np.ndarray, piece: float = PIECE) -> list[tuple[np.ndarray, np.ndarray, tuple]]:
+    """Split box [lo, hi] into a grid of sub-boxes at most about ``piece`` long per axis:
+    (lo, hi, closed_hi) each, closed at ``hi`` only where the piece ends the box."""
     n = np.maximum(1, np.ceil((hi - lo) / piece - 1e-9).astype(int))
     edges = [np.linspace(lo[k], hi[k], n[k] + 1) for k in range(3)]
-    return [(np.array([edges[0][i], edges[1][j], edges[2][k]]), np.array([edges[0][i + 1], edges[1][j + 1], edges[2][k + 1]]))
+    return [(np.array([edges[0][i], edges[1][j], edges[2][k]]),
+             np.array([edges[0][i + 1], edges[1][j + 1], edges[2][k + 1]]),
+             (i == n[0] - 1, j == n[1] - 1, k == n[2] - 1))
             for i in range(n[0]) for j in range(n[1]) for k in range(n[2])]
+
+
+def _disjoint_hand(boxes) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The swept fingers + palm as boxes that do not overlap: behind the palm's front face a
+    finger lies inside the palm's box (its x, y range is within the palm's, and both are swept
+    the same distance), so the fingers are kept only in front of it and each point counts once."""
+    *fingers, (p_lo, p_hi) = [(np.asarray(a, np.float64), np.asarray(b, np.float64)) for a, b in boxes]
+    out = []
+    for f_lo, f_hi in fingers:
+        assert np.all(f_lo[:2] >= p_lo[:2]) and np.all(f_hi[:2] <= p_hi[:2]) and f_lo[2] >= p_lo[2]
+        f_lo = f_lo.copy()
+        f_lo[2] = max(f_lo[2], np.nextafter(np.float32(p_hi[2]), np.float32(1.0)))
+        out.append((f_lo, f_hi))
+    return [*out, (p_lo, p_hi)]
 
 
 def _hand_counts(scene, keep: float | None, R: np.ndarray, t: np.ndarray, boxes) -> np.ndarray:
@@ -185,13 +206,12 @@ def _hand_counts(scene, keep: float | None, R: np.ndarray, t: np.ndarray, boxes)
     coarse, _, tree = scene.cloud(keep, coarse=True)
     if len(coarse) == 0:
         return np.zeros(M, dtype=np.int64)
-    keys = []
-    for lo, hi in boxes:
-        for plo, phi in _pieces(np.asarray(lo, np.float64), np.asarray(hi, np.float64)):
-            pose, idx = _in_box(coarse, R, t, plo, phi, tree)
-            keys.append(pose * len(coarse) + idx)
-    inside = np.unique(np.concatenate(keys))  # a point in two overlapping boxes counts once
-    return np.bincount(inside // len(coarse), minlength=M)
+    n = np.zeros(M, dtype=np.int64)
+    for lo, hi in _disjoint_hand(boxes):
+        for plo, phi, closed in _pieces(lo, hi):
+            pose, _ = _in_box(coarse, R, t, plo, phi, tree, closed)
+            n += np.bincount(pose, minlength=M)
+    return n
 
 
 def _closing_counts(scene, keep: float | None, R: np.ndarray, t: np.ndarray, closing) -> tuple[np.ndarray, np.ndarray]:
@@ -202,10 +222,10 @@ def _closing_counts(scene, keep: float | None, R: np.ndarray, t: np.ndarray, clo
     fine, labels, tree = scene.cloud(keep)
     if len(fine) == 0:
         return close_n, second
-    found = [_in_box(fine, R, t, plo, phi, tree)
-             for plo, phi in _pieces(np.asarray(closing[0], np.float64), np.asarray(closing[1], np.float64))]
-    key = np.unique(np.concatenate([p * len(fine) + i for p, i in found]))  # pieces share their faces
-    pose, idx = key // len(fine), key % len(fine)
+    found = [_in_box(fine, R, t, plo, phi, tree, closed)
+             for plo, phi, closed in _pieces(np.asarray(closing[0], np.float64), np.asarray(closing[1], np.float64))]
+    pose = np.concatenate([p for p, _ in found])
+    idx = np.concatenate([i for _, i in found])
     close_n = np.bincount(pose, minlength=M)
     ids = np.unique(labels[labels >= 0])
     if len(ids) > 1 and len(pose):

@@ -26,7 +26,7 @@ from planners.hand import FINGER_DEPTH, FINGER_WIDTH, MAX_OPENING
 from planners.result import Grasp, PlanResult, grasps_from_arrays
 from planners.seeds import SAMPLERS, Seeds, draw_seeds
 
-__all__ = ["CEMParams", "CEMTrace", "cem_search", "plan_cem", "admissible_seeds", "estimate_widths"]
+__all__ = ["CEMParams", "CEMTrace", "cem_search", "plan_cem", "admissible_seeds", "seed_masks", "estimate_widths"]
 
 #: Floors of the per-dimension spread used to standardise (metres for t, unit-vector components
 #: for r1, r2): when all seeds agree on a coordinate (e.g. exactly top-down r2 before noise) the
@@ -230,6 +230,29 @@ def top_per_crop(order_score: np.ndarray, crop: np.ndarray, K: int, top_k: int |
 SEED_OVERSAMPLE = 4
 
 
+def seed_masks(seeds: Seeds, n: int, masks_of) -> dict[str, np.ndarray]:
+    """The tests of (K, S) seeds, flattened crop-major, run in draw order n columns at a time and
+    only for crops that still lack n admissible seeds: :func:`admissible_seeds` keeps the first n
+    admissible ones, so seeds after them are never kept and need no test (their "ok" is False,
+    their reasons all False). masks_of(R, t, crop) -> {reason: (B,) bool, "ok": (B,) bool}."""
+    K, S = seeds.rotations.shape[:2]
+    out: dict[str, np.ndarray] | None = None
+    for c0 in range(0, S, n):
+        ok = np.zeros((K, S), bool) if out is None else out["ok"].reshape(K, S)
+        need = np.flatnonzero(ok.sum(1) < n)
+        if need.size == 0:
+            break
+        cols = np.arange(c0, min(S, c0 + n))
+        flat = (need[:, None] * S + cols[None, :]).reshape(-1)
+        m = masks_of(seeds.rotations.reshape(-1, 3, 3)[flat], seeds.translations.reshape(-1, 3)[flat],
+                     np.repeat(need, len(cols)))
+        if out is None:
+            out = {r: np.zeros(K * S, bool) for r in m}
+        for r, v in m.items():
+            out[r][flat] = v
+    return out
+
+
 def admissible_seeds(seeds: Seeds, n: int, ok: np.ndarray) -> tuple[Seeds, np.ndarray, np.ndarray]:
     """Keep ``n`` seeds per crop, admissible ones first (in draw order, which is random), the
     rest filled with inadmissible ones so that every crop keeps ``n``. ok: (K, S) bool.
@@ -264,7 +287,8 @@ def plan_cem(
     Candidates failing a test get quality 0 (and are never returned); ``PlanResult.dropped``
     counts them by first failing test. One ``np.random.default_rng(seed)`` drives seeds and CEM:
     same inputs + seed -> same plan. instances: (K,) instance label per crop (-1: unknown).
-    Timings: "sample", "cem_seeds", "cem_iter_<i>", "cem", "select", "total" (seconds).
+    Timings: "sample", "cem_seeds", "cem_iter_<i>", "cem", "select", "total" (seconds), and
+    "admissibility": the share of them spent in the pose tests.
     """
     t_start = time.perf_counter()
     if not isinstance(params, CEMParams):
@@ -282,9 +306,14 @@ def plan_cem(
     crop_points = np.asarray(enc.points, dtype=np.float64) + centers[:, None, :]  # (K, P, 3) world
     r_c = float(ev.crop_radius)
 
+    t_tests = [0.0]
+
     def masks_of(R, t, g):
-        return pose_masks(R, t, g, centers, up=u, max_approach_deg=max_approach_deg, crop_radius=r_c, scene=scene,
-                          params=admissibility)
+        t1 = time.perf_counter()
+        m = pose_masks(R, t, g, centers, up=u, max_approach_deg=max_approach_deg, crop_radius=r_c, scene=scene,
+                       params=admissibility)
+        t_tests[0] += time.perf_counter() - t1
+        return m
 
     t0 = time.perf_counter()
     n_seed = params.seeds_per_crop
@@ -293,12 +322,11 @@ def plan_cem(
                        instances=instances, n=n_seed * (SEED_OVERSAMPLE if scene_tests else 1), up=u,
                        noise_deg=params.seed_noise_deg, rng=rng, clearance=admissibility.clearance)
     S = seeds.rotations.shape[1]
-    seed_masks = masks_of(seeds.rotations.reshape(-1, 3, 3), seeds.translations.reshape(-1, 3),
-                          np.repeat(np.arange(K), S))
-    seeds, n_adm_seeds, kept = admissible_seeds(seeds, n_seed, seed_masks["ok"].reshape(K, S))
+    sm = seed_masks(seeds, n_seed, masks_of)
+    seeds, n_adm_seeds, kept = admissible_seeds(seeds, n_seed, sm["ok"].reshape(K, S))
     # the kept seeds' tests, so that CEM's first round (the seeds) does not run them again
     flat_kept = (kept + S * np.arange(K)[:, None]).reshape(-1)
-    pending = [{r: v[flat_kept] for r, v in seed_masks.items()}]
+    pending = [{r: v[flat_kept] for r, v in sm.items()}]
     t_sample = time.perf_counter() - t0
 
     qs, cs, oks, n_eval = [], [], [], [0]
@@ -349,7 +377,7 @@ def plan_cem(
     if empty:
         reasons.append(f"no admissible grasp found in crop(s) {empty}")
     timings = {"sample": t_sample, **trace.timings, "select": time.perf_counter() - t0,
-               "total": time.perf_counter() - t_start}
+               "admissibility": t_tests[0], "total": time.perf_counter() - t_start}
     info = {"sampler": sampler, "antipodal_pairs": [int(v) for v in seeds.antipodal_pairs],
             "admissible_seeds": [int(v) for v in n_adm_seeds], "admissibility": admissibility.to_dict() if
             scene_tests else None, "plane_source": None if scene is None else scene.plane_source}

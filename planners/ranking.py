@@ -15,7 +15,8 @@ import numpy as np
 
 from model.pose import check_rotations, check_translations
 from planners.admissibility import AdmissibilityParams, count_reasons, pose_masks
-from planners.cem import SEED_OVERSAMPLE, _check_common, _check_seed, admissible_seeds, estimate_widths, top_per_crop
+from planners.cem import (SEED_OVERSAMPLE, _check_common, _check_seed, admissible_seeds, estimate_widths, seed_masks,
+                          top_per_crop)
 from planners.result import PlanResult, grasps_from_arrays
 from planners.seeds import SAMPLERS, draw_seeds
 
@@ -103,7 +104,7 @@ def rank_candidates(
                         instances=instances, n=n_per_crop * (SEED_OVERSAMPLE if scene_tests else 1), up=u,
                         noise_deg=noise_deg, rng=rng, clearance=admissibility.clearance)
         S = sd.rotations.shape[1]
-        ok0 = masks_of(sd.rotations.reshape(-1, 3, 3), sd.translations.reshape(-1, 3), np.repeat(np.arange(K), S))["ok"]
+        ok0 = seed_masks(sd, n_per_crop, masks_of)["ok"]
         sd, n_adm, _ = admissible_seeds(sd, n_per_crop, ok0.reshape(K, S))
         R = sd.rotations.reshape(-1, 3, 3)
         t = sd.translations.reshape(-1, 3)
