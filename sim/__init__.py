@@ -18,7 +18,8 @@ Modules, in data-flow order (each imports only those above it; none imports torc
 Typical use (replay harness)::
 
     scene = build_scene(spec); gripper = Gripper(scene.world)
-    cloud = scene.render()                      # (N,3) world-frame points + per-point object index
+    cloud = scene.render()                      # (N,3) world points in the workspace box, table included;
+                                                # labels = object index, -1 for the table
     result = execute_grasp(scene, gripper, T_world_grasp)
     remove_lifted(scene, result)
 

@@ -1,13 +1,14 @@
 """Scene specs: small, seeded, JSON-serialisable descriptions that re-create a world exactly.
 
-A ``SceneSpec`` stores the *settled* object poses, so rebuilding needs no physics: the replay
-harness and the trainer load the objects at those poses and render (bit for bit the same cloud).
+A ``SceneSpec`` stores the *settled* object poses and the camera, so rebuilding needs no physics:
+the replay harness and the trainer load the objects at those poses and render (bit for bit the
+same cloud: table included, clipped to the camera's workspace box, noise seeded by the spec).
 ``generate_scene`` does the dropping and settling once, with ``seed`` as its only randomness.
 """
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
@@ -19,7 +20,8 @@ __all__ = ["ObjectSpec", "SceneSpec", "Scene", "generate_scene", "build_scene", 
 
 #: objects are dropped over the square |x|, |y| <= 0.15 m (VGN's 0.3 m workspace) ...
 WORKSPACE_HALF = 0.15
-#: ... and removed after settling when they rolled beyond this.
+#: ... and removed after settling when they rolled beyond this (the camera's workspace box,
+#: ``sim.world.WORKSPACE``, spans the same square).
 KEEP_HALF = 0.22
 
 
@@ -64,15 +66,22 @@ class SceneSpec:
     def from_json(cls, s: str) -> "SceneSpec":
         return cls.from_dict(json.loads(s))
 
+    def with_sensor(self, sensor: CameraSpec) -> "SceneSpec":
+        """The same scene and camera pose seen by ``sensor`` (labels do not depend on the camera,
+        so a stored dataset can be re-rendered with another one instead of relabelled)."""
+        return replace(self, camera=self.camera.with_sensor(sensor))
+
 
 @dataclass
 class Scene:
-    """A built world: ``bodies[i]`` is the instance of ``spec.objects[i]``; ``table`` the plane."""
+    """A built world: ``bodies[i]`` is the instance of ``spec.objects[i]``; ``table`` the plane.
+    ``frames``: views rendered so far (the next one's noise draw, when the camera has noise)."""
 
     world: World
     spec: SceneSpec
     table: Body
     bodies: list[Body]
+    frames: int = 0
 
     def instance_of(self, uid: int) -> int:
         """Pybullet body uid -> object index in the spec (-1 for the table or anything else)."""
@@ -82,12 +91,17 @@ class Scene:
         return -1
 
     def render(self, camera: CameraSpec | None = None) -> CameraData:
-        """Point cloud of the objects (table dropped) with ``labels`` = object index in the spec."""
-        data = Camera(self.world, camera or self.spec.camera).render(exclude_uids=(self.table.uid,))
-        uid_to_idx = {b.uid: i for i, b in enumerate(self.bodies)}
-        keep = np.array([u in uid_to_idx for u in data.labels], dtype=bool)
-        data.points, data.labels = data.points[keep], np.array([uid_to_idx[u] for u in data.labels[keep]],
-                                                               dtype=np.int32)
+        """What the camera sees inside its workspace box, table included, with ``labels`` = object
+        index in the spec (-1: the table, or any other body). With depth noise each call is a new
+        frame: the draw is keyed by (scene seed, frame number), so rebuilding the spec and rendering
+        the same number of times reproduces every frame."""
+        key = (self.spec.seed % 2 ** 64, self.frames)  # the noise rng takes integers >= 0
+        data = Camera(self.world, camera or self.spec.camera).render(noise_key=key)
+        self.frames += 1
+        lut = np.full(max([b.uid for b in self.bodies] + [int(data.labels.max(initial=0))]) + 1, -1, np.int32)
+        for i, b in enumerate(self.bodies):
+            lut[b.uid] = i
+        data.labels = lut[data.labels]
         return data
 
 
@@ -117,10 +131,13 @@ def _settle(world: World, bodies: list[Body], max_time: float = 1.5, tol: float 
 
 
 def generate_scene(seed: int, object_ids: list[str], n_objects: int | tuple[int, int] = (1, 12),
-                   object_set: str = "pybullet", world: World | None = None) -> SceneSpec:
+                   object_set: str = "pybullet", world: World | None = None,
+                   sensor: CameraSpec | None = None) -> SceneSpec:
     """Drop ``n_objects`` (an int, or a uniform (lo, hi) range: the paper's 1-12) objects drawn
     from ``object_ids`` into the workspace, let them settle, and return the spec. Objects that
-    rolled out of the workspace are left out of the spec. Deterministic in ``seed``."""
+    rolled out of the workspace are left out of the spec. Deterministic in ``seed``. The camera
+    pose is drawn (paper); ``sensor``'s resolution, range, workspace and noise are used (None:
+    ``CameraSpec()``'s), and do not change any other draw."""
     if not object_ids:
         raise ValueError("object_ids: empty")
     rng = np.random.default_rng(seed)
@@ -158,6 +175,8 @@ def generate_scene(seed: int, object_ids: list[str], n_objects: int | tuple[int,
                 continue
             objs.append(ObjectSpec(oid, float(scale), tuple(float(v) for v in pos), tuple(float(v) for v in quat)))
         camera = CameraSpec.sample(rng)
+        if sensor is not None:
+            camera = camera.with_sensor(sensor)
         return SceneSpec(int(seed), object_set, tuple(objs), camera)
     finally:
         if own:

@@ -2,7 +2,8 @@
 
 Per attempt (CONVENTIONS.md, "Evaluation protocol"; issue 7)::
 
-    render depth -> cloud + instance labels        sim (Scene.render; the table is not in the cloud)
+    render depth -> cloud + instance labels        sim (Scene.render: what the camera sees in its
+                                                   workspace box, table included with label -1)
     POST /encode (points, labels, up, plane)       SDK -> service: one crop per visible object; the
                                                    cell's table plane (z = 0), as a calibrated cell knows it
     POST /plan   (cem | rank, seed)                SDK -> service: best grasp first
@@ -208,14 +209,14 @@ def run_episode(client: GraspClient, spec, cfg: EpisodeConfig, episode_id: str =
                 end = "clear"
                 break
             points, labels = cell.observe()
-            if len(points) == 0:  # objects left but none visible: nothing a camera-driven cell can do
+            if not np.any(labels >= 0):  # objects left but none visible: nothing a camera-driven cell can do
                 end = "nothing_visible"
                 break
             plan_req = _plan_request(cfg.planner, attempt_seed(spec.seed, k))
             enc, pl, enc_s, plan_s = _ask(client, points, labels, plan_req, cfg.plane)
             att: dict[str, Any] = {
                 "index": k, "cloud_sha256": cloud_digest(points, labels), "n_points": int(len(points)),
-                "visible": sorted(int(v) for v in np.unique(labels)),
+                "visible": sorted(int(v) for v in np.unique(labels[labels >= 0])),
                 "encode": {"request": {"up": list(UP), "plane": None if cfg.plane is None else list(cfg.plane),
                                        **({"points": points, "labels": labels}
                                                            if cfg.store_clouds else {})}, "response": enc},

@@ -37,13 +37,17 @@ def plot_attempt(log: dict[str, Any], attempt: int = 0, path: str | Path = "epis
         cloud = (req["points"], req["labels"])
     pts, lab = np.asarray(cloud[0]), np.asarray(cloud[1])
     rng = np.random.default_rng(0)
-    keep = rng.permutation(len(pts))[:6000]
-    pts, lab = pts[keep], lab[keep]
+    # The table (label -1) is most of a cloud: drawn thinned and grey, so the objects stay visible.
+    obj, bg = np.flatnonzero(lab >= 0), np.flatnonzero(lab < 0)
+    keep_obj, keep_bg = rng.permutation(obj)[:6000], rng.permutation(bg)[:1500]
+    table = pts[keep_bg]
+    pts, lab = pts[keep_obj], lab[keep_obj]
     centers = np.array([c["center"] for c in att["encode"]["response"]["crops"]]).reshape(-1, 3)
     fig = plt.figure(figsize=(10, 4.8))
     ax3 = fig.add_subplot(1, 2, 1, projection="3d")
     ax2 = fig.add_subplot(1, 2, 2)
     for ax, dims in ((ax3, (0, 1, 2)), (ax2, (0, 1))):
+        ax.scatter(*[table[:, i] for i in dims], c="0.8", s=1.0, linewidths=0)
         ax.scatter(*[pts[:, i] for i in dims], c=lab, cmap="tab10", s=1.5, vmin=0, vmax=9, linewidths=0)
         if len(centers):
             ax.scatter(*[centers[:, i] for i in dims], c="k", marker="x", s=30)
@@ -53,7 +57,8 @@ def plot_attempt(log: dict[str, Any], attempt: int = 0, path: str | Path = "epis
                 ax.plot(*[seg[:, i] for i in dims], color=colour, lw=2.5)
     # Limits over the cloud and the hand, equal on every axis: a grasp drawn with squashed axes
     # looks tilted when it is not.
-    ext = np.vstack([pts, *(gripper_lines(att["grasp"]) if att.get("grasp") is not None else [])])
+    hand = gripper_lines(att["grasp"]) if att.get("grasp") is not None else []
+    ext = np.vstack([pts if len(pts) else table, *hand])
     lo, hi = ext.min(0), ext.max(0)
     mid, span = (lo + hi) / 2, max(float((hi - lo).max()), 0.1) / 2 + 0.01
     ax3.set(xlim=(mid[0] - span, mid[0] + span), ylim=(mid[1] - span, mid[1] + span), zlim=(0, 2 * span),

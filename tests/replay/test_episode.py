@@ -54,7 +54,9 @@ def test_cluttered_episode_end_to_end(episode):
         # The logged request is the rendered cloud, with instance labels = spec object indices.
         assert req["points"].dtype == np.float32 and req["points"].shape == (a["n_points"], 3)
         assert cloud_digest(req["points"], req["labels"]) == a["cloud_sha256"]
-        assert set(np.unique(req["labels"])) <= set(range(log["initial_objects"]))
+        # -1: the table, which the camera sees around the objects
+        assert set(np.unique(req["labels"])) <= set(range(-1, log["initial_objects"]))
+        assert (req["labels"] == -1).sum() > 1000 and np.abs(req["points"][req["labels"] == -1, 2]).max() < 1e-4
         assert a["encode"]["response"]["crop_source"] == "labels"
         assert req["plane"] == [0.0, 0.0, 1.0, 0.0]  # the cell's table, sent with the cloud
         assert a["plan"]["response"]["plane_source"] == "given"

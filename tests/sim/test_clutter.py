@@ -18,7 +18,9 @@ def test_lifted_box_is_removed_from_world_and_cloud(box_scene):
     assert remove_lifted(scene, res) == [0]
     assert remaining(scene) == []
     gripper.reset(top_down(0.5))
-    assert len(scene.render().points) == 0
+    after = scene.render()
+    # the camera still sees the table (label -1), and nothing else
+    assert len(after.points) > 0 and np.all(after.labels == -1)
 
 
 def test_cluttered_scene_has_test_objects_inside_workspace():
@@ -31,6 +33,6 @@ def test_cluttered_scene_has_test_objects_inside_workspace():
         assert remove_out_of_workspace(scene) == []
         assert remaining(scene) == list(range(len(spec.objects)))
         labels = np.unique(scene.render().labels)
-        assert len(labels) >= 1
+        assert len(labels[labels >= 0]) >= 1
     finally:
         scene.world.close()

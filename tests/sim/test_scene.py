@@ -41,8 +41,8 @@ def test_spec_recreates_same_point_cloud_bit_for_bit(spec):
     assert c1.points.dtype == np.float32
     assert c1.points.tobytes() == c2.points.tobytes()
     assert np.array_equal(c1.labels, c2.labels)
-    # labels are object indices of the spec, and every object that is visible got points
-    assert set(np.unique(c1.labels)) <= set(range(len(spec.objects)))
+    # labels are object indices of the spec, or -1 for the table
+    assert set(np.unique(c1.labels)) <= set(range(-1, len(spec.objects)))
 
 
 def test_cloud_lies_on_objects_in_world_frame(spec):

@@ -39,7 +39,7 @@ def make_toy_dataset(out, cache, seeds=(11, 12), split="train") -> dict:
         rng = np.random.default_rng(seed)
         cols = {n: [] for n in ("scene", "instance", "position", "quaternion", "successes", "trials", "collision",
                                 "sampler")}
-        for inst in np.unique(lab):
+        for inst in np.unique(lab[lab >= 0]):  # -1 is the table
             cen = pts[lab == inst].astype(np.float64).mean(0)
             n = GRASPS_PER_OBJECT
             t = cen + np.c_[rng.uniform(-0.04, 0.04, (n, 2)), rng.uniform(-0.025, 0.015, n)]

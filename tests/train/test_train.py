@@ -27,7 +27,10 @@ def _loss(net, cfg, src) -> float:
     return float(grasp_loss(torch.from_numpy(p["logits"]), torch.from_numpy(p["q_gt"]), torch.from_numpy(p["c_gt"]))[0])
 
 
-@pytest.mark.parametrize("name, epochs", [("equigqnet", 6), ("early_fusion_c", 4), ("pointnetgpd", 6),
+# PointNetGPD sees only the crop points in its closing region; since the clouds hold the table
+# (issue 12), 64 crop points leave few object points there, and on this toy set it needs ~10
+# epochs to drop the loss by 20 % (measured: x0.98 after 6, x0.52 after 10, x0.39 after 12).
+@pytest.mark.parametrize("name, epochs", [("equigqnet", 6), ("early_fusion_c", 4), ("pointnetgpd", 12),
                                           ("graspgen", 6)])
 def test_tiny_training_run_reduces_the_loss(toy_data, cache_dir, tmp_path, name, epochs):
     cfg = get_config(name, n_points=N_POINTS)
