@@ -115,9 +115,10 @@ def _sha256(path: Path) -> str:
 
 
 # -- one shard ---------------------------------------------------------------------------------
-def generate_shard(cfg: GenerationConfig, shard: int, out: str) -> dict:
+def generate_shard(cfg: GenerationConfig, shard: int, out: str, camera: dict | None = None) -> dict:
     """Generate scenes [shard*S, (shard+1)*S) ∩ [0, n_scenes) and write ``shard_{shard:05d}.npz``.
-    Runs in a worker process; returns the manifest entry."""
+    ``camera``: the sensor (``CameraSpec.sensor_dict``) every scene is seen with (None: the default
+    camera). Runs in a worker process; returns the manifest entry."""
     from sim.grasps import sample_object_grasps
     from sim.gripper import Gripper
     from sim.objects import load_object_set
@@ -126,6 +127,7 @@ def generate_shard(cfg: GenerationConfig, shard: int, out: str) -> dict:
     from sim.world import World
 
     t0, cpu0 = time.time(), time.process_time()
+    sensor = _sensor(camera)
     oset = load_object_set(cfg.object_set)
     ids = oset.usable_ids(cfg.split)
     first = shard * cfg.scenes_per_shard
@@ -136,7 +138,7 @@ def generate_shard(cfg: GenerationConfig, shard: int, out: str) -> dict:
     try:
         for si in scenes:
             seed = scene_seed(cfg.seed, cfg.split, si)
-            spec = generate_scene(seed, ids, cfg.n_objects, cfg.object_set, world=world)
+            spec = generate_scene(seed, ids, cfg.n_objects, cfg.object_set, world=world, sensor=sensor)
             specs.append(spec.to_json())
             scene = build_scene(spec, world, oset)
             gripper = Gripper(world)
@@ -162,9 +164,37 @@ def generate_shard(cfg: GenerationConfig, shard: int, out: str) -> dict:
                                                  else (-1,)) for k, (v, dt) in
               ((k, (cols[k], _ARRAYS[k])) for k in _ARRAYS)}
     meta = {"format": FORMAT, "shard": shard, "first_scene": first, "n_scenes": len(scenes),
-            "config": cfg.identity(), "code": code_version(), "seconds": time.time() - t0,
-            "cpu_seconds": time.process_time() - cpu0}
+            "config": cfg.identity(), "code": code_version(), "camera": sensor.sensor_dict(),
+            "seconds": time.time() - t0, "cpu_seconds": time.process_time() - cpu0}
     return write_shard(out, shard, specs, arrays, meta)
+
+
+def _sensor(camera: dict | None):
+    """A sensor dict (``CameraSpec.sensor_dict``) -> a ``CameraSpec`` with that sensor."""
+    from sim.world import CameraSpec
+
+    return CameraSpec() if camera is None else CameraSpec.from_dict({**CameraSpec().to_dict(), **camera})
+
+
+def _folder_camera(out: Path, man: dict) -> dict | None:
+    """The sensor a folder's scenes were rendered with: the manifest's record, else (folders from
+    before it was recorded) the first stored spec's; None for a new or unreadable folder."""
+    if man.get("camera") is not None:
+        return man["camera"]
+    for e in man["shards"].values():
+        try:
+            with np.load(out / e["file"], allow_pickle=False) as z:
+                cam = json.loads(str(z["specs"][0]))["camera"]
+            return _sensor_of(cam)
+        except Exception:  # a damaged or empty shard: let the generator's own checks report it
+            continue
+    return None
+
+
+def _sensor_of(camera_dict: dict) -> dict:
+    from sim.world import CameraSpec
+
+    return CameraSpec.from_dict(camera_dict).sensor_dict()
 
 
 def write_shard(out: str | os.PathLike, shard: int, specs: list[str], arrays: dict, meta: dict) -> dict:
@@ -281,14 +311,17 @@ def load_dataset(out: str | os.PathLike, check: bool = True) -> dict:
     return data
 
 
-def render_scene(spec, world=None):
+def render_scene(spec, world=None, sensor=None):
     """Re-render the cloud of a stored scene: ``spec`` is a ``SceneSpec`` or its JSON (as in
     ``load_dataset(...)["specs"][i]``). Returns ``sim.world.CameraData`` whose ``labels`` are the
-    ``instance`` values of the grasps. Pass a ``World`` to reuse one physics client."""
+    ``instance`` values of the grasps (-1: the table). Pass a ``World`` to reuse one physics
+    client; ``sensor`` (a ``CameraSpec``) to see the scene with another camera from the stored pose."""
     from sim.scene import SceneSpec, build_scene
 
     if isinstance(spec, str):
         spec = SceneSpec.from_json(spec)
+    if sensor is not None:
+        spec = spec.with_sensor(sensor)
     return build_scene(spec, world).render()
 
 
@@ -314,6 +347,13 @@ def generate(cfg: GenerationConfig, out: str | os.PathLike, workers: int | None 
     if man["config"] != cfg.identity():
         raise ValueError(f"cfg: {out} was generated with {man['config']}, not {cfg.identity()}; use another folder")
     man["n_scenes_requested"] = max(cfg.n_scenes, man.get("n_scenes_requested", 0))
+    # A folder is seen by one camera: a resumed folder keeps the one its scenes were rendered
+    # with, even when the code's default has changed since (re-render with SceneSpec.with_sensor).
+    camera = _folder_camera(out, man) or _sensor(None).sensor_dict()
+    if camera != _sensor(None).sensor_dict():
+        log.warning("%s: resuming with the folder's camera %s, not the default %s", out, camera,
+                    _sensor(None).sensor_dict())
+    man["camera"] = camera
     n_shards = -(-cfg.n_scenes // cfg.scenes_per_shard)
     todo = []
     for k in range(n_shards):
@@ -339,7 +379,7 @@ def generate(cfg: GenerationConfig, out: str | os.PathLike, workers: int | None 
     t0, new_grasps = time.time(), 0
     if todo:
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-            pending = {pool.submit(generate_shard, cfg, k, str(out)) for k in todo[:workers * 2]}
+            pending = {pool.submit(generate_shard, cfg, k, str(out), camera) for k in todo[:workers * 2]}
             queue = todo[workers * 2:]
             while pending:
                 finished, pending = wait(pending, return_when=FIRST_COMPLETED)
@@ -352,7 +392,7 @@ def generate(cfg: GenerationConfig, out: str | os.PathLike, workers: int | None 
                     gps = new_grasps / max(time.time() - t0, 1e-9)
                     bar.set_postfix(grasps=man["totals"]["n_grasps"], gps=f"{gps:.1f}")
                     if queue:
-                        pending.add(pool.submit(generate_shard, cfg, queue.pop(0), str(out)))
+                        pending.add(pool.submit(generate_shard, cfg, queue.pop(0), str(out), camera))
     bar.close()
     return man
 
@@ -383,7 +423,7 @@ def stats(out: str | os.PathLike) -> dict:
         "per_sampler": per,
         "grasps_per_cpu_second": man["totals"]["grasps_per_cpu_second"],
         "cpu_seconds": man["totals"]["cpu_seconds"],
-        "config": man["config"], "code": man["code"],
+        "config": man["config"], "code": man["code"], "camera": _folder_camera(Path(out), man),
         "label_agreement": man.get("label_agreement") or _agreement_near(Path(out)),
     }
 
@@ -415,6 +455,11 @@ def format_stats(s: dict) -> str:
     for i, n in enumerate(c):
         lines.append(f"    [{e[i]:.1f}, {e[i + 1]:.1f}{']' if i == len(c) - 1 else ')'} {n:>7}  {'#' * int(40 * n / top)}")
     lines.append(f"  throughput: {s['grasps_per_cpu_second']} grasps per CPU-second ({s['cpu_seconds']} CPU-s)")
+    cam = s.get("camera")
+    if cam:
+        box = cam.get("workspace")
+        lines.append(f"  camera: {cam['width']}x{cam['height']}, {cam['fov_deg']} deg vertical FOV, workspace "
+                     f"{'none' if box is None else box}, noise {cam.get('noise') or 'off'}")
     agr = s.get("label_agreement")
     if agr:
         lines.append(f"  label agreement with the full 25-trial protocol ({agr['rules'][0]['n_grasps']} held-out "

@@ -44,12 +44,26 @@ def _cache_key(spec_json: str) -> str:
 
     h = hashlib.sha256(spec_json.encode())
     h.update(code_version()["label_code_sha256"].encode())
+    # The back-projection lives outside sim/ (the service shares it) but decides the cloud too.
+    h.update((Path(__file__).resolve().parent.parent / "planners" / "camera.py").read_bytes())
     return h.hexdigest()[:20]
 
 
-def scene_cloud(spec_json: str, cache_dir: str | os.PathLike | None = DEFAULT_CACHE, world=None) -> tuple[np.ndarray, np.ndarray]:
-    """(points (N, 3) float32 world frame, labels (N,) int32 object index) of a stored scene,
-    rendered once and then read from ``cache_dir/clouds`` (None: no cache)."""
+def _with_sensor(spec_json: str, sensor) -> str:
+    if sensor is None:
+        return spec_json
+    from sim.scene import SceneSpec
+
+    return SceneSpec.from_json(spec_json).with_sensor(sensor).to_json()
+
+
+def scene_cloud(spec_json: str, cache_dir: str | os.PathLike | None = DEFAULT_CACHE, world=None,
+                sensor=None) -> tuple[np.ndarray, np.ndarray]:
+    """(points (N, 3) float32 world frame, labels (N,) int32 object index, -1 for the table) of a
+    stored scene, rendered once and then read from ``cache_dir/clouds`` (None: no cache).
+    ``sensor``: a ``sim.world.CameraSpec`` to see the stored scene with instead of its own camera
+    (same pose; e.g. data v1's 320x240 specs through the current camera)."""
+    spec_json = _with_sensor(spec_json, sensor)
     path = None
     if cache_dir is not None:
         path = Path(cache_dir) / "clouds" / f"{_cache_key(spec_json)}.npz"
@@ -86,12 +100,14 @@ class GraspTrainSet:
     ``augment=False`` (validation): centroid crops, one group per object (up to
     ``grasps_per_crop``), fixed order -- every epoch's batches are identical.
     ``max_grasps`` keeps a seeded random subset of objects until that many grasps (budgeted runs).
+    ``sensor`` (a ``sim.world.CameraSpec``): re-render every stored scene with this camera from its
+    stored pose (None: each spec's own camera).
     """
 
     def __init__(self, data_dir: str | os.PathLike, n_points: int = 1024, crop_radius: float = 0.1, *,
                  grasps_per_crop: int = 32, crops_per_batch: int = 8, augment: bool = True, seed: int = 0,
                  center_noise: float = 0.02, translation_sigma: float = 0.005, max_grasps: int | None = None,
-                 cache_dir: str | os.PathLike | None = DEFAULT_CACHE, progress: bool = False) -> None:
+                 cache_dir: str | os.PathLike | None = DEFAULT_CACHE, progress: bool = False, sensor=None) -> None:
         from sim.dataset import load_dataset
 
         if grasps_per_crop < 1 or crops_per_batch < 1:
@@ -100,6 +116,7 @@ class GraspTrainSet:
         self.n_points, self.crop_radius = n_points, crop_radius
         self.grasps_per_crop, self.crops_per_batch = grasps_per_crop, crops_per_batch
         self.augment, self.seed = augment, seed
+        self.sensor = sensor
         self.center_noise, self.translation_sigma = center_noise, translation_sigma
         d = load_dataset(self.data_dir)
         self.manifest = d["manifest"]
@@ -124,10 +141,10 @@ class GraspTrainSet:
             it = tqdm(scenes, desc=f"clouds {self.data_dir.name}", unit="scene", leave=False)
         try:
             for s in it:
-                key = Path(cache_dir or ".") / "clouds" / f"{_cache_key(self.specs[s])}.npz"
+                key = Path(cache_dir or ".") / "clouds" / f"{_cache_key(_with_sensor(self.specs[s], sensor))}.npz"
                 if world is None and (cache_dir is None or not key.exists()):
                     world = World()
-                pts, lab = scene_cloud(self.specs[s], cache_dir, world)
+                pts, lab = scene_cloud(self.specs[s], cache_dir, world, sensor)
                 self.clouds[s] = (pts, lab)
                 rows = np.flatnonzero(self.scene_of == s)
                 for inst in np.unique(self.instance_of[rows]).tolist():
@@ -217,7 +234,8 @@ class GraspTrainSet:
                 if self.objects else None,
                 "n_points": self.n_points, "crop_radius": self.crop_radius, "grasps_per_crop": self.grasps_per_crop,
                 "crops_per_batch": self.crops_per_batch, "augment": self.augment, "seed": self.seed,
-                "center_noise": self.center_noise, "translation_sigma": self.translation_sigma}
+                "center_noise": self.center_noise, "translation_sigma": self.translation_sigma,
+                "sensor": None if self.sensor is None else self.sensor.sensor_dict()}
 
     # -- helpers for evaluation ------------------------------------------------------------------------
     def object_cloud(self, oi: int) -> tuple[np.ndarray, np.ndarray]:

@@ -171,3 +171,37 @@ def test_plot_scene_draws_every_grasp(tiny, tmp_path):
     assert (tmp_path / "s.png").stat().st_size > 10_000
     with pytest.raises(ValueError, match="scene"):
         plot_scene(d, 99, str(tmp_path / "x.png"))
+
+
+def test_new_folder_records_its_camera(tiny):
+    from sim.world import CameraSpec
+
+    man = json.loads((tiny / "manifest.json").read_text())
+    assert man["camera"] == CameraSpec().sensor_dict()
+    spec = json.loads(load_dataset(tiny)["specs"][0])
+    assert CameraSpec.from_dict(spec["camera"]).sensor_dict() == man["camera"]
+    with np.load(tiny / "shard_00000.npz") as z:
+        assert json.loads(str(z["meta"]))["camera"] == man["camera"]
+
+
+def test_resumed_folder_keeps_the_camera_its_scenes_were_rendered_with(tmp_path):
+    """A data-v1 folder (320x240 specs, no camera in the manifest) resumed with this code: the new
+    scenes are seen by the folder's camera, so the folder never mixes two sensors."""
+    from sim.scene import SceneSpec
+
+    v1 = {"distance": 1.0, "tilt": 0.3, "azimuth": 0.0, "target": [0.0, 0.0, 0.0], "width": 320, "height": 240,
+          "fov_deg": 45.0, "near": 0.1, "far": 2.0}
+    spec = json.dumps({"seed": 1, "object_set": "pybullet", "objects": [], "camera": v1})
+    arrays = {"scene": [], "instance": [], "position": np.zeros((0, 3)), "quaternion": np.zeros((0, 4)),
+              "successes": [], "trials": [], "collision": [], "sampler": []}
+    cfg = GenerationConfig(n_scenes=1, **TINY)
+    meta = {"format": "equigq-grasps/1", "shard": 0, "first_scene": 0, "n_scenes": 1, "config": cfg.identity(),
+            "code": code_version(), "seconds": 1.0, "cpu_seconds": 1.0}
+    entry = write_shard(tmp_path, 0, [spec], arrays, meta)
+    _write_manifest(tmp_path, {"format": "equigq-grasps/1", "config": cfg.identity(), "code": code_version(),
+                               "shards": {"shard_00000": entry}})
+    man = generate(GenerationConfig(n_scenes=2, **TINY), tmp_path, workers=1, progress=False)
+    assert (man["camera"]["width"], man["camera"]["height"], man["camera"]["fov_deg"]) == (320, 240, 45.0)
+    new = SceneSpec.from_json(load_dataset(tmp_path)["specs"][1]).camera
+    assert new.sensor_dict() == man["camera"]
+    assert stats(tmp_path)["camera"] == man["camera"]

@@ -64,3 +64,17 @@ def test_clouds_are_cached_and_identical_to_a_fresh_render(toy_data, cache_dir):
     assert d["n_grasps"] == src.n_grasps == len(src.q) and d["dropped_occluded"] == 0
     sub = _src(toy_data, cache_dir, max_grasps=60)
     assert 60 <= sub.n_grasps < src.n_grasps
+
+
+def test_stored_scenes_can_be_seen_with_another_camera(toy_data, cache_dir):
+    from sim.world import CameraSpec
+
+    src = _src(toy_data, cache_dir)
+    s = next(iter(src.clouds))
+    low = CameraSpec(width=320, height=240)
+    pts, lab = scene_cloud(src.specs[s], cache_dir, sensor=low)
+    assert 0 < len(pts) < 0.3 * len(src.clouds[s][0])  # a quarter of the pixels, same pose and box
+    assert set(np.unique(lab)) <= set(np.unique(src.clouds[s][1]))
+    other = _src(toy_data, cache_dir, sensor=low)
+    assert other.describe()["sensor"] == low.sensor_dict()
+    np.testing.assert_array_equal(other.clouds[s][0], pts)
