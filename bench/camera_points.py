@@ -5,7 +5,8 @@ instance at its labelled centroid, r_c = 0.1 m. Per crop: object points (labels 
 and any neighbour inside r_c), the instance's own points, all points (table included); per cloud
 its size and the share of table points more than 5 mm above the table.
 
-Run: ``python -m bench.camera_points [--noise]`` (``--noise``: the default ``DepthNoise`` on).
+Run: ``python -m bench.camera_points [--noise] [--object-set household]`` (``--noise``: the default
+``DepthNoise`` on; val objects of that set).
 The data-v1 figures come from the same script at the commit before the v2 camera (no ``--noise``).
 """
 from __future__ import annotations
@@ -17,21 +18,22 @@ import sys
 import numpy as np
 
 
-def main(noise: bool = False, seeds=range(1000, 1010), radius: float = 0.1) -> dict:
+def main(noise: bool = False, seeds=range(1000, 1010), radius: float = 0.1, object_set: str = "pybullet") -> dict:
     from sim.objects import load_object_set
     from sim.scene import build_scene, generate_scene
     from sim.world import World
 
-    ids = load_object_set().usable_ids("val")
+    objs = load_object_set(object_set)
+    ids = objs.usable_ids("val")
     objects, own, crop, high, clouds, table_n, table_high = [], [], [], [], [], 0, 0
     with World() as w:
         for seed in seeds:
-            spec = generate_scene(seed, ids, world=w)
+            spec = generate_scene(seed, ids, world=w, object_set=object_set)
             if noise:
                 from sim.world import DepthNoise
 
                 spec = dataclasses.replace(spec, camera=dataclasses.replace(spec.camera, noise=DepthNoise()))
-            data = build_scene(spec, w).render()
+            data = build_scene(spec, w, object_set=objs).render()
             P, L = data.points.astype(np.float64), data.labels
             clouds.append(len(P))
             tab = L < 0
@@ -50,7 +52,7 @@ def main(noise: bool = False, seeds=range(1000, 1010), radius: float = 0.1) -> d
     def q(x):
         return {"median": float(np.median(x)), "p10": float(np.percentile(x, 10))}
 
-    return {"noise": noise, "n_scenes": len(clouds), "n_crops": len(objects), "object_points_per_crop": q(objects),
+    return {"object_set": object_set, "noise": noise, "n_scenes": len(clouds), "n_crops": len(objects), "object_points_per_crop": q(objects),
             "own_instance_points": q(own), "all_points_per_crop": q(crop),
             "cloud_points": {"min": int(min(clouds)), "median": float(np.median(clouds)), "max": int(max(clouds))},
             "table_points_above_5mm": {"share": table_high / table_n if table_n else None,
@@ -58,4 +60,6 @@ def main(noise: bool = False, seeds=range(1000, 1010), radius: float = 0.1) -> d
 
 
 if __name__ == "__main__":
-    print(json.dumps(main(noise="--noise" in sys.argv[1:]), indent=1))
+    args = sys.argv[1:]
+    oset = args[args.index("--object-set") + 1] if "--object-set" in args else "pybullet"
+    print(json.dumps(main(noise="--noise" in args, object_set=oset), indent=1))
