@@ -13,6 +13,8 @@ more CPU than scoring a small batch) and any loss of precision.
 """
 from __future__ import annotations
 
+import math
+
 from typing import Any
 
 import numpy as np
@@ -94,20 +96,29 @@ def _decode_nd(field: str, m: dict) -> np.ndarray:
     data = m["data"]
     if not isinstance(data, (bytes, bytearray)):
         raise WireError(field, "ndarray data must be msgpack bin")
-    expect = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+    # Python ints: a shape whose product overflows int64 must not wrap round to a "matching" size
+    expect = math.prod(shape) * np.dtype(dtype).itemsize
     if len(data) != expect:
         raise WireError(field, f"ndarray data holds {len(data)} bytes, shape {shape} x {m['dtype']} needs {expect}")
     return np.frombuffer(data, dtype=np.dtype(m["dtype"])).reshape(shape)
 
 
-def decode_arrays(obj: Any, field: str = "") -> Any:
+#: Deepest nesting a body may have. The deepest legitimate field (poses: M x 4 x 4 lists inside the
+#: top-level map) is 4 levels; 64 leaves room for any client while staying far from Python's
+#: recursion limit, which a hostile body would otherwise hit (RecursionError, a 500).
+MAX_DEPTH = 64
+
+
+def decode_arrays(obj: Any, field: str = "", depth: int = 0) -> Any:
     """Replace every ndarray map inside ``obj`` by a numpy array (path-aware error messages)."""
+    if depth > MAX_DEPTH:
+        raise WireError(field or "body", f"nested deeper than {MAX_DEPTH} levels")
     if isinstance(obj, dict):
         if obj.keys() == _ND_KEYS:
             return _decode_nd(field, obj)
-        return {k: decode_arrays(v, f"{field}.{k}" if field else str(k)) for k, v in obj.items()}
+        return {k: decode_arrays(v, f"{field}.{k}" if field else str(k), depth + 1) for k, v in obj.items()}
     if isinstance(obj, list):
-        return [decode_arrays(v, f"{field}[{i}]") for i, v in enumerate(obj)]
+        return [decode_arrays(v, f"{field}[{i}]", depth + 1) for i, v in enumerate(obj)]
     return obj
 
 

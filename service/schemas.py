@@ -34,6 +34,9 @@ def _as_float_array(v: Any, field: str) -> np.ndarray:
         return v.astype(np.float64, copy=False)
     try:
         return np.asarray(v, dtype=np.float64)
+    except OverflowError:
+        # a JSON integer beyond float range (e.g. 1 followed by 400 zeros)
+        raise ValueError(f"{field}: a number is too large for a float (|x| > 1.8e308)") from None
     except (ValueError, TypeError) as e:
         raise ValueError(f"{field}: expected a rectangular array of numbers ({e})") from None
 

@@ -67,6 +67,10 @@ def _validate(model: type[M], raw: bytes, content_type: str, settings: Settings)
         return model.model_validate(obj, context={"settings": settings})
     except ValidationError as e:
         raise validation_to_invalid(list(e.errors())) from None
+    except (OverflowError, RecursionError, MemoryError) as e:
+        # the last line of defence for malformed numbers, shapes or nesting that a field validator
+        # did not name: the client's mistake (422), never a 500 that also drops the connection
+        raise InvalidInput(f"body: cannot be read as numbers ({type(e).__name__}: {e})", field="body") from None
 
 
 async def parse_body(request: Request, model: type[M], settings: Settings) -> M:
