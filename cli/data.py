@@ -17,13 +17,16 @@ def generate(
     scenes: Annotated[int, typer.Option(help="total scenes wanted in the folder")] = 100,
     scenes_per_shard: Annotated[int, typer.Option(help="scenes per shard (a kill loses at most one per worker)")] = 2,
     seed: Annotated[int, typer.Option(help="base seed; scene i uses a seed derived from (seed, split, i)")] = 0,
-    object_set: Annotated[str, typer.Option(help="'pybullet' or a folder of .obj/.stl meshes")] = "pybullet",
+    object_set: Annotated[str, typer.Option(help="'pybullet', 'household', 'mixed' (both, the v2 data) or a folder "
+                                                  "of .urdf/.obj/.stl objects")] = "pybullet",
     grasps_per_object: Annotated[int, typer.Option(help="candidates per object instance (paper: 100)")] = 100,
     trials: Annotated[int, typer.Option(help="physics trials per collision-free grasp (paper: 25)")] = 25,
     early_stop: Annotated[int, typer.Option(help="stop after k unanimous trials (0 = full protocol)")] = 0,
     min_objects: Annotated[int, typer.Option(help="fewest objects per scene (paper: 1)")] = 1,
     max_objects: Annotated[int, typer.Option(help="most objects per scene (paper: 12)")] = 12,
     workers: Annotated[int, typer.Option(help="worker processes (0 = all cores)")] = 0,
+    mix: Annotated[str, typer.Option(help="sampler mix: 'paper' (50/25/25) or 'v2' (+30 % near-miss and CEM-shaped "
+                                          "grasps, data/README.md)")] = "paper",
 ) -> None:
     """Generate labelled grasps into shards; rerun the same command to resume."""
     import logging
@@ -34,7 +37,7 @@ def generate(
     try:
         cfg = GenerationConfig(split=split, n_scenes=scenes, scenes_per_shard=scenes_per_shard, seed=seed,
                                object_set=object_set, grasps_per_object=grasps_per_object,
-                               n_objects=(min_objects, max_objects), n_trials=trials, early_stop=early_stop)
+                               n_objects=(min_objects, max_objects), n_trials=trials, early_stop=early_stop, mix=mix)
         gen(cfg, out, workers=workers or None)
     except ValueError as e:
         raise typer.BadParameter(str(e)) from e
@@ -46,7 +49,8 @@ def stats_cmd(
     folder: Annotated[Path, typer.Argument(help="dataset folder")],
     as_json: Annotated[bool, typer.Option("--json", help="machine-readable output")] = False,
 ) -> None:
-    """Counts, positive rate at 0.5, robustness histogram, collision rate, throughput."""
+    """Counts, positive rate at 0.5, robustness histogram, collision rate, throughput; per sampler
+    code its share (and the mix's), collision and positive rate."""
     from sim.dataset import format_stats, stats
 
     try:

@@ -7,7 +7,8 @@ Modules, in data-flow order (each imports only those above it; none imports torc
 ``gripper``         ``Gripper(world)``: floating Panda hand, TCP frame of CONVENTIONS.md
 ``objects``         object sets (pybullet_data, mesh folders + V-HACD), fixed splits, scaling rule
 ``scene``           ``SceneSpec`` (JSON, re-creates the world exactly), ``generate_scene``, ``build_scene``
-``grasps``          antipodal / approach samplers, the paper's 50/25/25 mixture
+``grasps``          antipodal / approach samplers, near-miss and CEM-shaped kinds, the mixes
+                    (``MIXES``: the paper's 50/25/25, data v2's); CEM-shaped uses ``planners``
 ``trial``           ``execute_grasp``, ``run_trial``, ``label_grasp`` (robustness + collision label)
 ``clutter``         helpers for the replay harness: isolated / cluttered scenes, remove lifted objects
 ``dataset``         sharded, resumable generation; ``load_dataset``, ``verify``, ``stats``, ``render_scene``

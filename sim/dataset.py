@@ -15,13 +15,19 @@ enough to re-render the cloud) and per grasp:
     successes   (N,) uint8    successful trials
     trials      (N,) uint8    trials run (0 for a colliding grasp)
     collision   (N,) uint8    1 when the open hand at the grasp intersects the scene
-    sampler     (N,) uint8    ``sim.grasps.Sampler`` code
+    sampler     (N,) uint8    ``sim.grasps.Sampler`` code (0-2 the paper's samplers, 3-8 data v2's
+                              near-miss and CEM-shaped kinds)
 
 robustness = successes / trials (0 when trials == 0). Scene ``i`` of a split is generated from
 seed ``scene_seed(base_seed, split, i)`` and shard ``k`` always holds the same scenes, so a run
 that is killed and restarted regenerates only unfinished shards and never duplicates one: the
 worker writes ``shard_k.npz`` atomically (temp file + rename) and the manifest is rewritten
 atomically after every shard, so a kill loses at most the shards in flight.
+
+The sampler mix (``GenerationConfig.mix``, ``sim.grasps.MIXES``) is part of a folder's identity:
+its name is in the config of the manifest and of every shard's ``meta``, with its shares under
+``mix``. A folder from before the mix was a setting has no ``mix`` in its config and reads as
+``"paper"``, the only mix there was.
 """
 from __future__ import annotations
 
@@ -62,17 +68,32 @@ class GenerationConfig:
     n_objects: tuple[int, int] = (1, 12)  # paper
     n_trials: int = 25  # paper
     early_stop: int = 0  # 0 = full protocol; k > 0: stop after k unanimous trials (measured, README)
+    mix: str = "paper"  # sim.grasps.MIXES: "paper" 50/25/25, "v2" with near-miss and CEM-shaped grasps
 
     def __post_init__(self):
-        from sim.objects import SPLITS
+        from sim.grasps import MIXES
+        from sim.objects import SET_NAMES, SPLITS
 
         if self.split not in SPLITS:
             raise ValueError(f"split: expected one of {SPLITS}, got {self.split!r}")
+        for name in ("n_scenes", "scenes_per_shard", "grasps_per_object", "n_trials", "early_stop", "seed"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise ValueError(f"{name}: expected an integer, got {v!r}")
         for name in ("n_scenes", "scenes_per_shard", "grasps_per_object", "n_trials"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        if self.seed < 0:
+            raise ValueError(f"seed: expected >= 0, got {self.seed}")
         if not (0 <= self.early_stop <= self.n_trials):
             raise ValueError(f"early_stop: expected 0..n_trials, got {self.early_stop}")
+        lo_hi = tuple(self.n_objects)
+        if len(lo_hi) != 2 or not all(isinstance(v, (int, np.integer)) for v in lo_hi) or not 1 <= lo_hi[0] <= lo_hi[1]:
+            raise ValueError(f"n_objects: expected (lo, hi) integers with 1 <= lo <= hi, got {self.n_objects!r}")
+        if self.mix not in MIXES:
+            raise ValueError(f"mix: expected one of {sorted(MIXES)}, got {self.mix!r}")
+        if not isinstance(self.object_set, str) or not (self.object_set in SET_NAMES or Path(self.object_set).is_dir()):
+            raise ValueError(f"object_set: expected one of {SET_NAMES} or a folder of meshes, got {self.object_set!r}")
 
     def identity(self) -> dict:
         """What must match for a resumed run to extend a folder (n_scenes may grow)."""
@@ -82,20 +103,30 @@ class GenerationConfig:
         return d
 
 
+def _identity_of(config: dict) -> dict:
+    """A stored config as ``GenerationConfig.identity`` writes it today: folders from before the mix
+    was a setting were generated with the paper's mix (the only one)."""
+    return {"mix": "paper", **config}
+
+
 def scene_seed(base_seed: int, split: str, index: int) -> int:
     h = hashlib.sha256(f"{base_seed}/{split}/{index}".encode()).digest()
     return int.from_bytes(h[:8], "little") >> 1
 
 
-#: the files whose code decides a label; their hash identifies the labelling protocol's code.
-LABEL_CODE = ("world.py", "gripper.py", "objects.py", "scene.py", "grasps.py", "trial.py")
+#: the files whose code decides a candidate or its label (paths from the repository root); their
+#: hash identifies the generator's code. The hand's numbers live in planners/hand.py, and the
+#: CEM-shaped kind runs the planner's seed sampler, admissibility and CEM.
+LABEL_CODE = ("sim/world.py", "sim/gripper.py", "sim/objects.py", "sim/scene.py", "sim/grasps.py", "sim/trial.py",
+              "planners/hand.py", "planners/scene.py", "planners/seeds.py", "planners/image_seeds.py",
+              "planners/admissibility.py", "planners/cem.py")
 
 
 @functools.lru_cache(maxsize=1)
 def code_version() -> dict:
-    """Git commit (when available) + a hash of the sim/ sources that decide labels, read once per
-    process: a worker reports the code it imported, not files edited while it runs."""
-    root = Path(__file__).resolve().parent
+    """Git commit (when available) + a hash of the ``LABEL_CODE`` sources, read once per process: a
+    worker reports the code it imported, not files edited while it runs."""
+    root = Path(__file__).resolve().parent.parent
     h = hashlib.sha256()
     for name in LABEL_CODE:
         h.update(name.encode())
@@ -119,7 +150,7 @@ def generate_shard(cfg: GenerationConfig, shard: int, out: str, camera: dict | N
     """Generate scenes [shard*S, (shard+1)*S) ∩ [0, n_scenes) and write ``shard_{shard:05d}.npz``.
     ``camera``: the sensor (``CameraSpec.sensor_dict``) every scene is seen with (None: the default
     camera). Runs in a worker process; returns the manifest entry."""
-    from sim.grasps import sample_object_grasps
+    from sim.grasps import Sampler, mix_record, mix_shares, observe, sample_object_grasps
     from sim.gripper import Gripper
     from sim.objects import load_object_set
     from sim.scene import build_scene, generate_scene
@@ -134,6 +165,9 @@ def generate_shard(cfg: GenerationConfig, shard: int, out: str, camera: dict | N
     scenes = range(first, min(first + cfg.scenes_per_shard, cfg.n_scenes))
     cols: dict[str, list] = {k: [] for k in _ARRAYS}
     specs = []
+    # The CEM-shaped kind asks what the planner sees: the stored spec's first frame, which is
+    # also what training renders (labels still do not depend on the camera).
+    needs_view = Sampler.CEM_GAUSSIAN in mix_shares(cfg.mix)
     world = World()
     try:
         for si in scenes:
@@ -141,11 +175,14 @@ def generate_shard(cfg: GenerationConfig, shard: int, out: str, camera: dict | N
             spec = generate_scene(seed, ids, cfg.n_objects, cfg.object_set, world=world, sensor=sensor)
             specs.append(spec.to_json())
             scene = build_scene(spec, world, oset)
+            cloud = scene.render() if needs_view else None
+            observed = observe(cloud) if needs_view else None
             gripper = Gripper(world)
             rng = np.random.default_rng(seed)
             cands = []
             for inst in range(len(spec.objects)):
-                cands += sample_object_grasps(scene, gripper, inst, cfg.grasps_per_object, rng)
+                cands += sample_object_grasps(scene, gripper, inst, cfg.grasps_per_object, rng, mix=cfg.mix,
+                                              observed=observed, cloud=cloud)
             state = world.save_state()
             for c in cands:
                 lab = label_grasp(scene, gripper, c.pose, c.instance, rng, state, cfg.n_trials, cfg.early_stop)
@@ -164,7 +201,7 @@ def generate_shard(cfg: GenerationConfig, shard: int, out: str, camera: dict | N
                                                  else (-1,)) for k, (v, dt) in
               ((k, (cols[k], _ARRAYS[k])) for k in _ARRAYS)}
     meta = {"format": FORMAT, "shard": shard, "first_scene": first, "n_scenes": len(scenes),
-            "config": cfg.identity(), "code": code_version(), "camera": sensor.sensor_dict(),
+            "config": cfg.identity(), "mix": mix_record(cfg.mix), "code": code_version(), "camera": sensor.sensor_dict(),
             "seconds": time.time() - t0, "cpu_seconds": time.process_time() - cpu0}
     return write_shard(out, shard, specs, arrays, meta)
 
@@ -238,7 +275,7 @@ def _read_shard(path: Path, entry: dict | None = None) -> dict:
     first, ns = meta["first_scene"], meta["n_scenes"]
     if len(d["specs"]) != ns or (n and (d["scene"].min() < first or d["scene"].max() >= first + ns)):
         raise ShardCorrupt(f"{path.name}: scene indices outside [{first}, {first + ns})")
-    if np.any(d["successes"] > d["trials"]) or np.any(d["collision"] > 1) or np.any(d["sampler"] > 2):
+    if np.any(d["successes"] > d["trials"]) or np.any(d["collision"] > 1) or np.any(d["sampler"] > _MAX_SAMPLER):
         raise ShardCorrupt(f"{path.name}: label values out of range")
     if np.any((d["collision"] == 1) & (d["trials"] > 0)):
         raise ShardCorrupt(f"{path.name}: colliding grasps must have 0 trials")
@@ -249,6 +286,9 @@ def _read_shard(path: Path, entry: dict | None = None) -> dict:
         raise ShardCorrupt(f"{path.name}: {n} grasps, manifest says {entry['n_grasps']}")
     d["meta"] = meta
     return d
+
+
+_MAX_SAMPLER = 8  # max(sim.grasps.Sampler), without importing pybullet to read a shard (a test checks)
 
 
 def _read_manifest(out: Path) -> dict | None:
@@ -339,13 +379,19 @@ def generate(cfg: GenerationConfig, out: str | os.PathLike, workers: int | None 
 
     from tqdm import tqdm
 
+    from sim.grasps import mix_record
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     for stale in out.glob("*.tmp"):  # a killed worker's half-written shard
         stale.unlink()
     man = _read_manifest(out) or {"format": FORMAT, "config": cfg.identity(), "code": code_version(), "shards": {}}
-    if man["config"] != cfg.identity():
-        raise ValueError(f"cfg: {out} was generated with {man['config']}, not {cfg.identity()}; use another folder")
+    if _identity_of(man["config"]) != cfg.identity():
+        diff = sorted(k for k in cfg.identity() if _identity_of(man["config"]).get(k) != cfg.identity()[k])
+        raise ValueError(f"cfg: {out} was generated with {man['config']}, not {cfg.identity()} (differs in "
+                         f"{', '.join(diff)}); use another folder")
+    man["config"] = cfg.identity()
+    man["mix"] = mix_record(cfg.mix)
     man["n_scenes_requested"] = max(cfg.n_scenes, man.get("n_scenes_requested", 0))
     # A folder is seen by one camera: a resumed folder keeps the one its scenes were rendered
     # with, even when the code's default has changed since (re-render with SceneSpec.with_sensor).
@@ -366,7 +412,7 @@ def generate(cfg: GenerationConfig, out: str | os.PathLike, workers: int | None 
             # Written but the run died before the manifest update: adopt it when it is sound.
             try:
                 d = _read_shard(p)
-                if d["meta"]["config"] == cfg.identity() and d["meta"]["n_scenes"] == want:
+                if _identity_of(d["meta"]["config"]) == cfg.identity() and d["meta"]["n_scenes"] == want:
                     man["shards"][name] = _entry(p, d, d["meta"])
                     continue
             except ShardCorrupt as e:
@@ -399,7 +445,9 @@ def generate(cfg: GenerationConfig, out: str | os.PathLike, workers: int | None 
 
 # -- statistics ---------------------------------------------------------------------------------------
 def stats(out: str | os.PathLike) -> dict:
-    from sim.grasps import Sampler
+    """Folder statistics; ``per_sampler`` has every ``Sampler`` code (n, share of the folder's
+    grasps, collision and positive rate; rates None where a sampler has no grasp)."""
+    from sim.grasps import Sampler, mix_record
 
     d = load_dataset(out)
     n = len(d["scene"])
@@ -410,8 +458,10 @@ def stats(out: str | os.PathLike) -> dict:
     per = {}
     for s in Sampler:
         m = d["sampler"] == s
-        per[s.name.lower()] = {"n": int(m.sum()), "collision_rate": float(col[m].mean()) if m.any() else None,
+        per[s.name.lower()] = {"code": int(s), "n": int(m.sum()), "share": float(m.mean()) if n else None,
+                               "collision_rate": float(col[m].mean()) if m.any() else None,
                                "positive_rate": float((r[m] >= 0.5).mean()) if m.any() else None}
+    mix = _identity_of(man["config"])["mix"]
     return {
         "folder": str(out), "split": man["config"]["split"], "n_scenes": len(d["specs"]),
         "n_object_instances": len(objs), "n_unique_objects": len(set(objs)), "n_grasps": n,
@@ -420,7 +470,7 @@ def stats(out: str | os.PathLike) -> dict:
         "mean_robustness_collision_free": float(r[~col].mean()) if (~col).any() else None,
         "mean_trials_per_collision_free_grasp": float(d["trials"][~col].mean()) if (~col).any() else None,
         "robustness_histogram": {"edges": edges.round(2).tolist(), "counts": hist.tolist()},
-        "per_sampler": per,
+        "mix": man.get("mix") or mix_record(mix), "per_sampler": per,
         "grasps_per_cpu_second": man["totals"]["grasps_per_cpu_second"],
         "cpu_seconds": man["totals"]["cpu_seconds"],
         "config": man["config"], "code": man["code"], "camera": _folder_camera(Path(out), man),
@@ -446,9 +496,14 @@ def format_stats(s: dict) -> str:
              f"  collision rate      {pct(s['collision_rate'])}",
              f"  mean robustness of collision-free grasps {s['mean_robustness_collision_free'] or 0:.3f}, "
              f"mean trials run {s['mean_trials_per_collision_free_grasp'] or 0:.1f}",
-             "  per sampler:"]
+             f"  per sampler (mix {s['mix']['name']}: share of the folder / the mix's share):"]
+    want = s["mix"]["shares"]
     for k, v in s["per_sampler"].items():
-        lines.append(f"    {k:<15} n={v['n']:<7} collision {pct(v['collision_rate'])}, positive {pct(v['positive_rate'])}")
+        if not v["n"] and k not in want:
+            continue  # a code this folder's mix never draws
+        target = f"{100 * want[k]:.0f} %" if k in want else "-"
+        lines.append(f"    {v.get('code', ''):>1} {k:<15} n={v['n']:<7} share {pct(v.get('share'))} / {target:<5} "
+                     f"collision {pct(v['collision_rate'])}, positive {pct(v['positive_rate'])}")
     lines.append("  robustness histogram (all grasps):")
     e, c = s["robustness_histogram"]["edges"], s["robustness_histogram"]["counts"]
     top = max(c) if c and max(c) else 1

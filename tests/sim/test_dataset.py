@@ -205,3 +205,140 @@ def test_resumed_folder_keeps_the_camera_its_scenes_were_rendered_with(tmp_path)
     new = SceneSpec.from_json(load_dataset(tmp_path)["specs"][1]).camera
     assert new.sensor_dict() == man["camera"]
     assert stats(tmp_path)["camera"] == man["camera"]
+
+
+# -- the sampler mix (issue 12 item 3) ---------------------------------------------------------------
+V2 = dict(split="val", scenes_per_shard=1, seed=4, grasps_per_object=20, n_objects=(1, 2), n_trials=2,
+          early_stop=1, mix="v2")
+
+
+@pytest.fixture(scope="module")
+def tiny_v2(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny_v2")
+    generate(GenerationConfig(n_scenes=2, **V2), out, workers=1, progress=False)
+    return out
+
+
+def test_v2_folder_records_its_mix_and_resumes_without_duplicates(tiny_v2, tmp_path):
+    import shutil
+
+    from sim.grasps import Sampler, mix_record
+
+    man = json.loads((tiny_v2 / "manifest.json").read_text())
+    assert man["config"]["mix"] == "v2" and man["mix"] == mix_record("v2")
+    with np.load(tiny_v2 / "shard_00000.npz") as z:
+        meta = json.loads(str(z["meta"]))
+    assert meta["config"]["mix"] == "v2" and meta["mix"] == mix_record("v2")
+    d0 = load_dataset(tiny_v2)
+    assert set(np.unique(d0["sampler"])) - {0, 1, 2}, "no near-miss or CEM-shaped grasp was stored"
+    assert d0["sampler"].max() <= max(Sampler)
+
+    out = tmp_path / "v2"
+    shutil.copytree(tiny_v2, out)
+    generate(GenerationConfig(n_scenes=3, **V2), out, workers=1, progress=False)
+    assert verify(out) == []
+    d = load_dataset(out)
+    assert sorted(d["specs"]) == [0, 1, 2]
+    old = d["scene"] <= 1
+    for k in ("scene", "instance", "position", "quaternion", "successes", "trials", "collision", "sampler"):
+        assert np.array_equal(d[k][old], d0[k]), k  # scenes 0-1 unchanged
+    assert (d["scene"] == 2).sum() > 0
+    # no grasp twice: every (scene, instance, pose) is unique
+    key = np.concatenate([d["scene"][:, None], d["instance"][:, None], d["position"], d["quaternion"]], axis=1)
+    assert len(np.unique(key, axis=0)) == len(key)
+    man = json.loads((out / "manifest.json").read_text())
+    assert [man["shards"][f"shard_{i:05d}"]["n_grasps"] for i in range(3)] == np.bincount(d["scene"]).tolist()
+
+
+def test_resume_with_another_mix_is_refused(tiny, tiny_v2):
+    with pytest.raises(ValueError, match="cfg.*differs in mix"):
+        generate(GenerationConfig(n_scenes=2, **{**V2, "mix": "paper"}), tiny_v2, workers=1, progress=False)
+    with pytest.raises(ValueError, match="cfg.*differs in mix"):
+        generate(GenerationConfig(n_scenes=2, **TINY, mix="v2"), tiny, workers=1, progress=False)
+
+
+def test_folder_from_before_the_mix_setting_resumes_as_paper(tiny, tmp_path):
+    import shutil
+
+    out = tmp_path / "v1"
+    shutil.copytree(tiny, out)
+    man = json.loads((out / "manifest.json").read_text())
+    del man["config"]["mix"]
+    del man["mix"]
+    (out / "manifest.json").write_text(json.dumps(man))
+    before = {p.name: p.read_bytes() for p in out.glob("shard_*.npz")}
+    man = generate(GenerationConfig(n_scenes=2, **TINY), out, workers=1, progress=False)
+    assert {p.name: p.read_bytes() for p in out.glob("shard_*.npz")} == before  # nothing redone
+    assert man["config"]["mix"] == "paper" and man["mix"]["name"] == "paper"
+    with pytest.raises(ValueError, match="mix"):
+        generate(GenerationConfig(n_scenes=2, **TINY, mix="v2"), out, workers=1, progress=False)
+
+
+@pytest.mark.parametrize("field, value", [("mix", "v3"), ("mix", None), ("object_set", "no-such-set"),
+                                          ("n_objects", (3, 1)), ("n_objects", (0, 2)), ("seed", -1),
+                                          ("scenes_per_shard", 0), ("early_stop", 99), ("split", "dev"),
+                                          ("grasps_per_object", 2.5), ("n_trials", 0)])
+def test_bad_config_values_raise_naming_the_field(field, value):
+    with pytest.raises(ValueError, match=f"^{field}:"):
+        GenerationConfig(**{field: value})
+
+
+def test_config_accepts_every_object_set_and_mix():
+    from sim.grasps import MIXES
+    from sim.objects import SET_NAMES
+
+    for name in SET_NAMES:
+        for mix in MIXES:
+            assert GenerationConfig(object_set=name, mix=mix).identity()["mix"] == mix
+
+
+def test_stats_report_every_sampler_code(tmp_path):
+    from sim.dataset import _MAX_SAMPLER, format_stats
+    from sim.grasps import Sampler
+
+    assert _MAX_SAMPLER == max(Sampler)
+    codes = list(range(len(Sampler)))
+    n = len(codes)
+    spec = json.dumps({"seed": 0, "object_set": "pybullet", "objects": [], "camera": {}})
+    arrays = {"scene": [0] * n, "instance": [0] * n, "position": np.zeros((n, 3)),
+              "quaternion": np.tile([0, 0, 0, 1.0], (n, 1)), "successes": [5] * n, "trials": [5] * n,
+              "collision": [0] * n, "sampler": codes}
+    arrays["successes"][Sampler.NEAR_SIDEWAYS] = 0
+    arrays["collision"][Sampler.NEAR_TABLE], arrays["successes"][Sampler.NEAR_TABLE] = 1, 0
+    arrays["trials"][Sampler.NEAR_TABLE] = 0
+    cfg = GenerationConfig(split="train", mix="v2")
+    meta = {"format": "equigq-grasps/1", "shard": 0, "first_scene": 0, "n_scenes": 1, "config": cfg.identity(),
+            "code": code_version(), "seconds": 1.0, "cpu_seconds": 1.0}
+    entry = write_shard(tmp_path, 0, [spec], arrays, meta)
+    _write_manifest(tmp_path, {"format": "equigq-grasps/1", "config": cfg.identity(), "code": code_version(),
+                               "shards": {"shard_00000": entry}})
+    s = stats(tmp_path)
+    per = s["per_sampler"]
+    assert set(per) == {k.name.lower() for k in Sampler} and s["mix"]["name"] == "v2"
+    assert per["near_sideways"] == {"code": 5, "n": 1, "share": 1 / n, "collision_rate": 0.0, "positive_rate": 0.0}
+    assert per["near_table"]["collision_rate"] == 1.0 and per["cem_gaussian"]["positive_rate"] == 1.0
+    text = format_stats(s)
+    for k in Sampler:
+        assert k.name.lower() in text
+    assert "mix v2" in text and "share 11.1 % / 5 %" in text  # near_sideways: 1 of 9, the mix's 5 %
+    # a code beyond the known ones is corrupt
+    arrays["sampler"] = [0] * (n - 1) + [_MAX_SAMPLER + 1]
+    write_shard(tmp_path, 0, [spec], arrays, meta)
+    with pytest.raises(ShardCorrupt, match="out of range"):
+        load_dataset(tmp_path, check=False)
+
+
+def test_generate_cli_takes_mix_and_the_mixed_set(tmp_path):
+    from cli import app
+
+    out = tmp_path / "cli_v2"
+    args = ["data", "generate", "--out", str(out), "--split", "val", "--scenes", "1", "--grasps-per-object", "20",
+            "--trials", "1", "--max-objects", "1", "--workers", "1", "--seed", "2", "--object-set", "mixed",
+            "--mix", "v2"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["config"]["object_set"] == "mixed" and man["config"]["mix"] == "v2"
+    assert "mix v2" in res.output and "cem_gaussian" in res.output
+    bad = CliRunner().invoke(app, ["data", "generate", "--out", str(tmp_path / "x"), "--mix", "v3"])
+    assert bad.exit_code != 0 and "mix" in bad.output
