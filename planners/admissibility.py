@@ -34,6 +34,8 @@ __all__ = ["AdmissibilityParams", "Admissibility", "check_admissibility", "pose_
 
 #: Why a candidate is dropped, in the order they are tested (a pose counts under its first).
 REASONS = ("tilt", "outside_crop", "table", "collision_points", "empty", "two_objects")
+#: The ones this module's scene tests decide (the first two are the paper's pose limits).
+SCENE_REASONS = REASONS[2:]
 
 
 @dataclass(frozen=True)
@@ -86,6 +88,11 @@ class Admissibility:
     @property
     def ok(self) -> np.ndarray:
         return ~(self.table | self.collision_points | self.empty | self.two_objects)
+
+    def first_failure(self) -> list[str | None]:
+        """Per pose, the first test it fails (``REASONS`` order), or None."""
+        masks = [(r, getattr(self, r)) for r in SCENE_REASONS]
+        return [next((r for r, m in masks if m[i]), None) for i in range(len(self.table))]
 
 
 def _box_arrays(boxes) -> tuple[np.ndarray, np.ndarray]:
@@ -267,12 +274,11 @@ def pose_masks(R: np.ndarray, t: np.ndarray, crop: np.ndarray, centers: np.ndarr
     far = np.linalg.norm(t - np.asarray(centers, np.float64)[crop], axis=1) > crop_radius + 1e-6
     masks = {"tilt": tilt, "outside_crop": far}
     live = np.flatnonzero(~(tilt | far))
-    scene_reasons = ("table", "collision_points", "empty", "two_objects")
-    for r in scene_reasons:
+    for r in SCENE_REASONS:
         masks[r] = np.zeros(len(R), dtype=bool)
     if scene is not None and params.any and live.size:
         adm = check_admissibility(R[live], t[live], scene, params)
-        for r in scene_reasons:
+        for r in SCENE_REASONS:
             masks[r][live] = getattr(adm, r)
     masks["ok"] = ~np.any([masks[r] for r in REASONS], axis=0)
     return masks

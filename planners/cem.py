@@ -26,7 +26,7 @@ from planners.hand import FINGER_DEPTH, FINGER_WIDTH, MAX_OPENING
 from planners.result import Grasp, PlanResult, grasps_from_arrays
 from planners.seeds import SAMPLERS, Seeds, draw_seeds
 
-__all__ = ["CEMParams", "CEMTrace", "cem_search", "plan_cem", "admissible_seeds", "seed_masks", "estimate_widths"]
+__all__ = ["CEMParams", "CEMTrace", "cem_search", "plan_cem", "admissible_seeds", "draw_admissible_seeds", "seed_masks", "estimate_widths"]
 
 #: Floors of the per-dimension spread used to standardise (metres for t, unit-vector components
 #: for r1, r2): when all seeds agree on a coordinate (e.g. exactly top-down r2 before noise) the
@@ -265,6 +265,19 @@ def admissible_seeds(seeds: Seeds, n: int, ok: np.ndarray) -> tuple[Seeds, np.nd
     return kept, np.minimum(ok.sum(1), n), idx
 
 
+def draw_admissible_seeds(sampler: str, n: int, masks_of, *, scene_tests: bool, **draw) -> tuple[Seeds, np.ndarray, dict]:
+    """``n`` seeds per crop from ``sampler`` (``draw``: the other arguments of ``draw_seeds``),
+    drawn ``SEED_OVERSAMPLE`` times over when scene tests are on, admissible ones kept first.
+    Returns the kept (K, n) seeds, (K,) how many are admissible, and their tests (crop-major
+    flattened masks, as ``masks_of`` gives them) so that the planner does not run them again."""
+    seeds = draw_seeds(sampler, n=n * (SEED_OVERSAMPLE if scene_tests else 1), **draw)
+    K, S = seeds.rotations.shape[:2]
+    sm = seed_masks(seeds, n, masks_of)
+    seeds, n_adm, kept = admissible_seeds(seeds, n, sm["ok"].reshape(K, S))
+    flat_kept = (kept + S * np.arange(K)[:, None]).reshape(-1)
+    return seeds, n_adm, {r: v[flat_kept] for r, v in sm.items()}
+
+
 def plan_cem(
     ev,
     enc,
@@ -318,15 +331,11 @@ def plan_cem(
     t0 = time.perf_counter()
     n_seed = params.seeds_per_crop
     scene_tests = scene is not None and admissibility.any
-    seeds = draw_seeds(sampler, crop_points=crop_points, centers=centers, scene=scene, crop_radius=r_c,
-                       instances=instances, n=n_seed * (SEED_OVERSAMPLE if scene_tests else 1), up=u,
-                       noise_deg=params.seed_noise_deg, rng=rng, clearance=admissibility.clearance)
-    S = seeds.rotations.shape[1]
-    sm = seed_masks(seeds, n_seed, masks_of)
-    seeds, n_adm_seeds, kept = admissible_seeds(seeds, n_seed, sm["ok"].reshape(K, S))
-    # the kept seeds' tests, so that CEM's first round (the seeds) does not run them again
-    flat_kept = (kept + S * np.arange(K)[:, None]).reshape(-1)
-    pending = [{r: v[flat_kept] for r, v in sm.items()}]
+    seeds, n_adm_seeds, seed_tests = draw_admissible_seeds(
+        sampler, n_seed, masks_of, scene_tests=scene_tests, crop_points=crop_points, centers=centers, scene=scene,
+        crop_radius=r_c, instances=instances, up=u, noise_deg=params.seed_noise_deg, rng=rng,
+        clearance=admissibility.clearance)
+    pending = [seed_tests]  # CEM's first round is the seeds: their tests are done
     t_sample = time.perf_counter() - t0
 
     qs, cs, oks, n_eval = [], [], [], [0]

@@ -26,7 +26,7 @@ import numpy as np
 from scipy import ndimage
 
 from planners import hand
-from planners.seeds import FRICTION_COEF, Seeds, perturb_rotations, top_down_frames
+from planners.seeds import FRICTION_COEF, Seeds, _perp, perturb_rotations, top_down_frames
 
 __all__ = ["sample_image_seeds", "top_view", "outline_pairs", "PIXEL", "DEPTH_RANGE"]
 
@@ -41,13 +41,6 @@ TABLE_BAND = 0.006
 WIDTH_MARGIN = 0.006
 #: Most outline pixels paired per crop (O(P^2) pairs): a subsample keeps every part of the outline.
 MAX_OUTLINE = 500
-
-
-def _plane_frame(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    a = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = a - (a @ up) * up
-    e1 /= np.linalg.norm(e1)
-    return e1, np.cross(up, e1)
 
 
 def top_view(ab: np.ndarray, h: np.ndarray, pixel: float = PIXEL):
@@ -160,7 +153,8 @@ def sample_image_seeds(
     centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
     K = len(centers)
     u = np.asarray(scene.up, dtype=np.float64)
-    e1, e2 = _plane_frame(u)
+    e1 = _perp(u)
+    e2 = np.cross(u, e1)
     has_plane = scene.plane is not None
     pn = scene.plane[:3] if has_plane else u
     pd = scene.plane[3] if has_plane else 0.0

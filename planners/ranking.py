@@ -15,10 +15,9 @@ import numpy as np
 
 from model.pose import check_rotations, check_translations
 from planners.admissibility import AdmissibilityParams, count_reasons, pose_masks
-from planners.cem import (SEED_OVERSAMPLE, _check_common, _check_seed, admissible_seeds, estimate_widths, seed_masks,
-                          top_per_crop)
+from planners.cem import _check_common, _check_seed, draw_admissible_seeds, estimate_widths, top_per_crop
 from planners.result import PlanResult, grasps_from_arrays
-from planners.seeds import SAMPLERS, draw_seeds
+from planners.seeds import SAMPLERS
 
 __all__ = ["rank_candidates", "resolve_crops"]
 
@@ -100,12 +99,10 @@ def rank_candidates(
             return PlanResult(reason="no crops to plan on (0 crop centres)", timings={"total": time.perf_counter() - t_start})
         t0 = time.perf_counter()
         rng = np.random.default_rng(seed)
-        sd = draw_seeds(sampler, crop_points=crop_points, centers=centers, scene=scene, crop_radius=r_c,
-                        instances=instances, n=n_per_crop * (SEED_OVERSAMPLE if scene_tests else 1), up=u,
-                        noise_deg=noise_deg, rng=rng, clearance=admissibility.clearance)
-        S = sd.rotations.shape[1]
-        ok0 = seed_masks(sd, n_per_crop, masks_of)["ok"]
-        sd, n_adm, _ = admissible_seeds(sd, n_per_crop, ok0.reshape(K, S))
+        sd, n_adm, seed_tests = draw_admissible_seeds(
+            sampler, n_per_crop, masks_of, scene_tests=scene_tests, crop_points=crop_points, centers=centers,
+            scene=scene, crop_radius=r_c, instances=instances, up=u, noise_deg=noise_deg, rng=rng,
+            clearance=admissibility.clearance)
         R = sd.rotations.reshape(-1, 3, 3)
         t = sd.translations.reshape(-1, 3)
         cidx = np.repeat(np.arange(K), n_per_crop)
@@ -124,9 +121,10 @@ def rank_candidates(
                               timings={"total": time.perf_counter() - t_start})
         cidx = resolve_crops(crop, t, centers)
         reasons = []
+        seed_tests = None
     M = len(R)
     t0 = time.perf_counter()
-    m = masks_of(R, t, cidx)
+    m = seed_tests if seed_tests is not None else masks_of(R, t, cidx)  # the seeds were tested when drawn
     if scene is not None:
         scene.release()
     timings["admissibility"] = time.perf_counter() - t0

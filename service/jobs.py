@@ -102,11 +102,7 @@ def score_admissibility(s: Session, R: np.ndarray, t: np.ndarray, adm: Any) -> t
         a = check_admissibility(R, t, s.scene, adm.params())
     finally:
         s.scene.release()
-    first: list[str | None] = []
-    for i in range(len(R)):
-        first.append("table" if a.table[i] else "collision_points" if a.collision_points[i] else
-                     "empty" if a.empty[i] else "two_objects" if a.two_objects[i] else None)
-    return [bool(v) for v in a.ok], first
+    return [bool(v) for v in a.ok], a.first_failure()
 
 
 def warmup(ev: Any) -> None:
