@@ -27,6 +27,8 @@ def generate(
     workers: Annotated[int, typer.Option(help="worker processes (0 = all cores)")] = 0,
     mix: Annotated[str, typer.Option(help="sampler mix: 'paper' (50/25/25) or 'v2' (+30 % near-miss and CEM-shaped "
                                           "grasps, data/README.md)")] = "paper",
+    label: Annotated[str, typer.Option(help="label protocol: 'full' (the paper's trials) or 'fast' (cheaper physics "
+                                            "and stopping, agreement measured in data/README.md)")] = "full",
 ) -> None:
     """Generate labelled grasps into shards; rerun the same command to resume."""
     import logging
@@ -37,7 +39,8 @@ def generate(
     try:
         cfg = GenerationConfig(split=split, n_scenes=scenes, scenes_per_shard=scenes_per_shard, seed=seed,
                                object_set=object_set, grasps_per_object=grasps_per_object,
-                               n_objects=(min_objects, max_objects), n_trials=trials, early_stop=early_stop, mix=mix)
+                               n_objects=(min_objects, max_objects), n_trials=trials, early_stop=early_stop, mix=mix,
+                               label=label)
         gen(cfg, out, workers=workers or None)
     except ValueError as e:
         raise typer.BadParameter(str(e)) from e
@@ -119,6 +122,39 @@ def freeze_agreement_cmd(
     np.savez_compressed(out.with_suffix(".npz"), frozen=res.pop("outcomes_frozen"), dynamic=res.pop("outcomes_dynamic"))
     out.write_text(json.dumps(res, indent=1))
     typer.echo(json.dumps(res, indent=1))
+
+
+@app.command("shortcut-agreement")
+def shortcut_agreement_cmd(
+    out: Annotated[Path, typer.Option(help="JSON file to write (outcomes go next to it as .npz)")],
+    scenes: Annotated[int, typer.Option(help="held-out scenes to sample from")] = 12,
+    max_grasps: Annotated[int, typer.Option(help="collision-free grasps to run every variant's 25 trials on")] = 240,
+    every: Annotated[int, typer.Option(help="take every k-th collision-free candidate (spreads grasps over scenes)")] = 1,
+    split: Annotated[str, typer.Option(help="object split of the held-out scenes")] = "test",
+    object_set: Annotated[str, typer.Option(help="object set of the held-out scenes")] = "mixed",
+    mix: Annotated[str, typer.Option(help="sampler mix the candidates are drawn with")] = "v2",
+    seed: Annotated[int, typer.Option(help="scene seed base")] = 34567,
+) -> None:
+    """Measure every shortcut of the fast label protocol, alone and combined, against the full
+    25-trial protocol on the same perturbation draws (sim/agreement.py ``measure_shortcuts``)."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from sim.agreement import measure_shortcuts
+
+    if max_grasps < 1 or scenes < 1 or every < 1:
+        raise typer.BadParameter("scenes, max-grasps and every must be >= 1")
+    with tqdm(total=max_grasps, unit="grasp", desc="shortcuts vs full") as bar:
+        try:
+            res = measure_shortcuts(split=split, n_scenes=scenes, seed=seed, object_set=object_set, mix=mix,
+                                    max_grasps=max_grasps, every=every, progress=lambda i, n: bar.update(i - bar.n))
+        except ValueError as e:
+            raise typer.BadParameter(str(e)) from e
+    outcomes = res.pop("outcomes")
+    np.savez_compressed(out.with_suffix(".npz"), samplers=res.pop("samplers"),
+                        **{k.replace(" ", "_").replace(".", ""): v for k, v in outcomes.items()})
+    out.write_text(json.dumps(res, indent=1))
+    typer.echo(json.dumps({k: res[k] for k in ("n_grasps", "rows", "by_sampler")}, indent=1))
 
 
 def _attach(folder: Path, res: dict) -> None:

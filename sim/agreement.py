@@ -12,19 +12,24 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from contextlib import contextmanager
+from dataclasses import replace
 
 import numpy as np
 
-__all__ = ["trial_outcomes", "free_candidates", "measure_agreement", "summarise", "all_dynamic", "far_bodies", "compare_freeze",
+from sim.trial import PROTOCOLS
+
+__all__ = ["trial_outcomes", "free_candidates", "measure_agreement", "summarise", "far_bodies", "compare_freeze",
+           "ALL_DYNAMIC", "PHYSICS_SHORTCUTS", "apply_stops", "compare_shortcuts", "measure_shortcuts",
            "measure_freeze_agreement"]
 
 
-def trial_outcomes(scene, gripper, pose, target: int, rng: np.random.Generator, state: int, n: int = 25) -> np.ndarray:
-    """(n,) bool outcomes of the full protocol's trials, in order."""
-    from sim.trial import label_grasp
+def trial_outcomes(scene, gripper, pose, target: int, rng: np.random.Generator, state: int, n: int = 25,
+                   protocol=None) -> np.ndarray:
+    """(n,) bool outcomes of the trials of ``protocol`` (default: the full one), in order."""
+    from sim.trial import PROTOCOLS, label_grasp
 
-    return np.array([label_grasp(scene, gripper, pose, target, rng, state, n_trials=1).successes == 1
+    protocol = protocol or PROTOCOLS["full"]
+    return np.array([label_grasp(scene, gripper, pose, target, rng, state, n_trials=1, protocol=protocol).successes == 1
                      for _ in range(n)], dtype=bool)
 
 
@@ -45,29 +50,37 @@ def summarise(outcomes: np.ndarray, early_stop: int = 5, n_trials: int = 25) -> 
             "full_positive_rate@0.5": round(float((full >= 0.5).mean()), 4)}
 
 
-def free_candidates(split: str, n_scenes: int, seed: int, grasps_per_object: int, n_objects: tuple[int, int]):
+def free_candidates(split: str, n_scenes: int, seed: int, grasps_per_object: int, n_objects: tuple[int, int],
+                    object_set: str = "pybullet", mix: str = "paper"):
     """Yield ``(scene_index, scene, gripper, candidate, rng, state)`` for every collision-free
-    sampled candidate of ``n_scenes`` fresh scenes from ``split``, scene by scene.
+    sampled candidate of ``n_scenes`` fresh scenes from ``split``, scene by scene, drawn as the
+    generator draws them (``object_set``, sampler ``mix``; ``candidate.sampler`` says the kind).
 
     ``rng`` is the scene's generator after sampling: the caller draws its trials from it, so a
     measurement is seeded by ``(seed, split, scene_index)`` alone. ``state`` is the settled scene
     (restored before each trial); it is freed when the next scene starts."""
     from sim.dataset import scene_seed
-    from sim.grasps import sample_object_grasps
+    from sim.grasps import Sampler, mix_shares, observe, sample_object_grasps
     from sim.gripper import Gripper
     from sim.objects import load_object_set
     from sim.scene import build_scene, generate_scene
     from sim.world import World
 
-    ids = load_object_set().usable_ids(split)
+    oset = load_object_set(object_set)
+    ids = oset.usable_ids(split)
+    needs_view = Sampler.CEM_GAUSSIAN in mix_shares(mix)
     with World() as world:
         for si in range(n_scenes):
             s = scene_seed(seed, split, si)
-            spec = generate_scene(s, ids, n_objects, world=world)
-            scene = build_scene(spec, world)
+            spec = generate_scene(s, ids, n_objects, object_set, world=world)
+            scene = build_scene(spec, world, oset)
+            cloud = scene.render() if needs_view else None
+            observed = observe(cloud) if needs_view else None
             gripper = Gripper(world)
             rng = np.random.default_rng(s)
-            cands = [c for i in range(len(spec.objects)) for c in sample_object_grasps(scene, gripper, i, grasps_per_object, rng)]
+            cands = [c for i in range(len(spec.objects))
+                     for c in sample_object_grasps(scene, gripper, i, grasps_per_object, rng, mix=mix, observed=observed,
+                                                   cloud=cloud)]
             state = world.save_state()
             for c in cands:
                 gripper.reset(c.pose)
@@ -92,37 +105,37 @@ def measure_agreement(split: str = "test", n_scenes: int = 4, seed: int = 12345,
             "rules": [summarise(out, k, n) for k, n in ((5, 25), (0, 10), (5, 10), (3, 25))]}
 
 
-@contextmanager
-def all_dynamic():
-    """Within the block, ``label_grasp`` makes no body static (the reference for the far-object freeze).
+#: the full protocol with every body dynamic: the reference for the far-object freeze.
+ALL_DYNAMIC = replace(PROTOCOLS["full"], name="all dynamic", freeze_distance=float("inf"))
 
-    It sets ``sim.trial.FREEZE_DISTANCE`` to infinity rather than taking an argument so that the
-    label code, and the hash every shard records (``sim.dataset.LABEL_CODE``), stays the code that
-    labelled the shards."""
-    import sim.trial as trial
+#: physics shortcuts measured against the full protocol on its own perturbation draws (no stopping
+#: rule: that one is applied to the outcome sequences afterwards). The fast protocol keeps the
+#: freeze; the faster lift was measured and rejected (binary agreement 98.2 % < 99 %, data/README.md)
+#: and stays here so that the measurement shows why.
+PHYSICS_SHORTCUTS = {
+    "full": PROTOCOLS["full"],
+    "freeze beyond 5 cm": replace(PROTOCOLS["full"], name="freeze beyond 5 cm",
+                                  freeze_distance=PROTOCOLS["fast"].freeze_distance),
+    "lift 0.75 m/s": replace(PROTOCOLS["full"], name="lift 0.75 m/s", lift_speed=0.75),
+    "freeze beyond 5 cm + lift 0.75 m/s": replace(PROTOCOLS["full"], name="freeze beyond 5 cm + lift 0.75 m/s",
+                                                  freeze_distance=PROTOCOLS["fast"].freeze_distance, lift_speed=0.75),
+}
 
-    old = trial.FREEZE_DISTANCE
-    trial.FREEZE_DISTANCE = float("inf")
-    try:
-        yield
-    finally:
-        trial.FREEZE_DISTANCE = old
+
+def fast_physics_key(protocols: dict = PHYSICS_SHORTCUTS) -> str:
+    """The ``PHYSICS_SHORTCUTS`` entry whose trials are the fast protocol's."""
+    fast = PROTOCOLS["fast"]
+    for k, p in protocols.items():
+        if (p.lift_speed, p.freeze_distance) == (fast.lift_speed, fast.freeze_distance):
+            return k
+    raise ValueError("protocols: none runs the fast protocol's physics")
 
 
 def far_bodies(scene, pose, target: int) -> int:
-    """How many bodies ``label_grasp`` makes static for a grasp at ``pose`` (AABB gap > FREEZE_DISTANCE).
+    """How many bodies the full protocol makes static for a grasp at ``pose``."""
+    from sim.trial import PROTOCOLS, frozen_bodies
 
-    It restates ``label_grasp``'s rule instead of calling a shared helper because moving that rule
-    into a function would change ``sim/trial.py``, and with it the label-code hash of every shard;
-    share it at the next change that relabels anyway."""
-    from sim.trial import FREEZE_DISTANCE
-
-    n = 0
-    for i, b in enumerate(scene.bodies):
-        lo, hi = b.aabb()
-        gap = np.maximum(np.maximum(lo - pose.t, pose.t - hi), 0.0)
-        n += i != target and float(np.linalg.norm(gap)) > FREEZE_DISTANCE
-    return n
+    return len(frozen_bodies(scene, pose, target, PROTOCOLS["full"].freeze_distance))
 
 
 def compare_freeze(frozen: np.ndarray, dynamic: np.ndarray, seconds: np.ndarray, n_far: np.ndarray) -> dict:
@@ -146,8 +159,8 @@ def measure_freeze_agreement(split: str = "test", n_scenes: int = 6, seed: int =
                              max_grasps: int = 400, n_trials: int = 10, n_objects: tuple[int, int] = (6, 12),
                              progress: Callable[[int, int], None] | None = None) -> dict:
     """Label each collision-free candidate of ``n_scenes`` cluttered scenes twice with the same
-    ``n_trials`` perturbation draws: with the far-object freeze (the shipped labels) and with every
-    body dynamic (:func:`all_dynamic`). ``progress(done, max_grasps)`` is called after each grasp."""
+    ``n_trials`` perturbation draws: with the far-object freeze (the full protocol) and with every
+    body dynamic (``ALL_DYNAMIC``). ``progress(done, max_grasps)`` is called after each grasp."""
     import copy
 
     fro, dyn, secs, far, si, t0 = [], [], [], [], 0, time.time()
@@ -157,8 +170,7 @@ def measure_freeze_agreement(split: str = "test", n_scenes: int = 6, seed: int =
         ta = time.perf_counter()
         fro.append(trial_outcomes(scene, gripper, c.pose, c.instance, rng, state, n=n_trials))
         tb = time.perf_counter()
-        with all_dynamic():
-            dyn.append(trial_outcomes(scene, gripper, c.pose, c.instance, twin, state, n=n_trials))
+        dyn.append(trial_outcomes(scene, gripper, c.pose, c.instance, twin, state, n=n_trials, protocol=ALL_DYNAMIC))
         secs.append((tb - ta, time.perf_counter() - tb))
         if progress is not None:
             progress(len(fro), max_grasps)
@@ -172,6 +184,127 @@ def measure_freeze_agreement(split: str = "test", n_scenes: int = 6, seed: int =
     res = compare_freeze(fro, dyn, np.asarray(secs), np.asarray(far))
     return {"split": split, "scenes": si + 1, "n_objects": list(n_objects), "seconds": round(time.time() - t0, 1),
             **res, "outcomes_frozen": fro, "outcomes_dynamic": dyn}
+
+
+def apply_stops(outcomes: np.ndarray, early_stop: int, checkpoints=()) -> tuple[np.ndarray, np.ndarray]:
+    """(G, T) bool outcome sequences -> (robustness, trials run) under ``label_grasp``'s stopping:
+    after ``early_stop`` unanimous trials, then at each ``(n, lo, hi)`` when successes <= lo or >= hi."""
+    g, t = outcomes.shape
+    stops = {n: (lo, hi) for n, lo, hi in checkpoints if n <= t}
+    if early_stop:
+        stops[early_stop] = (0, early_stop)
+    cum = np.cumsum(outcomes, axis=1)
+    trials = np.full(g, t)
+    open_ = np.ones(g, dtype=bool)
+    for n in sorted(stops):
+        if n >= t:
+            continue
+        lo, hi = stops[n]
+        hit = open_ & ((cum[:, n - 1] <= lo) | (cum[:, n - 1] >= hi))
+        trials[hit] = n
+        open_ &= ~hit
+    q = cum[np.arange(g), trials - 1] / trials
+    return q, trials
+
+
+def compare_shortcuts(outcomes: dict[str, np.ndarray], cpu: dict[str, float], samplers: np.ndarray,
+                      early_stop: int = 5) -> dict:
+    """``outcomes[name]`` (G, 25) bool for every ``PHYSICS_SHORTCUTS`` name on the same draws,
+    ``cpu[name]`` CPU-seconds its trials took, ``samplers`` (G,) kind codes -> the agreement table.
+
+    The reference is the full protocol's 25 trials. Rows: each physics shortcut alone (25 trials),
+    the stopping rules on full physics (today's ``early_stop`` and the fast protocol's checkpoints
+    after it), and everything combined (the fast protocol). ``trial_cost`` is CPU per grasp relative
+    to 25 full trials; ``today`` divides by the full protocol with ``early_stop``."""
+    from sim.grasps import Sampler
+
+    full = outcomes["full"]
+    q_ref = full.mean(axis=1)
+    per_trial = {k: cpu[k] / outcomes[k].size for k in outcomes}
+
+    def row(name, q, trials, physics, extra=None):
+        r = {"rule": name, "binary_agreement@0.5": round(float(((q >= 0.5) == (q_ref >= 0.5)).mean()), 4),
+             "mean_abs_robustness_diff": round(float(np.abs(q - q_ref).mean()), 4),
+             "mean_robustness": round(float(q.mean()), 4), "mean_trials": round(float(trials.mean()), 2),
+             "trial_cost": round(float(per_trial[physics] * trials.mean() / (per_trial["full"] * full.shape[1])), 4)}
+        return {**r, **(extra or {})}
+
+    n = full.shape[1]
+    fast = PROTOCOLS["fast"]
+    fk = fast_physics_key({k: PHYSICS_SHORTCUTS[k] for k in outcomes})
+    stops = f"stop after {early_stop} unanimous + checkpoints {[list(c) for c in fast.checkpoints]}"
+    rows = [row("full protocol (25 trials)", q_ref, np.full(len(q_ref), n), "full")]
+    for k in outcomes:
+        if k != "full":
+            rows.append(row(f"{k} (25 trials)", outcomes[k].mean(axis=1), np.full(len(q_ref), n), k,
+                            {"trial_outcome_agreement": round(float((outcomes[k] == full).mean()), 4)}))
+    today_q, today_t = apply_stops(full, early_stop)
+    rows.append(row(f"stop after {early_stop} unanimous (today)", today_q, today_t, "full"))
+    today_cost = rows[-1]["trial_cost"]
+    sq, st = apply_stops(full, early_stop, fast.checkpoints)
+    rows.append(row(stops, sq, st, "full"))
+    for k in outcomes:
+        if k not in ("full", fk):
+            kq, kt = apply_stops(outcomes[k], early_stop, fast.checkpoints)
+            rows.append(row(f"{k} + {stops} (rejected)", kq, kt, k))
+    cq, ct = apply_stops(outcomes[fk], early_stop, fast.checkpoints)
+    rows.append(row(f"fast protocol: {fk} + {stops}", cq, ct, fk))
+    for r in rows:
+        r["trial_cost_vs_today"] = round(r["trial_cost"] / today_cost, 4)
+    kinds = []
+    for code in np.unique(samplers):
+        m = samplers == code
+        qa, ta = apply_stops(full[m], early_stop)
+        kinds.append({"sampler": Sampler(int(code)).name.lower(), "n": int(m.sum()),
+                      "full_positive_rate@0.5": round(float((q_ref[m] >= 0.5).mean()), 4),
+                      "today_binary_agreement": round(float(((qa >= 0.5) == (q_ref[m] >= 0.5)).mean()), 4),
+                      "today_mean_abs_diff": round(float(np.abs(qa - q_ref[m]).mean()), 4),
+                      "fast_binary_agreement": round(float(((cq[m] >= 0.5) == (q_ref[m] >= 0.5)).mean()), 4),
+                      "fast_mean_abs_diff": round(float(np.abs(cq[m] - q_ref[m]).mean()), 4),
+                      "fast_mean_trials": round(float(ct[m].mean()), 2), "today_mean_trials": round(float(ta.mean()), 2)})
+    return {"n_grasps": int(len(q_ref)), "fast_protocol": {**fast.__dict__, "checkpoints": [list(c) for c in fast.checkpoints]},
+            "rows": rows, "by_sampler": kinds,
+            "cpu_seconds": {k: round(v, 1) for k, v in cpu.items()}}
+
+
+def measure_shortcuts(split: str = "test", n_scenes: int = 12, seed: int = 34567, object_set: str = "mixed",
+                      mix: str = "v2", grasps_per_object: int = 20, max_grasps: int = 240, every: int = 1,
+                      n_objects: tuple[int, int] = (1, 12), early_stop: int = 5,
+                      progress: Callable[[int, int], None] | None = None) -> dict:
+    """Every physics shortcut on the same 25 perturbation draws as the full protocol, for every
+    ``every``-th collision-free candidate of fresh ``split`` scenes (objects that never enter
+    training or validation), up to ``max_grasps``; then :func:`compare_shortcuts`."""
+    import copy
+
+    outs = {k: [] for k in PHYSICS_SHORTCUTS}
+    cpu = dict.fromkeys(PHYSICS_SHORTCUTS, 0.0)
+    samplers, si, t0, seen = [], 0, time.time(), 0
+    for si, scene, gripper, c, rng, state in free_candidates(split, n_scenes, seed, grasps_per_object, n_objects,
+                                                              object_set, mix):
+        seen += 1
+        if (seen - 1) % every:
+            continue
+        # The full protocol draws from the scene's generator itself, so the next grasp's draws
+        # follow this one's as in a generator run; the shortcuts replay the same draws from copies.
+        twins = {k: (rng if k == "full" else copy.deepcopy(rng)) for k in PHYSICS_SHORTCUTS}
+        for k, proto in PHYSICS_SHORTCUTS.items():
+            ta = time.process_time()
+            outs[k].append(trial_outcomes(scene, gripper, c.pose, c.instance, twins[k], state, protocol=proto))
+            cpu[k] += time.process_time() - ta
+        samplers.append(int(c.sampler))
+        if progress is not None:
+            progress(len(samplers), max_grasps)
+        if len(samplers) >= max_grasps:
+            break
+    else:
+        si = n_scenes - 1
+    if not samplers:
+        raise ValueError("split: no collision-free candidates in the sampled scenes")
+    arrays = {k: np.stack(v) for k, v in outs.items()}
+    res = compare_shortcuts(arrays, cpu, np.asarray(samplers), early_stop)
+    return {"split": split, "object_set": object_set, "mix": mix, "scenes": si + 1, "seed": seed,
+            "n_objects": list(n_objects), "seconds": round(time.time() - t0, 1), **res,
+            "outcomes": arrays, "samplers": np.asarray(samplers, dtype=np.int8)}
 
 
 if __name__ == "__main__":  # python -m sim.agreement OUT.json [n_scenes] [max_grasps]

@@ -69,6 +69,7 @@ class GenerationConfig:
     n_trials: int = 25  # paper
     early_stop: int = 0  # 0 = full protocol; k > 0: stop after k unanimous trials (measured, README)
     mix: str = "paper"  # sim.grasps.MIXES: "paper" 50/25/25, "v2" with near-miss and CEM-shaped grasps
+    label: str = "full"  # sim.trial.PROTOCOLS: "full" (the paper's trials) or "fast" (measured, data/README.md)
 
     def __post_init__(self):
         from sim.grasps import MIXES
@@ -92,6 +93,10 @@ class GenerationConfig:
             raise ValueError(f"n_objects: expected (lo, hi) integers with 1 <= lo <= hi, got {self.n_objects!r}")
         if self.mix not in MIXES:
             raise ValueError(f"mix: expected one of {sorted(MIXES)}, got {self.mix!r}")
+        from sim.trial import PROTOCOLS
+
+        if self.label not in PROTOCOLS:
+            raise ValueError(f"label: expected one of {sorted(PROTOCOLS)}, got {self.label!r}")
         if not isinstance(self.object_set, str) or not (self.object_set in SET_NAMES or Path(self.object_set).is_dir()):
             raise ValueError(f"object_set: expected one of {SET_NAMES} or a folder of meshes, got {self.object_set!r}")
 
@@ -105,8 +110,9 @@ class GenerationConfig:
 
 def _identity_of(config: dict) -> dict:
     """A stored config as ``GenerationConfig.identity`` writes it today: folders from before the mix
-    was a setting were generated with the paper's mix (the only one)."""
-    return {"mix": "paper", **config}
+    or the label protocol were settings were generated with the paper's mix and the full protocol
+    (the only ones then)."""
+    return {"mix": "paper", "label": "full", **config}
 
 
 def scene_seed(base_seed: int, split: str, index: int) -> int:
@@ -154,10 +160,11 @@ def generate_shard(cfg: GenerationConfig, shard: int, out: str, camera: dict | N
     from sim.gripper import Gripper
     from sim.objects import load_object_set
     from sim.scene import build_scene, generate_scene
-    from sim.trial import label_grasp
+    from sim.trial import PROTOCOLS, label_grasp
     from sim.world import World
 
     t0, cpu0 = time.time(), time.process_time()
+    protocol = PROTOCOLS[cfg.label]
     sensor = _sensor(camera)
     oset = load_object_set(cfg.object_set)
     ids = oset.usable_ids(cfg.split)
@@ -185,7 +192,8 @@ def generate_shard(cfg: GenerationConfig, shard: int, out: str, camera: dict | N
                                               observed=observed, cloud=cloud)
             state = world.save_state()
             for c in cands:
-                lab = label_grasp(scene, gripper, c.pose, c.instance, rng, state, cfg.n_trials, cfg.early_stop)
+                lab = label_grasp(scene, gripper, c.pose, c.instance, rng, state, cfg.n_trials, cfg.early_stop,
+                                  protocol=protocol)
                 cols["scene"].append(si)
                 cols["instance"].append(c.instance)
                 cols["position"].append(c.pose.t)
@@ -202,6 +210,7 @@ def generate_shard(cfg: GenerationConfig, shard: int, out: str, camera: dict | N
               ((k, (cols[k], _ARRAYS[k])) for k in _ARRAYS)}
     meta = {"format": FORMAT, "shard": shard, "first_scene": first, "n_scenes": len(scenes),
             "config": cfg.identity(), "mix": mix_record(cfg.mix), "code": code_version(), "camera": sensor.sensor_dict(),
+            "protocol": {**asdict(protocol), "checkpoints": [list(c) for c in protocol.checkpoints]},
             "seconds": time.time() - t0, "cpu_seconds": time.process_time() - cpu0}
     return write_shard(out, shard, specs, arrays, meta)
 
@@ -472,7 +481,9 @@ def stats(out: str | os.PathLike) -> dict:
         "robustness_histogram": {"edges": edges.round(2).tolist(), "counts": hist.tolist()},
         "mix": man.get("mix") or mix_record(mix), "per_sampler": per,
         "grasps_per_cpu_second": man["totals"]["grasps_per_cpu_second"],
-        "cpu_seconds": man["totals"]["cpu_seconds"],
+        "collision_free_grasps_per_cpu_second": round(float((~col).sum()) / man["totals"]["cpu_seconds"], 3)
+        if man["totals"]["cpu_seconds"] else None,
+        "cpu_seconds": man["totals"]["cpu_seconds"], "label": _identity_of(man["config"])["label"],
         "config": man["config"], "code": man["code"], "camera": _folder_camera(Path(out), man),
         "label_agreement": man.get("label_agreement") or _agreement_near(Path(out)),
     }
@@ -509,7 +520,9 @@ def format_stats(s: dict) -> str:
     top = max(c) if c and max(c) else 1
     for i, n in enumerate(c):
         lines.append(f"    [{e[i]:.1f}, {e[i + 1]:.1f}{']' if i == len(c) - 1 else ')'} {n:>7}  {'#' * int(40 * n / top)}")
-    lines.append(f"  throughput: {s['grasps_per_cpu_second']} grasps per CPU-second ({s['cpu_seconds']} CPU-s)")
+    lines.append(f"  throughput: {s['grasps_per_cpu_second']} grasps per CPU-second, "
+                 f"{s.get('collision_free_grasps_per_cpu_second')} collision-free ({s['cpu_seconds']} CPU-s; "
+                 f"label protocol {s.get('label', 'full')})")
     cam = s.get("camera")
     if cam:
         box = cam.get("workspace")

@@ -100,9 +100,10 @@ class Gripper:
     # -- kinematic placement -------------------------------------------------------------------
     def reset(self, T_world_grasp: Pose, width: float = MAX_OPENING) -> None:
         """Teleport the open hand to ``T_world_grasp`` (no physics step)."""
-        self.body.set_pose(T_world_grasp)
+        pos, quat = pose_to_pq(T_world_grasp)  # once: placement and constraint share it
+        self.body.set_pq(pos, quat)
         self.set_width(width)
-        self._move_constraint(T_world_grasp)
+        self.world.p.changeConstraint(self.constraint, pos, quat, maxForce=self.hand_force)
         self.T_world_tcp = T_world_grasp
 
     def set_width(self, width: float) -> None:
@@ -112,10 +113,6 @@ class Gripper:
         for j in self.fingers:
             p.resetJointState(self.body.uid, j, width / 2, 0.0)
             p.setJointMotorControl2(self.body.uid, j, p.POSITION_CONTROL, targetPosition=width / 2, force=self.force)
-
-    def _move_constraint(self, T: Pose) -> None:
-        pos, quat = pose_to_pq(T)
-        self.world.p.changeConstraint(self.constraint, pos, quat, maxForce=self.hand_force)
 
     # -- queries --------------------------------------------------------------------------------
     @property

@@ -29,8 +29,8 @@ from planners.hand import PRE_GRASP_DISTANCE
 from sim.gripper import Gripper
 from sim.scene import Scene
 
-__all__ = ["Outcome", "TrialResult", "Perturbation", "Label", "run_trial", "execute_grasp", "label_grasp",
-           "PREGRASP_BACKOFF", "LIFT", "LIFT_SUCCESS", "PERTURBATION"]
+__all__ = ["Outcome", "TrialResult", "Perturbation", "Label", "LabelProtocol", "PROTOCOLS", "run_trial", "execute_grasp",
+           "label_grasp", "frozen_bodies", "PREGRASP_BACKOFF", "LIFT", "LIFT_SUCCESS", "PERTURBATION"]
 
 PREGRASP_BACKOFF = PRE_GRASP_DISTANCE  # m behind the grasp along -z: clears the finger depth
 LIFT = 0.17  # m the hand rises; a little above LIFT_SUCCESS so an object may settle in the fingers
@@ -75,6 +75,40 @@ PERTURBATION = Perturbation()
 
 
 @dataclass(frozen=True)
+class LabelProtocol:
+    """How the trials of one label are run; ``PROTOCOLS`` names the two a dataset may use.
+
+    ``full`` is the paper's protocol as data v1 and the start of data v2 ran it. ``fast`` is the
+    measured cheaper one (issue 12 item 4; agreement with ``full`` in data/README.md, from
+    ``equigq data shortcut-agreement``): bodies farther than 5 cm from the TCP are static instead of
+    12 cm, and after the early-stop checkpoint two more checkpoints end clear-cut grasps. The
+    perturbations, the motions, the trial count and the success test are the same (a faster lift
+    was measured and rejected). ``checkpoints``: ``(n, lo, hi)``: stop after ``n`` trials when the successes are
+    ``<= lo`` or ``>= hi``; checked after ``label_grasp``'s ``early_stop``."""
+
+    name: str
+    lift_speed: float = LIFT_SPEED  # m/s
+    freeze_distance: float = FREEZE_DISTANCE  # m, AABB gap to the TCP beyond which a body is static in trials
+    checkpoints: tuple[tuple[int, int, int], ...] = ()
+
+    def __post_init__(self):
+        if not (np.isfinite(self.lift_speed) and self.lift_speed > 0):
+            raise ValueError(f"lift_speed: expected m/s > 0, got {self.lift_speed!r}")
+        if not self.freeze_distance > 0:
+            raise ValueError(f"freeze_distance: expected metres > 0 (inf: nothing frozen), got {self.freeze_distance!r}")
+        for c in self.checkpoints:
+            if len(c) != 3 or not (c[0] >= 1 and 0 <= c[1] < c[2] <= c[0]):
+                raise ValueError(f"checkpoints: expected (n, lo, hi) with 0 <= lo < hi <= n, got {c!r}")
+
+
+#: the protocols a dataset folder may be labelled with (``GenerationConfig.label``).
+PROTOCOLS = {
+    "full": LabelProtocol("full"),
+    "fast": LabelProtocol("fast", freeze_distance=0.05, checkpoints=((10, 2, 8), (15, 3, 12))),
+}
+
+
+@dataclass(frozen=True)
 class Label:
     collision: int  # 1 when the open hand at the nominal grasp intersects the scene
     successes: int
@@ -94,13 +128,13 @@ def _axis_angle(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
 
 
-def _close_and_lift(scene: Scene, gripper: Gripper, target: int | None) -> TrialResult:
+def _close_and_lift(scene: Scene, gripper: Gripper, target: int | None, lift_speed: float = LIFT_SPEED) -> TrialResult:
     z0 = np.array([b.pos_quat()[0][2] for b in scene.bodies])
     width = gripper.close()
     if width < 0.001:
         return TrialResult(Outcome.EMPTY, width, (), 0.0)
     T = gripper.T_world_tcp
-    gripper.move_linear(Pose(T.R, T.t + np.array([0.0, 0.0, LIFT])), speed=LIFT_SPEED)
+    gripper.move_linear(Pose(T.R, T.t + np.array([0.0, 0.0, LIFT])), speed=lift_speed)
     scene.world.step(24)  # 0.1 s hold: a slipping object gets time to fall
     rise = np.array([b.pos_quat()[0][2] for b in scene.bodies]) - z0
     lifted = tuple(int(i) for i in np.nonzero(rise >= LIFT_SUCCESS)[0])
@@ -109,12 +143,13 @@ def _close_and_lift(scene: Scene, gripper: Gripper, target: int | None) -> Trial
     return TrialResult(Outcome.SUCCESS if ok else Outcome.SLIPPED, width, lifted, r)
 
 
-def run_trial(scene: Scene, gripper: Gripper, T_world_grasp: Pose, target: int | None = None) -> TrialResult:
+def run_trial(scene: Scene, gripper: Gripper, T_world_grasp: Pose, target: int | None = None,
+              lift_speed: float = LIFT_SPEED) -> TrialResult:
     """Place the open hand at the grasp, close, lift. The caller restores the world in between."""
     gripper.reset(T_world_grasp)
     if gripper.in_collision():
         return TrialResult(Outcome.COLLISION, float(gripper.width), (), 0.0)
-    return _close_and_lift(scene, gripper, target)
+    return _close_and_lift(scene, gripper, target, lift_speed)
 
 
 def execute_grasp(scene: Scene, gripper: Gripper, T_world_grasp: Pose, target: int | None = None) -> TrialResult:
@@ -139,14 +174,29 @@ def perturb(rng: np.random.Generator, T: Pose, cfg: Perturbation = PERTURBATION)
     return T_p, density, mu
 
 
+def frozen_bodies(scene: Scene, T_world_grasp: Pose, target: int, distance: float) -> list[int]:
+    """Indices of the bodies a trial makes static: all but ``target`` whose AABB is farther than
+    ``distance`` m from the TCP. Bodies far from the grasp cannot take part in it; static, their
+    resting contacts leave every physics step (most of a step's cost in clutter)."""
+    out = []
+    for i, b in enumerate(scene.bodies):
+        lo, hi = b.aabb()
+        gap = np.maximum(np.maximum(lo - T_world_grasp.t, T_world_grasp.t - hi), 0.0)
+        if i != target and float(np.linalg.norm(gap)) > distance:
+            out.append(i)
+    return out
+
+
 def label_grasp(scene: Scene, gripper: Gripper, T_world_grasp: Pose, target: int, rng: np.random.Generator,
-                state_id: int, n_trials: int = 25, early_stop: int = 0, cfg: Perturbation = PERTURBATION) -> Label:
+                state_id: int, n_trials: int = 25, early_stop: int = 0, cfg: Perturbation = PERTURBATION,
+                protocol: LabelProtocol = PROTOCOLS["full"]) -> Label:
     """Collision label + success count (see module docstring). ``state_id`` is a ``World.save_state``
     of the settled scene with the gripper loaded; it is restored before every trial.
 
     ``early_stop = k > 0`` stops after the first k trials when they all agree (all succeeded or all
     failed) and reports k trials: a throughput option, its agreement with the full protocol is
-    measured (data/README.md), never assumed."""
+    measured (data/README.md), never assumed. ``protocol``: how the trials run (``LabelProtocol``);
+    every protocol draws the same perturbations, trial by trial."""
     if n_trials < 1:
         raise ValueError(f"n_trials: expected >= 1, got {n_trials}")
     if not (0 <= early_stop <= n_trials):
@@ -160,24 +210,24 @@ def label_grasp(scene: Scene, gripper: Gripper, T_world_grasp: Pose, target: int
     from sim.objects import load_object_set
 
     volume = load_object_set(scene.spec.object_set).info(info.object_id).volume * info.scale ** 3
-    # Bodies far from the grasp cannot take part in it; making them static for the trials removes
-    # their resting contacts from every physics step (most of a step's cost in clutter).
     frozen = []
-    for i, b in enumerate(scene.bodies):
-        lo, hi = b.aabb()
-        gap = np.maximum(np.maximum(lo - T_world_grasp.t, T_world_grasp.t - hi), 0.0)
-        if i != target and float(np.linalg.norm(gap)) > FREEZE_DISTANCE:
-            frozen.append((b, b.dynamics()["mass"]))
-            b.set_dynamics(mass=0.0)
+    for i in frozen_bodies(scene, T_world_grasp, target, protocol.freeze_distance):
+        b = scene.bodies[i]
+        frozen.append((b, b.dynamics()["mass"]))
+        b.set_dynamics(mass=0.0)
+    stops = {n: (lo, hi) for n, lo, hi in protocol.checkpoints if n <= n_trials}
+    if early_stop:
+        stops[early_stop] = (0, early_stop)
     succ, ran = 0, n_trials
     try:
         for k in range(n_trials):
             T_p, density, mu = perturb(rng, T_world_grasp, cfg)
             scene.world.restore_state(state_id)
             body.set_dynamics(mass=density * volume, lateralFriction=mu, spinningFriction=SPIN_PER_LATERAL * mu)
-            succ += run_trial(scene, gripper, T_p, target).outcome == Outcome.SUCCESS
-            if early_stop and k + 1 == early_stop and succ in (0, early_stop):
-                ran = early_stop
+            succ += run_trial(scene, gripper, T_p, target, protocol.lift_speed).outcome == Outcome.SUCCESS
+            lo_hi = stops.get(k + 1)
+            if lo_hi is not None and k + 1 < n_trials and (succ <= lo_hi[0] or succ >= lo_hi[1]):
+                ran = k + 1
                 break
     finally:
         # Dynamics are not part of a saved state: put the nominal values back for whoever comes next.

@@ -19,7 +19,7 @@ import pybullet
 import pybullet_data
 from pybullet_utils import bullet_client
 
-from model.pose import Pose, matrix_to_quat, quat_to_matrix
+from model.pose import Pose, quat_to_matrix, rotation_to_quat
 from planners.camera import backproject, check_box, in_box
 
 __all__ = ["World", "Body", "Camera", "CameraSpec", "CameraData", "DepthNoise", "WORKSPACE", "DATA_PATH",
@@ -31,7 +31,7 @@ TIME_STEP = 1.0 / 240.0
 
 
 def pose_to_pq(pose: Pose) -> tuple[list[float], list[float]]:
-    return [float(v) for v in pose.t], [float(v) for v in matrix_to_quat(pose.R)[0]]
+    return [float(v) for v in pose.t], rotation_to_quat(pose.R)
 
 
 def pq_to_pose(pos, quat) -> Pose:
@@ -132,7 +132,10 @@ class Body:
         return pq_to_pose(*self.world.p.getBasePositionAndOrientation(self.uid))
 
     def set_pose(self, pose: Pose) -> None:
-        pos, quat = pose_to_pq(pose)
+        self.set_pq(*pose_to_pq(pose))
+
+    def set_pq(self, pos: list[float], quat: list[float]) -> None:
+        """``set_pose`` from a position and an xyzw quaternion (``pose_to_pq``), velocities zeroed."""
         self.world.p.resetBasePositionAndOrientation(self.uid, pos, quat)
         self.world.p.resetBaseVelocity(self.uid, [0, 0, 0], [0, 0, 0])
 

@@ -6,8 +6,8 @@ import copy
 
 import numpy as np
 
-from sim.agreement import all_dynamic, compare_freeze, far_bodies, summarise, trial_outcomes
-from sim.trial import label_grasp
+from sim.agreement import compare_freeze, far_bodies, summarise, trial_outcomes
+from sim.trial import frozen_bodies, label_grasp
 
 from tests.sim.conftest import top_down
 
@@ -55,22 +55,64 @@ def test_compare_freeze_known_sequences():
     assert s["time_ratio_frozen_over_dynamic"] == round(4 / 7, 4)
 
 
-def test_all_dynamic_freezes_nothing_and_restores():
-    """A box 0.2 m from the grasp counts as frozen with the shipped rule, not under all_dynamic
-    (label_grasp reads the same module setting), and the setting comes back afterwards."""
-    import sim.trial as trial
+def test_freeze_rule_per_protocol():
+    """A box 0.2 m from the grasp is static under the full protocol's 12 cm rule, dynamic with
+    ALL_DYNAMIC; one 8 cm away is static only under the fast protocol's 5 cm."""
+    from sim.agreement import ALL_DYNAMIC
     from sim.scene import ObjectSpec, SceneSpec, build_scene
+    from sim.trial import PROTOCOLS, frozen_bodies
     from sim.world import CameraSpec
     from tests.sim.conftest import BOX
 
     far = ObjectSpec("cube_small", 1.0, (0.2, 0.0, 0.025), (0.0, 0.0, 0.0, 1.0))
-    scene = build_scene(SceneSpec(seed=0, object_set="pybullet", objects=(BOX, far), camera=CameraSpec()))
+    near = ObjectSpec("cube_small", 1.0, (0.0, 0.105, 0.025), (0.0, 0.0, 0.0, 1.0))
+    scene = build_scene(SceneSpec(seed=0, object_set="pybullet", objects=(BOX, far, near), camera=CameraSpec()))
     try:
         pose = top_down(0.02)
         assert far_bodies(scene, pose, 0) == 1
-        before = trial.FREEZE_DISTANCE
-        with all_dynamic():
-            assert far_bodies(scene, pose, 0) == 0
-        assert trial.FREEZE_DISTANCE == before
+        assert frozen_bodies(scene, pose, 0, PROTOCOLS["full"].freeze_distance) == [1]
+        assert frozen_bodies(scene, pose, 0, PROTOCOLS["fast"].freeze_distance) == [1, 2]
+        assert frozen_bodies(scene, pose, 0, ALL_DYNAMIC.freeze_distance) == []
     finally:
         scene.world.close()
+
+
+def test_apply_stops_matches_label_grasp_rules():
+    """The offline stopping rule reproduces what label_grasp reports for the same sequences."""
+    from sim.agreement import apply_stops
+
+    out = np.zeros((5, 25), dtype=bool)
+    out[0] = True  # 5/5 -> stops at 5, q = 1
+    out[1, [0, 2, 4, 6, 8, 10, 12, 14, 16, 18]] = True  # alternating start, 10 in all -> 25 trials, q 0.4
+    out[2, :9] = True; out[2, 0] = False  # 8 of the first 10 after a mixed start -> stops at 10, q 0.8
+    out[3, [1, 20]] = True  # 1 of 5, 1 of 10 -> stops at 10, q 0.1
+    out[4, [0, 5, 9, 13, 17, 21]] = True  # 3 of 10 (open), 4 of 15 (open) -> 25 trials, q 6/25
+    q, t = apply_stops(out, 5, ((10, 2, 8), (15, 3, 12)))
+    assert t.tolist() == [5, 25, 10, 10, 25]
+    assert np.allclose(q, [1.0, 0.4, 0.8, 0.1, 6 / 25])
+    q0, t0 = apply_stops(out, 5)
+    assert t0.tolist() == [5, 25, 25, 25, 25]
+
+
+def test_label_grasp_checkpoints_stop_like_apply_stops(box_scene):
+    """label_grasp with the fast protocol's checkpoints stops where apply_stops says, on the same draws."""
+    from sim.agreement import apply_stops
+    from sim.trial import PROTOCOLS
+
+    scene, gripper = box_scene
+    state = scene.world.save_state()
+    fast = PROTOCOLS["fast"]
+    from model.pose import Pose
+    from tests.sim.conftest import TOP_DOWN
+
+    seen = set()
+    for y in (0.0, 0.03, 0.034, 0.037):  # pads from centred to a few mm on the cube's edge
+        pose = Pose(TOP_DOWN, np.array([0.0, y, 0.045]))
+        rng = np.random.default_rng(11)
+        seq = trial_outcomes(scene, gripper, pose, 0, copy.deepcopy(rng), state, protocol=fast)
+        lab = label_grasp(scene, gripper, pose, 0, rng, state, early_stop=5, protocol=fast)
+        q, t = apply_stops(seq[None], 5, fast.checkpoints)
+        assert lab.collision == 0
+        assert (lab.trials, lab.successes) == (int(t[0]), int(round(q[0] * t[0])))
+        seen.add(lab.trials)
+    assert len(seen) >= 2, seen  # more than one stopping point was exercised

@@ -274,7 +274,34 @@ def test_folder_from_before_the_mix_setting_resumes_as_paper(tiny, tmp_path):
         generate(GenerationConfig(n_scenes=2, **TINY, mix="v2"), out, workers=1, progress=False)
 
 
-@pytest.mark.parametrize("field, value", [("mix", "v3"), ("mix", None), ("object_set", "no-such-set"),
+def test_label_protocol_is_part_of_the_identity(tiny, tmp_path):
+    """A folder labelled with the full protocol cannot be extended with the fast one (and a folder
+    from before the setting reads as full); the fast protocol's shards record it and stop early
+    where its checkpoints say."""
+    import shutil
+
+    with pytest.raises(ValueError, match="cfg.*differs in label"):
+        generate(GenerationConfig(n_scenes=2, **TINY, label="fast"), tiny, workers=1, progress=False)
+    out = tmp_path / "old"
+    shutil.copytree(tiny, out)
+    man = json.loads((out / "manifest.json").read_text())
+    del man["config"]["label"]
+    (out / "manifest.json").write_text(json.dumps(man))
+    before = {p.name: p.read_bytes() for p in out.glob("shard_*.npz")}
+    man = generate(GenerationConfig(n_scenes=2, **TINY), out, workers=1, progress=False)
+    assert {p.name: p.read_bytes() for p in out.glob("shard_*.npz")} == before and man["config"]["label"] == "full"
+    fast = tmp_path / "fast"
+    generate(GenerationConfig(n_scenes=1, **{**TINY, "n_trials": 12}, early_stop=5, label="fast"), fast, workers=1,
+             progress=False)
+    with np.load(fast / "shard_00000.npz") as z:
+        meta = json.loads(str(z["meta"]))
+        trials, succ, col = z["trials"], z["successes"], z["collision"]
+    assert meta["protocol"]["name"] == "fast" and meta["protocol"]["freeze_distance"] == 0.05
+    assert set(trials[col == 0].tolist()) <= {5, 10, 12}
+    assert stats(fast)["label"] == "fast"
+
+
+@pytest.mark.parametrize("field, value", [("mix", "v3"), ("mix", None), ("label", "quick"), ("object_set", "no-such-set"),
                                           ("n_objects", (3, 1)), ("n_objects", (0, 2)), ("seed", -1),
                                           ("scenes_per_shard", 0), ("early_stop", 99), ("split", "dev"),
                                           ("grasps_per_object", 2.5), ("n_trials", 0)])
