@@ -13,10 +13,10 @@ def serve(
     (see service/README.md); they are validated and printed (secrets masked) before start-up."""
     import logging
 
-    import uvicorn
     from pydantic import ValidationError
 
     from service.main import create_app
+    from service.server import run
     from service.settings import get_settings
 
     try:
@@ -31,5 +31,4 @@ def serve(
     for k, v in settings.public_dict().items():
         typer.echo(f"  {k.upper():<{width}}  {v}")
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    uvicorn.run(create_app(settings), host=host, port=port, log_level=settings.log_level, access_log=access_log,
-                timeout_graceful_shutdown=max(1, round(settings.shutdown_grace_s)))
+    run(create_app(settings), settings, host=host, port=port, access_log=access_log)

@@ -12,6 +12,11 @@
      ├── Unauthorized            401 unauthorized
      ├── UnsupportedMediaType    415 unsupported_media_type
      ├── NotFound                404 not_found
+     ├── BadRequest              400 bad_request          (malformed HTTP, e.g. Content-Length)
+     ├── RequestTimeout          408 request_timeout      (the request's headers/body came too slowly)
+     ├── DeadlineExceeded        504 deadline_exceeded    (the job ran past the server's time budget;
+     │                                                    not retried: it would again)
+     ├── ClientDisconnected      499 client_closed_request (only in server logs; never reaches a client)
      ├── ServerError             any other status (500 internal_error, unexpected bodies)
      └── TransportError          no usable HTTP answer
           ├── ConnectionFailed   could not connect / connection dropped (after retries)
@@ -27,7 +32,8 @@ from typing import Any
 
 __all__ = [
     "EquiGQError", "InvalidInput", "NoCrops", "SessionNotFound", "Overloaded", "NotReady", "PayloadTooLarge",
-    "Unauthorized", "UnsupportedMediaType", "NotFound", "ServerError", "TransportError", "ConnectionFailed",
+    "Unauthorized", "UnsupportedMediaType", "NotFound", "BadRequest", "RequestTimeout", "DeadlineExceeded",
+    "ClientDisconnected", "ServerError", "TransportError", "ConnectionFailed",
     "Timeout", "error_for",
 ]
 
@@ -90,6 +96,22 @@ class NotFound(EquiGQError):
     code = "not_found"
 
 
+class BadRequest(EquiGQError):
+    code = "bad_request"
+
+
+class RequestTimeout(EquiGQError):
+    code = "request_timeout"
+
+
+class DeadlineExceeded(EquiGQError):
+    code = "deadline_exceeded"
+
+
+class ClientDisconnected(EquiGQError):
+    code = "client_closed_request"
+
+
 class ServerError(EquiGQError):
     code = "internal_error"
 
@@ -108,7 +130,8 @@ class Timeout(TransportError):
 
 _BY_CODE: dict[str, type[EquiGQError]] = {
     c.code: c for c in (InvalidInput, NoCrops, SessionNotFound, Overloaded, NotReady, PayloadTooLarge,
-                        Unauthorized, UnsupportedMediaType, NotFound)
+                        Unauthorized, UnsupportedMediaType, NotFound, BadRequest, RequestTimeout, DeadlineExceeded,
+                        ClientDisconnected)
 }
 
 

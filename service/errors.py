@@ -11,7 +11,11 @@
      ├── PayloadTooLarge        413 payload_too_large  (body over the limit, counted while streaming)
      ├── Unauthorized           401 unauthorized       (X-API-Key missing or wrong)
      ├── UnsupportedMediaType   415 unsupported_media_type (body neither JSON nor msgpack)
-     └── NotFound               404 not_found          (no such route)
+     ├── NotFound               404 not_found          (no such route)
+     ├── BadRequest             400 bad_request        (malformed HTTP, e.g. Content-Length: abc; server.py)
+     ├── RequestTimeout         408 request_timeout    (headers or body too slow; server.py)
+     ├── DeadlineExceeded       504 deadline_exceeded  (a job ran past EQUIGQ_JOB_TIME_BUDGET_S; stopped)
+     └── ClientDisconnected     499 client_closed_request (the client left; its job was skipped or stopped)
 
 Every error body is ``{"code": ..., "detail": ..., "field": ... | null}``; the SDK
 (``clients/errors.py``) raises a class of the same name for each code.
@@ -38,6 +42,10 @@ __all__ = [
     "Unauthorized",
     "UnsupportedMediaType",
     "NotFound",
+    "BadRequest",
+    "RequestTimeout",
+    "DeadlineExceeded",
+    "ClientDisconnected",
     "install_handlers",
     "validation_to_invalid",
 ]
@@ -110,6 +118,28 @@ class UnsupportedMediaType(EquiGQError):
 class NotFound(EquiGQError):
     status_code = 404
     code = "not_found"
+
+
+class BadRequest(EquiGQError):
+    status_code = 400
+    code = "bad_request"
+
+
+class RequestTimeout(EquiGQError):
+    status_code = 408
+    code = "request_timeout"
+
+
+class DeadlineExceeded(EquiGQError):
+    # 504, not 503: the SDK retries 503s, and the same request would only exceed its budget again.
+    status_code = 504
+    code = "deadline_exceeded"
+
+
+class ClientDisconnected(EquiGQError):
+    # nginx's 499: nobody reads it, but metrics and logs tell "client left" apart from errors
+    status_code = 499
+    code = "client_closed_request"
 
 
 def _loc_to_field(loc: tuple) -> str:

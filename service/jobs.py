@@ -2,18 +2,58 @@
 the routers await. Nothing here touches torch directly; the evaluator does, on the worker thread."""
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import re
 import time
-from typing import Any
+from typing import Any, AsyncIterator
 
 import numpy as np
+from fastapi import Request
 
 from service.errors import InvalidInput, NoCrops
+from service.memory import held_bytes
 from service.schemas import CropPublic, PlanRequest, Timings, ObservationFields
 from service.sessions import Session, SessionStore
 from service.settings import Settings
-from service.worker import InferenceWorker, JobStats
+from service.worker import CancelToken, InferenceWorker, JobStats
 
-__all__ = ["encode_observation", "check_crop", "crops_public", "timings", "warmup", "plan_on_worker", "score_admissibility"]
+__all__ = ["encode_observation", "check_crop", "crops_public", "timings", "warmup", "plan_on_worker",
+           "score_admissibility", "client_watch", "idempotency_key"]
+
+_IDEM_KEY = re.compile(r"^[A-Za-z0-9._:-]{8,128}$")
+
+
+@contextlib.asynccontextmanager
+async def client_watch(request: Request) -> AsyncIterator[CancelToken]:
+    """A token that is set when the client disconnects while its job waits or runs, so that the
+    worker skips or stops it. Only after the body has been read: the ASGI server then answers
+    ``receive()`` with nothing but ``http.disconnect`` (when the client goes, or once the
+    response is complete)."""
+    token = CancelToken()
+
+    async def watch() -> None:
+        while True:
+            msg = await request.receive()
+            if msg.get("type") == "http.disconnect":
+                token.set()
+                return
+
+    task = asyncio.ensure_future(watch())
+    try:
+        yield token
+    finally:
+        task.cancel()
+
+
+def idempotency_key(request: Request) -> str | None:
+    """The ``Idempotency-Key`` header, validated (the SDK sends one per logical /encode)."""
+    key = request.headers.get("idempotency-key")
+    if key is None:
+        return None
+    if not _IDEM_KEY.match(key):
+        raise InvalidInput("Idempotency-Key: 8-128 characters of A-Z a-z 0-9 . _ : -", field="Idempotency-Key")
+    return key
 
 
 def timings(t0: float, stats: JobStats | None, **extra: float) -> Timings:
@@ -56,25 +96,58 @@ def _encode_on_worker(ev: Any, req: ObservationFields, max_crops: int) -> tuple[
     scene = observe_scene(req.points, req.labels, up=req.up, plane=req.plane)
     t2 = time.perf_counter()
     enc = ev.encode(req.points, cc.centers)
-    # nbytes reads torch tensor sizes: done here so that not even that touches torch on the event loop
-    return cc, scene, enc, int(enc.nbytes) + scene.nbytes, {
+    instances = np.asarray(cc.instances, np.int64)
+    # reads torch storages: done here so that not even that touches torch on the event loop
+    nbytes = held_bytes(enc, scene, instances)
+    return cc, scene, enc, instances, nbytes, {
         "crops_ms": 1e3 * (t1 - t0), "scene_ms": 1e3 * (t2 - t1), "encode_ms": 1e3 * (time.perf_counter() - t2)}
 
 
 async def encode_observation(req: ObservationFields, store: SessionStore, worker: InferenceWorker,
-                             settings: Settings) -> tuple[Session, JobStats, dict[str, float]]:
-    """Crop + encode on the worker, store as a new session (may evict least-recently-used ones)."""
+                             settings: Settings, token: CancelToken | None = None,
+                             key: str | None = None) -> tuple[Session, JobStats | None, dict[str, float]]:
+    """Crop + encode on the worker, store as a new session (may evict least-recently-used ones).
+
+    ``key`` (the client's Idempotency-Key): a retry of an /encode that the server already did
+    answers with that live session instead of a second one; a retry arriving while the first is
+    still running waits for it. (An orphan from a retry without a key lives until its TTL.)"""
+    if key is not None:
+        done = store.by_idempotency_key(key)
+        if done is not None:
+            return done, None, {}
+        running = store.encoding.get(key)
+        if running is not None:
+            s = await asyncio.shield(running)
+            return store.get(s.id), None, {}
+        fut = asyncio.get_running_loop().create_future()
+        store.encoding[key] = fut
+        try:
+            s, stats, phases = await _encode(req, store, worker, settings, token, key)
+        except BaseException as e:
+            fut.set_exception(e)
+            fut.exception()  # retrieved: no "never retrieved" warning when nobody else waited
+            raise
+        else:
+            fut.set_result(s)
+            return s, stats, phases
+        finally:
+            store.encoding.pop(key, None)
+    return await _encode(req, store, worker, settings, token, None)
+
+
+async def _encode(req: ObservationFields, store: SessionStore, worker: InferenceWorker, settings: Settings,
+                  token: CancelToken | None, key: str | None) -> tuple[Session, JobStats, dict[str, float]]:
     ev = worker.evaluator
     if req.crop_radius is not None and abs(req.crop_radius - ev.crop_radius) > 1e-9:
         raise InvalidInput(f"crop_radius: this model was trained on r_c = {ev.crop_radius:g} m; crops of "
                            f"{req.crop_radius:g} m would give wrong scores", field="crop_radius")
     max_crops = req.max_crops or min(16, settings.max_crops)
-    (cc, scene, enc, nbytes, phases), stats = await worker.call(lambda e: _encode_on_worker(e, req, max_crops),
-                                                                label="encode")
+    (cc, scene, enc, instances, nbytes, phases), stats = await worker.call(
+        lambda e: _encode_on_worker(e, req, max_crops), label="encode", token=token)
     up = np.asarray(req.up, dtype=np.float64)
     session = Session(encoded=enc, centers=np.asarray(enc.centers, np.float32), n_raw=np.asarray(enc.n_raw),
                       crop_source=cc.source, up=up / np.linalg.norm(up), weights_id=ev.weights_id,
-                      nbytes=nbytes, scene=scene, instances=np.asarray(cc.instances, np.int64))
+                      nbytes=nbytes, scene=scene, instances=instances, idempotency_key=key)
     store.add(session)
     return session, stats, phases
 

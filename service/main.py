@@ -17,6 +17,7 @@ from fastapi.openapi.utils import get_openapi
 from clients import wire
 from service.errors import install_handlers
 from service.jobs import warmup
+from service.memory import Trimmer
 from service.metrics import Metrics, MetricsMiddleware, RequestIdMiddleware
 from service.routers import api_router
 from service.routers.operations import RANDOM_INIT_WARNING, _version
@@ -44,19 +45,23 @@ binary responses (arrays come back as `<f4` ndarray maps). The Python SDK uses i
 
 **Errors** are `{{"code", "detail", "field"}}`: 401 `unauthorized`, 404 `session_not_found`,
 413 `payload_too_large`, 415 `unsupported_media_type`, 422 `invalid_input` / `no_crops`,
-503 `overloaded` / `not_ready` (with `Retry-After`).
+503 `overloaded` / `not_ready` (with `Retry-After`), 504 `deadline_exceeded` (a job ran past the
+server's time budget). From the HTTP layer, in the same format: 400 `bad_request` (malformed
+request line, headers or Content-Length), 408 `request_timeout` (headers or body too slow).
 
 **Auth.** When the server has `EQUIGQ_API_KEYS`, every route but `/health` and `/ready` needs
 `X-API-Key`.
 """
 
 
-async def _sweep(store: SessionStore, every_s: float) -> None:
+async def _sweep(store: SessionStore, trimmer: Trimmer, every_s: float) -> None:
     while True:
         await asyncio.sleep(every_s)
         n = store.sweep()
         if n:
             log.info("expired %d idle session(s)", n)
+        # an idle server gets no after-job trim: give back what the expired sessions held now
+        await asyncio.to_thread(trimmer.maybe_trim)
 
 
 def _openapi(app: FastAPI) -> dict[str, Any]:
@@ -65,12 +70,24 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
         return app.openapi_schema
     schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
     comps = schema.setdefault("components", {}).setdefault("schemas", {})
+    # routes answer msgpack to `Accept: application/msgpack` (transport.respond): same schema
+    for path_item in schema.get("paths", {}).values():
+        for op in path_item.values():
+            content = op.get("responses", {}).get("200", {}).get("content", {})
+            if "application/json" in content and op.get("operationId") in _BINARY_OPS:
+                for media in wire.BINARY_TYPES:
+                    content[media] = {**content["application/json"], "description": _BINARY_RESPONSE}
     for model in (EncodeRequest, ScoreRequest, PlanRequest):
         s = model.model_json_schema(ref_template="#/components/schemas/{model}")
         comps.update(s.pop("$defs", {}))
         comps[model.__name__] = s
     app.openapi_schema = schema
     return schema
+
+
+_BINARY_OPS = {"encode", "get_session", "score", "plan"}
+_BINARY_RESPONSE = ("sent for Accept: application/msgpack: the same fields, arrays as <f4 ndarray maps "
+                    "{dtype, shape, data}")
 
 
 def _load(settings: Settings):
@@ -87,13 +104,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     """A ready-to-serve app; ``settings`` default to the environment (``get_settings()``)."""
     settings = settings or get_settings()
     metrics = Metrics()
-    store = SessionStore(settings.session_budget_bytes, settings.session_ttl_s)
+    trimmer = Trimmer(int(settings.trim_slack_mb * 2**20))
+    store = SessionStore(settings.session_budget_bytes, settings.session_ttl_s, on_free=trimmer.freed)
     worker = InferenceWorker(
         lambda: _load(settings), queue_size=settings.queue_size, max_batch_poses=settings.max_batch_poses,
         batch_window_ms=settings.batch_window_ms, queue_timeout_s=settings.queue_timeout_s,
         retry_after_s=settings.retry_after_s, warmup=warmup if settings.warmup else None,
-        torch_threads=settings.torch_threads, observer=metrics)
-    metrics.bind(store, worker)
+        torch_threads=settings.torch_threads, observer=metrics, job_budget_s=settings.job_time_budget_s,
+        after_job=trimmer.maybe_trim)
+    metrics.bind(store, worker, trimmer)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -104,7 +123,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         log.info("serving %s (weights %s)", ev.name, ev.weights_id)
         if ev.is_random_init:
             log.warning("%s", RANDOM_INIT_WARNING.upper())
-        sweeper = asyncio.create_task(_sweep(store, min(30.0, max(0.05, settings.session_ttl_s / 4))))
+        sweeper = asyncio.create_task(_sweep(store, trimmer, min(30.0, max(0.05, settings.session_ttl_s / 4))))
         try:
             yield
         finally:
@@ -118,6 +137,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="EquiGQNet grasp-scoring service", version=_version(), description=DESCRIPTION,
                   lifespan=lifespan)
     app.state.settings, app.state.store, app.state.worker, app.state.metrics = settings, store, worker, metrics
+    app.state.trimmer = trimmer
     install_handlers(app)
     app.include_router(api_router)
     app.add_middleware(MetricsMiddleware, metrics=metrics)

@@ -38,14 +38,31 @@ class Metrics:
                                      buckets=(1, 16, 64, 256, 1024, 1536, 4096, 10_000, 20_000, 50_000), registry=r)
         self.poses = Counter("equigq_poses_scored_total", "poses scored by /score", registry=r)
         self.sessions = Gauge("equigq_sessions", "sessions held", registry=r)
-        self.session_bytes = Gauge("equigq_session_bytes", "bytes of encoded crops held", registry=r)
+        self.session_bytes = Gauge("equigq_session_bytes", "bytes sessions hold as the budget counts them (measured "
+                                   "buffers: crops, features, scene cloud + labels; plus overhead)", registry=r)
+        self.rss = Gauge("equigq_process_rss_bytes", "resident set size of the server process", registry=r)
+        self.trims = Gauge("equigq_malloc_trims", "malloc_trim calls so far (glibc)", registry=r)
+        self.trim_released = Gauge("equigq_malloc_trim_released_bytes", "RSS given back by malloc_trim so far",
+                                   registry=r)
+        self.jobs_skipped = Gauge("equigq_jobs_skipped", "jobs never started because their client had left",
+                                  registry=r)
+        self.jobs_stopped = Gauge("equigq_jobs_stopped", "jobs stopped early (client left or time budget spent)",
+                                  registry=r)
         self.evictions = Gauge("equigq_session_evictions", "sessions evicted by the byte budget so far", registry=r)
         self.expirations = Gauge("equigq_session_expirations", "sessions expired by the idle TTL so far", registry=r)
         self.queue_depth = Gauge("equigq_queue_depth", "jobs queued or running on the inference worker", registry=r)
         # 503s (queue full / waited too long) are equigq_requests_total{status="503"}
 
-    def bind(self, store: Any, worker: Any) -> None:
+    def bind(self, store: Any, worker: Any, trimmer: Any = None) -> None:
         """Gauges read live state at scrape time (no bookkeeping on the hot path)."""
+        from service.memory import rss_bytes
+
+        self.rss.set_function(rss_bytes)
+        if trimmer is not None:
+            self.trims.set_function(lambda: trimmer.trims)
+            self.trim_released.set_function(lambda: trimmer.released_bytes)
+        self.jobs_skipped.set_function(lambda: worker.skipped)
+        self.jobs_stopped.set_function(lambda: worker.stopped)
         self.sessions.set_function(lambda: len(store))
         self.session_bytes.set_function(lambda: store.bytes_held)
         self.evictions.set_function(lambda: store.evicted)

@@ -3,8 +3,10 @@
 A session holds the ``EncodedCrops`` of one observation (crops resampled and centred; the
 equivariant features are recomputed cheaply per request by the evaluator or cached inside it)
 and the observed scene the planners need (``planners.ObservedScene``: a voxel-downsampled copy of
-the cloud with its labels, and the support plane); ``EncodedCrops.nbytes + scene.nbytes`` is what
-counts against the budget. Touching a session (score,
+the cloud with its labels, and the support plane). What counts against the budget is
+``service.memory.held_bytes`` of all of it: every buffer the session keeps alive, measured, plus
+object overhead (issue 14 D: the crops alone were 72x too low). Dropping sessions calls
+``on_free`` so that the allocator can be trimmed (``service.memory.Trimmer``). Touching a session (score,
 plan, GET) refreshes both its LRU position and its TTL. Only the event loop calls the store; the
 lock is there so that a future caller on another thread cannot corrupt the order silently.
 """
@@ -34,9 +36,10 @@ class Session:
     crop_source: str
     up: np.ndarray  # (3,) unit up vector given at encode time
     weights_id: str
-    nbytes: int  # encoded crops + scene
+    nbytes: int  # measured: every buffer held (crops, features, scene cloud + labels) + overhead
     scene: Any = None  # planners.ObservedScene: voxel copy of the cloud, labels, support plane
     instances: np.ndarray | None = None  # (K,) instance label each crop is centred on (-1: none)
+    idempotency_key: str | None = None  # the client's Idempotency-Key of the /encode that made it
     id: str = field(default_factory=lambda: secrets.token_urlsafe(16))
     created_at: float = 0.0
     last_used: float = 0.0
@@ -49,11 +52,15 @@ class Session:
 class SessionStore:
     """LRU by bytes + idle TTL. ``clock`` is injectable so that expiry is testable without sleeping."""
 
-    def __init__(self, budget_bytes: int, ttl_s: float, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, budget_bytes: int, ttl_s: float, clock: Callable[[], float] = time.monotonic,
+                 on_free: Callable[[], None] | None = None) -> None:
         self.budget_bytes = int(budget_bytes)
+        self._on_free = on_free
         self.ttl_s = float(ttl_s)
         self._clock = clock
         self._items: OrderedDict[str, Session] = OrderedDict()
+        self._by_key: dict[str, str] = {}  # Idempotency-Key -> session id, for live sessions only
+        self.encoding: dict[str, Any] = {}  # Idempotency-Key -> asyncio.Future of an /encode running now
         self._bytes = 0
         self._lock = threading.Lock()
         self.evicted = 0
@@ -90,12 +97,16 @@ class SessionStore:
         with self._lock:
             self._drop_expired(now)
             while self._items and self._bytes + s.nbytes > self.budget_bytes:
-                sid, old = self._items.popitem(last=False)
-                self._bytes -= old.nbytes
+                sid = next(iter(self._items))
+                self._remove(sid)
                 evicted.append(sid)
             self._items[s.id] = s
             self._bytes += s.nbytes
+            if s.idempotency_key is not None:
+                self._by_key[s.idempotency_key] = s.id
         self.evicted += len(evicted)
+        if evicted:
+            self._freed()
         return evicted
 
     def get(self, session_id: str, touch: bool = True) -> Session:
@@ -107,6 +118,7 @@ class SessionStore:
                 self._remove(session_id)
                 self.expired += 1
                 s = None
+                self._freed()
             if s is None:
                 raise SessionNotFound(
                     f"session_id: no session {session_id!r} (unknown, expired after {self.ttl_s:g} s idle, "
@@ -116,26 +128,49 @@ class SessionStore:
                 self._items.move_to_end(session_id)
         return s
 
+    def by_idempotency_key(self, key: str) -> Session | None:
+        """The live session an earlier ``/encode`` with this key made (refreshed), else None."""
+        with self._lock:
+            sid = self._by_key.get(key)
+        if sid is None:
+            return None
+        try:
+            return self.get(sid)
+        except SessionNotFound:
+            return None
+
     def delete(self, session_id: str) -> None:
         with self._lock:
             if session_id not in self._items:
                 raise SessionNotFound(f"session_id: no session {session_id!r}", field="session_id")
             self._remove(session_id)
+        self._freed()
 
     def sweep(self) -> int:
         """Drop every expired session now (the periodic task frees memory of abandoned sessions)."""
         with self._lock:
-            return self._drop_expired(self._clock())
+            n = self._drop_expired(self._clock())
+        if n:
+            self._freed()
+        return n
 
     def clear(self) -> None:
         with self._lock:
             self._items.clear()
+            self._by_key.clear()
             self._bytes = 0
+        self._freed()
+
+    def _freed(self) -> None:
+        if self._on_free is not None:
+            self._on_free()
 
     # -- internals (lock held) ---------------------------------------------------------------
     def _remove(self, session_id: str) -> None:
         s = self._items.pop(session_id)
         self._bytes -= s.nbytes
+        if s.idempotency_key is not None and self._by_key.get(s.idempotency_key) == session_id:
+            del self._by_key[s.idempotency_key]
 
     def _drop_expired(self, now: float) -> int:
         # Oldest-used first, so the scan stops at the first live session.

@@ -33,7 +33,10 @@ class Settings(BaseSettings):
 
     # --- sessions ----------------------------------------------------------------------------
     session_ttl_s: float = Field(600.0, gt=0, description="idle time after which a session expires")
-    session_budget_mb: float = Field(1024.0, gt=0, description="bytes of cached crops held before LRU eviction")
+    session_budget_mb: float = Field(1024.0, gt=0, description="measured bytes sessions hold (crops, features, "
+                                     "scene cloud + labels, overhead) before LRU eviction")
+    trim_slack_mb: float = Field(16.0, ge=0, description="RSS growth since the last malloc_trim that triggers "
+                                 "the next one (glibc; also after sessions are freed)")
 
     # --- inference worker --------------------------------------------------------------------
     queue_size: int = Field(64, ge=1, le=100_000, description="jobs queued or running on the worker; beyond -> 503")
@@ -43,6 +46,16 @@ class Settings(BaseSettings):
     queue_timeout_s: float = Field(30.0, gt=0, description="longest a job may wait in the queue before 503 "
                                    "(a job that has started always runs to the end)")
     retry_after_s: float = Field(1.0, gt=0, description="Retry-After sent with 503 answers")
+    job_time_budget_s: float = Field(120.0, gt=0, description="longest one encode/plan job may hold the inference "
+                                     "worker; CEM stops at its next iteration, rank at its next chunk (504)")
+
+    # --- connections (service/server.py) ---------------------------------------------------------
+    header_timeout_s: float = Field(10.0, gt=0, description="from a request's first byte (or the connection's "
+                                    "opening) to the end of its headers; then 408 and close")
+    body_timeout_s: float = Field(60.0, gt=0, description="from the end of the headers to the end of the body; "
+                                  "then 408 and close")
+    keepalive_timeout_s: float = Field(5.0, gt=0, description="idle time of a keep-alive connection before close")
+    max_connections: int = Field(512, ge=1, description="open connections; beyond, a new one gets 503 and is closed")
 
     # --- request limits ----------------------------------------------------------------------
     max_points: int = Field(200_000, ge=16, description="points per uploaded cloud")

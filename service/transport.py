@@ -14,9 +14,10 @@ from typing import Any, TypeVar
 import anyio
 from fastapi import Request, Response
 from pydantic import BaseModel, ValidationError
+from starlette.requests import ClientDisconnect
 
 from clients import wire
-from service.errors import InvalidInput, PayloadTooLarge, UnsupportedMediaType, validation_to_invalid
+from service.errors import ClientDisconnected, InvalidInput, PayloadTooLarge, UnsupportedMediaType, validation_to_invalid
 from service.settings import Settings
 
 __all__ = ["read_body", "parse_body", "respond", "body_openapi", "BINARY_MEDIA_TYPE"]
@@ -34,11 +35,16 @@ async def read_body(request: Request, limit: int) -> bytes:
         raise PayloadTooLarge(f"body: {declared} bytes exceed the limit of {limit} bytes", field="body")
     chunks: list[bytes] = []
     n = 0
-    async for chunk in request.stream():
-        n += len(chunk)
-        if n > limit:
-            raise PayloadTooLarge(f"body: more than {limit} bytes (limit)", field="body")
-        chunks.append(chunk)
+    try:
+        async for chunk in request.stream():
+            n += len(chunk)
+            if n > limit:
+                raise PayloadTooLarge(f"body: more than {limit} bytes (limit)", field="body")
+            chunks.append(chunk)
+    except ClientDisconnect:
+        # the client left mid-body, or service/server.py cut a too-slow body off (and already
+        # answered 408): not a server error
+        raise ClientDisconnected(f"body: the connection closed after {n} bytes", field="body") from None
     return b"".join(chunks)
 
 

@@ -10,6 +10,13 @@ and runs them as one ``GraspEvaluator.score_many`` forward pass. Under load this
 own: jobs pile up while the previous pass runs. Encode and plan jobs run one at a time, in arrival
 order relative to each other. A failing fused pass is retried job by job so that one bad request
 cannot fail the others it was batched with.
+
+Work bounds (issue 14): a job whose client left (its :class:`CancelToken` is set) or that waited
+``queue_timeout_s`` is never started. A running ``call`` job (encode, CEM, rank) gets a
+:class:`BoundedEvaluator` instead of the evaluator: every ``encode``/``score`` it makes first checks
+the token and the job's time budget (``job_budget_s``), so CEM stops at its next iteration and a
+large rank at its next chunk, raising ``ClientDisconnected`` / ``DeadlineExceeded``. Without a
+stop, the calls and hence the results are exactly those of the bare evaluator.
 """
 from __future__ import annotations
 
@@ -24,9 +31,9 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
-from service.errors import EquiGQError, InvalidInput, NotReady, Overloaded
+from service.errors import ClientDisconnected, DeadlineExceeded, EquiGQError, InvalidInput, NotReady, Overloaded
 
-__all__ = ["InferenceWorker", "JobStats", "WorkerObserver"]
+__all__ = ["InferenceWorker", "JobStats", "WorkerObserver", "CancelToken", "BoundedEvaluator"]
 
 log = logging.getLogger("equigq.service")
 _STOP = object()
@@ -47,6 +54,84 @@ class WorkerObserver(Protocol):
     def observe_batch(self, n_requests: int, n_poses: int, seconds: float) -> None: ...
 
 
+class CancelToken:
+    """Set (from the event loop) when the request's client has gone; read by the worker thread."""
+
+    def __init__(self) -> None:
+        self._flag = threading.Event()
+        self._loop_event = asyncio.Event()
+
+    def set(self) -> None:
+        self._flag.set()
+        self._loop_event.set()
+
+    @property
+    def is_set(self) -> bool:
+        return self._flag.is_set()
+
+    async def wait(self) -> None:
+        await self._loop_event.wait()
+
+
+def _native_chunk(ev: Any) -> int | None:
+    """Poses per forward pass inside ``GraspEvaluator._run``; splitting a score call at multiples
+    of it runs the very same passes (bit-identical scores). None when it cannot be read."""
+    try:
+        from model import evaluator as me
+
+        if ev.config.shared_encoding:
+            net, _ = ev._scoring_net()
+            return max(1, me._SHARED_CHUNK_FLOATS // net.floats_per_grasp)
+        return me._encode_chunk(ev.config)
+    except Exception:  # a different evaluator (tests, a future model): score in one piece
+        return None
+
+
+class BoundedEvaluator:
+    """The evaluator as a ``call`` job sees it: ``encode``/``score`` stop the job when its client
+    left or its time budget is spent. Large score calls run in pieces of :data:`SCORE_PIECE`
+    poses (rounded to the evaluator's own chunk) so that a rank of 12,288 poses can stop too."""
+
+    SCORE_PIECE = 2048
+
+    def __init__(self, ev: Any, token: CancelToken | None, stop_at: float | None, budget_s: float | None) -> None:
+        self._ev, self._token, self._stop_at, self._budget_s = ev, token, stop_at, budget_s
+        self.checks = 0
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._ev, name)
+
+    def check(self) -> None:
+        self.checks += 1
+        if self._token is not None and self._token.is_set:
+            raise ClientDisconnected("the client closed the connection; job stopped")
+        if self._stop_at is not None and time.perf_counter() > self._stop_at:
+            raise DeadlineExceeded(f"job stopped after its time budget of {self._budget_s:g} s "
+                                   f"(EQUIGQ_JOB_TIME_BUDGET_S); ask for fewer crops, samples or candidates")
+
+    def encode(self, *args: Any, **kw: Any) -> Any:
+        self.check()
+        return self._ev.encode(*args, **kw)
+
+    def score(self, enc: Any, rotations: Any, translations: Any, crop: Any = None) -> Any:
+        self.check()
+        m = len(rotations)
+        native = _native_chunk(self._ev)
+        if native is None or m <= self.SCORE_PIECE:
+            return self._ev.score(enc, rotations, translations, crop=crop)
+        piece = max(1, self.SCORE_PIECE // native) * native
+        crops = np.asarray(crop) if crop is not None and np.ndim(crop) else None
+        parts = []
+        for a in range(0, m, piece):
+            if a:
+                self.check()
+            c = crop if crops is None else crops[a:a + piece]
+            parts.append(self._ev.score(enc, rotations[a:a + piece], translations[a:a + piece], crop=c))
+        first = parts[0]
+        return type(first)(**{k: np.concatenate([getattr(p, k) for p in parts])
+                              for k in ("quality", "collision", "score", "logits")})
+
+
 @dataclass
 class _Job:
     kind: str  # "score" | "call"
@@ -56,6 +141,7 @@ class _Job:
     args: tuple | None = None  # "score": (encoded, R, t, crop)
     n_poses: int = 0
     label: str = "call"
+    token: CancelToken | None = None
     enqueued: float = field(default_factory=time.perf_counter)
     started: bool = False  # set by the worker thread; read by the waiting request
 
@@ -86,7 +172,8 @@ class InferenceWorker:
     def __init__(self, loader: Callable[[], Any], *, queue_size: int, max_batch_poses: int,
                  batch_window_ms: float = 0.0, queue_timeout_s: float = 30.0, retry_after_s: float = 1.0,
                  warmup: Callable[[Any], None] | None = None, torch_threads: int | None = None,
-                 observer: WorkerObserver | None = None) -> None:
+                 observer: WorkerObserver | None = None, job_budget_s: float | None = None,
+                 after_job: Callable[[], Any] | None = None) -> None:
         self._loader = loader
         self._warmup = warmup
         self._torch_threads = torch_threads
@@ -96,6 +183,10 @@ class InferenceWorker:
         self.queue_timeout_s = queue_timeout_s
         self.retry_after_s = retry_after_s
         self._observer = observer
+        self.job_budget_s = job_budget_s
+        self._after_job = after_job  # e.g. Trimmer.maybe_trim: on this thread, between jobs
+        self.skipped = 0  # jobs never started: their client left first
+        self.stopped = 0  # jobs stopped early: client left or time budget spent
         self._q: queue.Queue = queue.Queue()
         self._deferred: deque = deque()
         self._pending = 0
@@ -138,17 +229,18 @@ class InferenceWorker:
         return self._pending
 
     # -- submission (event loop) -----------------------------------------------------------------
-    async def call(self, fn: Callable[[Any], Any], label: str = "call") -> tuple[Any, JobStats]:
-        """Run ``fn(evaluator)`` on the worker thread."""
+    async def call(self, fn: Callable[[Any], Any], label: str = "call",
+                   token: CancelToken | None = None) -> tuple[Any, JobStats]:
+        """Run ``fn(evaluator)`` on the worker thread (``evaluator``: a :class:`BoundedEvaluator`)."""
         loop = asyncio.get_running_loop()
-        return await self._submit(_Job("call", loop, loop.create_future(), fn=fn, label=label))
+        return await self._submit(_Job("call", loop, loop.create_future(), fn=fn, label=label, token=token))
 
     async def score(self, encoded: Any, rotations: np.ndarray, translations: np.ndarray,
-                    crop: Any = None) -> tuple[Any, JobStats]:
+                    crop: Any = None, token: CancelToken | None = None) -> tuple[Any, JobStats]:
         """Score poses; may be fused with other sessions' concurrent requests."""
         loop = asyncio.get_running_loop()
         job = _Job("score", loop, loop.create_future(), args=(encoded, rotations, translations, crop),
-                   n_poses=len(rotations), label="score")
+                   n_poses=len(rotations), label="score", token=token)
         return await self._submit(job)
 
     async def _submit(self, job: _Job) -> tuple[Any, JobStats]:
@@ -160,14 +252,25 @@ class InferenceWorker:
                                  retry_after_s=self.retry_after_s)
             self._pending += 1
         self._q.put(job)
+        waiters: set[asyncio.Future] = {asyncio.shield(job.future)}
+        gone = None
+        if job.token is not None:
+            gone = asyncio.ensure_future(job.token.wait())
+            waiters.add(gone)
         try:
-            return await asyncio.wait_for(asyncio.shield(job.future), self.queue_timeout_s)
-        except asyncio.TimeoutError:
-            if job.started:  # a long plan is not an overload: let it finish
-                return await job.future
-            job.future.cancel()  # the worker skips it (or discards the result if it just began)
-            raise Overloaded(f"waited {self.queue_timeout_s:g} s in the inference queue; retry later",
-                             retry_after_s=self.retry_after_s) from None
+            await asyncio.wait(waiters, timeout=self.queue_timeout_s, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            if gone is not None:
+                gone.cancel()
+        if job.future.done() or job.started:
+            # a started job is not an overload: it finishes, or stops at its next check if its
+            # client has gone or its budget is spent
+            return await job.future
+        job.future.cancel()  # the worker skips it (or discards the result if it just began)
+        if job.token is not None and job.token.is_set:
+            raise ClientDisconnected("the client closed the connection before its job started")
+        raise Overloaded(f"waited {self.queue_timeout_s:g} s in the inference queue; retry later",
+                         retry_after_s=self.retry_after_s)
 
     # -- the thread ------------------------------------------------------------------------------
     def _run(self) -> None:
@@ -239,7 +342,14 @@ class InferenceWorker:
         return extra
 
     def _execute(self, batch: list[_Job]) -> None:
-        live = [j for j in batch if not j.future.cancelled()]
+        gone = [j for j in batch if j.token is not None and j.token.is_set]
+        live = [j for j in batch if not j.future.cancelled() and not any(j is g for g in gone)]
+        self.skipped += len(gone)
+        for j in gone:
+            try:
+                j.loop.call_soon_threadsafe(_resolve, j.future, None, ClientDisconnected("client left; job skipped"))
+            except RuntimeError:
+                pass
         with self._lock:
             self._pending -= len(batch) - len(live)
         if not live:
@@ -250,7 +360,12 @@ class InferenceWorker:
         start = time.perf_counter()
         try:
             if live[0].kind == "call":
-                outcomes = [self._guard(lambda j=live[0]: j.fn(self.evaluator))]
+                j0 = live[0]
+                stop_at = None if self.job_budget_s is None else start + self.job_budget_s
+                bounded = BoundedEvaluator(self.evaluator, j0.token, stop_at, self.job_budget_s)
+                outcomes = [self._guard(lambda: j0.fn(bounded))]
+                if isinstance(outcomes[0][1], (ClientDisconnected, DeadlineExceeded)):
+                    self.stopped += 1
             else:
                 outcomes = self._score(live)
         finally:
@@ -271,6 +386,11 @@ class InferenceWorker:
                 j.loop.call_soon_threadsafe(_resolve, j.future, (value, stats), exc)
             except RuntimeError:  # loop already closed: nobody is waiting any more
                 pass
+        if self._after_job is not None:  # after the answers are out: costs the next job, not this one
+            try:
+                self._after_job()
+            except Exception:  # housekeeping must never fail a job
+                log.exception("after-job hook failed")
 
     @staticmethod
     def _guard(fn: Callable[[], Any]) -> tuple[Any, BaseException | None]:

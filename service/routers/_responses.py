@@ -12,6 +12,7 @@ _DESC = {
     415: "Content-Type neither JSON nor msgpack (code unsupported_media_type)",
     422: "invalid input; `field` names it (codes invalid_input, no_crops)",
     503: "queue full, queue wait too long, or not ready (codes overloaded, not_ready); Retry-After set",
+    504: "the job ran past the server's time budget and was stopped (code deadline_exceeded); not worth a retry",
 }
 
 

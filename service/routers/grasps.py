@@ -9,7 +9,8 @@ from fastapi import APIRouter, Request, Response
 
 from service.deps import ApiKey, SettingsDep, StoreDep, WorkerDep
 from service.errors import InvalidInput
-from service.jobs import check_crop, crops_public, encode_observation, plan_on_worker, score_admissibility, timings
+from service.jobs import (check_crop, client_watch, crops_public, encode_observation, idempotency_key, plan_on_worker,
+                          score_admissibility, timings)
 from service.routers._responses import errors
 from service.schemas import GraspPublic, PlanRequest, PlanResponse, ScoreRequest, ScoreResponse
 from service.transport import body_openapi, parse_body, respond
@@ -27,7 +28,8 @@ async def score(request: Request, settings: SettingsDep, store: StoreDep, worker
     parse_ms = 1e3 * (time.perf_counter() - t0)
     s = store.get(req.session_id)
     check_crop(req.crop, s.n_crops)
-    out, stats = await worker.score(s.encoded, req.rotations, req.translations, req.crop)
+    async with client_watch(request) as token:
+        out, stats = await worker.score(s.encoded, req.rotations, req.translations, req.crop, token=token)
     flags: dict = {}
     if req.admissibility is not None:
         # numpy only, a few ms per thousand poses: not worth a trip through the torch worker
@@ -39,7 +41,7 @@ async def score(request: Request, settings: SettingsDep, store: StoreDep, worker
 
 
 @router.post("/plan", operation_id="plan", response_model=PlanResponse,
-             responses=errors(401, 404, 413, 415, 422, 503), openapi_extra=body_openapi(PlanRequest))
+             responses=errors(401, 404, 413, 415, 422, 503, 504), openapi_extra=body_openapi(PlanRequest))
 async def plan(request: Request, settings: SettingsDep, store: StoreDep, worker: WorkerDep) -> Response:
     """Best grasps first. `cem`: antipodal seeds refined by CEM on every crop (paper defaults:
     256 seeds + 10 x 128 samples per crop). `rank`: score the given candidates (or antipodal seeds)
@@ -47,12 +49,19 @@ async def plan(request: Request, settings: SettingsDep, store: StoreDep, worker:
     t0 = time.perf_counter()
     req = await parse_body(request, PlanRequest, settings)
     parse_ms = 1e3 * (time.perf_counter() - t0)
+    async with client_watch(request) as token:
+        return await _plan(request, req, settings, store, worker, token, t0, parse_ms)
+
+
+async def _plan(request: Request, req: PlanRequest, settings, store, worker, token, t0: float,
+                parse_ms: float) -> Response:
     extra: dict[str, float] = {}
     if req.session_id is not None:
         s = store.get(req.session_id)
     else:
-        s, enc_stats, phases = await encode_observation(req, store, worker, settings)
-        extra = {**phases, "encode_queue_wait_ms": enc_stats.queue_wait_ms}
+        s, enc_stats, phases = await encode_observation(req, store, worker, settings, token,
+                                                        key=idempotency_key(request))
+        extra = {**phases, "encode_queue_wait_ms": enc_stats.queue_wait_ms if enc_stats else 0.0}
     if req.method == "cem":
         n = s.n_crops * (req.cem.seeds_per_crop + req.cem.iterations * req.cem.samples)
         if n > settings.max_cem_evaluations:
@@ -63,7 +72,8 @@ async def plan(request: Request, settings: SettingsDep, store: StoreDep, worker:
                            field="cem")
     check_crop(req.crop, s.n_crops)
     up = np.asarray(req.up, np.float64) if "up" in req.model_fields_set else s.up
-    res, stats = await worker.call(lambda ev: plan_on_worker(ev, s, req, up), label=f"plan_{req.method}")
+    res, stats = await worker.call(lambda ev: plan_on_worker(ev, s, req, up), label=f"plan_{req.method}",
+                                   token=token)
     grasps = [GraspPublic(matrix=g.matrix, position=g.position, quaternion=g.quaternion, quality=g.quality,
                           collision=g.collision, score=g.score, crop=g.crop, width=g.width, index=g.index)
               for g in res.grasps]

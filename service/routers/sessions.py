@@ -6,7 +6,7 @@ import time
 from fastapi import APIRouter, Request, Response
 
 from service.deps import ApiKey, SettingsDep, StoreDep, WorkerDep
-from service.jobs import crops_public, encode_observation, timings
+from service.jobs import client_watch, crops_public, encode_observation, idempotency_key, timings
 from service.routers._responses import errors
 from service.schemas import EncodeRequest, EncodeResponse, SessionPublic
 from service.transport import body_openapi, parse_body, respond
@@ -15,14 +15,18 @@ router = APIRouter(tags=["sessions"], dependencies=[ApiKey])
 
 
 @router.post("/encode", operation_id="encode", response_model=EncodeResponse,
-             responses=errors(401, 413, 415, 422, 503), openapi_extra=body_openapi(EncodeRequest))
+             responses=errors(401, 413, 415, 422, 503, 504), openapi_extra=body_openapi(EncodeRequest))
 async def encode(request: Request, settings: SettingsDep, store: StoreDep, worker: WorkerDep) -> Response:
     """Choose crop centres (explicit `centers` > instance `labels` > table removal + clustering),
-    encode every crop once, and keep the features as a session for /score and /plan."""
+    encode every crop once, and keep the features as a session for /score and /plan. With an
+    `Idempotency-Key` header, a repeat of the same key answers with the session already made
+    (while it lives), so a retried upload never leaves two sessions."""
     t0 = time.perf_counter()
     req = await parse_body(request, EncodeRequest, settings)
     parse_ms = 1e3 * (time.perf_counter() - t0)
-    session, stats, phases = await encode_observation(req, store, worker, settings)
+    async with client_watch(request) as token:
+        session, stats, phases = await encode_observation(req, store, worker, settings, token,
+                                                          key=idempotency_key(request))
     body = EncodeResponse(session_id=session.id, crops=crops_public(session), crop_source=session.crop_source,
                           expires_in_s=store.expires_in(session), weights_id=session.weights_id,
                           timings=timings(t0, stats, parse_ms=parse_ms, **phases))
