@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import json
 import random
-from dataclasses import dataclass
+import uuid
+from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Sequence
 
 import httpx
@@ -32,6 +33,9 @@ class Call:
     body: dict[str, Any] | None
     parse: Callable[[Any], Any]
     ok: int = 200
+    #: sent as Idempotency-Key (calls that create a session): a retry after the server got the
+    #: first attempt answers with the same session instead of making a second one
+    idempotency_key: str | None = field(default=None)
 
 
 def _poses(poses: Any, name: str) -> np.ndarray:
@@ -70,14 +74,22 @@ class BaseGraspClient:
     """Request building, response parsing and retry policy; no I/O."""
 
     def __init__(self, base_url: str = "http://127.0.0.1:8000", *, api_key: str | None = None, binary: bool = True,
-                 timeout: float | httpx.Timeout | None = DEFAULT_TIMEOUT, max_retries: int = 3,
-                 backoff_s: float = 0.25, max_backoff_s: float = 8.0, reencode: bool = True) -> None:
+                 timeout: float | httpx.Timeout | None = DEFAULT_TIMEOUT, max_retries: int = 12,
+                 backoff_s: float = 0.25, max_backoff_s: float = 4.0, retry_window_s: float = 20.0,
+                 reencode: bool = True) -> None:
         """binary: send and accept ``application/msgpack`` (raw float32 arrays) instead of JSON.
-        max_retries: extra attempts after a 503 or a connection error, with exponential back-off
-        (``Retry-After`` when the server sends it, jittered). reencode: when a ``Session`` handle
-        meets ``session_not_found``, upload its observation again and retry once."""
+        max_retries, retry_window_s: after a 503 or a connection error, retry with exponential
+        back-off (``Retry-After`` when the server sends it, jittered) up to ``max_retries`` times
+        and while the retries start within ``retry_window_s`` of the first attempt; the defaults
+        ride through a server restart of 10 s and more. Every call is safe to repeat: reads and
+        scores are pure, and calls that create a session carry an Idempotency-Key. reencode:
+        when a ``Session`` handle meets ``session_not_found``, upload its observation again and
+        retry once."""
         if max_retries < 0:
             raise ValueError("max_retries: must be >= 0")
+        if retry_window_s < 0:
+            raise ValueError("retry_window_s: must be >= 0")
+        self.retry_window_s = retry_window_s
         self.base_url = base_url.rstrip("/")
         self.api_key = api_key
         self.binary = binary
@@ -89,8 +101,10 @@ class BaseGraspClient:
         self._rng = random.Random()
 
     # -- wire -------------------------------------------------------------------------------------
-    def _headers(self, has_body: bool) -> dict[str, str]:
+    def _headers(self, has_body: bool, call: Call | None = None) -> dict[str, str]:
         h = {"Accept": wire.MSGPACK if self.binary else wire.JSON}
+        if call is not None and call.idempotency_key:
+            h["Idempotency-Key"] = call.idempotency_key
         if has_body:
             h["Content-Type"] = wire.MSGPACK if self.binary else wire.JSON
         if self.api_key:
@@ -128,9 +142,10 @@ class BaseGraspClient:
         raise ServerError(f"HTTP {response.status_code}: {response.text[:500]}", status_code=response.status_code,
                           request=response.request, response=response)
 
-    def _delay(self, attempt: int, response: httpx.Response | None) -> float | None:
-        """Seconds to wait before attempt ``attempt + 1``, or None to give up."""
-        if attempt >= self.max_retries:
+    def _delay(self, attempt: int, response: httpx.Response | None, elapsed_s: float = 0.0) -> float | None:
+        """Seconds to wait before attempt ``attempt + 1``, or None to give up (``elapsed_s``: since
+        the first attempt began)."""
+        if attempt >= self.max_retries or elapsed_s >= self.retry_window_s:
             return None
         base = min(self.max_backoff_s, self.backoff_s * 2**attempt)
         if response is not None:
@@ -140,7 +155,8 @@ class BaseGraspClient:
             except ValueError:
                 pass
         # Full jitter on the upper half: concurrent clients refused together do not return together.
-        return base * (0.5 + 0.5 * self._rng.random())
+        delay = base * (0.5 + 0.5 * self._rng.random())
+        return max(0.0, min(delay, self.retry_window_s - elapsed_s))
 
     # -- calls ----------------------------------------------------------------------------------------
     @staticmethod
@@ -158,7 +174,8 @@ class BaseGraspClient:
         })
 
     def _encode_call(self, observation: dict[str, Any]) -> Call:
-        return Call("POST", "/encode", observation, lambda d: _session_from(d, observation))
+        return Call("POST", "/encode", observation, lambda d: _session_from(d, observation),
+                    idempotency_key=uuid.uuid4().hex)
 
     def _score_call(self, session_id: str, poses: Any, positions: Any, quaternions: Any, crop: Any,
                     admissibility: Mapping[str, Any] | None = None) -> Call:
@@ -205,7 +222,8 @@ class BaseGraspClient:
                         {k: int(v) for k, v in (d.get("dropped") or {}).items()}, dict(d.get("seeds") or {}),
                         None if plane is None else np.asarray(plane, np.float64), d.get("plane_source", "none"))
 
-        return Call("POST", "/plan", body, parse)
+        # an inline observation becomes a session: same protection as /encode
+        return Call("POST", "/plan", body, parse, idempotency_key=uuid.uuid4().hex if observation is not None else None)
 
     @staticmethod
     def _get_session_call(session_id: str) -> Call:

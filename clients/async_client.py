@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import asyncio
+import time
 from typing import Any, Mapping
 
 import httpx
@@ -35,19 +36,21 @@ class AsyncGraspClient(BaseGraspClient):
     # -- I/O ----------------------------------------------------------------------------------------
     async def _request(self, call: Call) -> Any:
         content = self._content(call.body)
-        headers = self._headers(content is not None)
+        headers = self._headers(content is not None, call)
         attempt = 0
+        first = time.monotonic()
         while True:
             try:
                 response = await self._http.request(call.method, call.path, content=content, headers=headers)
             except httpx.ConnectTimeout as e:
-                delay, err = self._delay(attempt, None), e
+                delay, err = self._delay(attempt, None, time.monotonic() - first), e
             except httpx.TimeoutException as e:
                 raise Timeout(f"no answer from {self.base_url}{call.path} in time ({e})", request=e.request) from e
             except httpx.TransportError as e:
-                delay, err = self._delay(attempt, None), e
+                delay, err = self._delay(attempt, None, time.monotonic() - first), e
             else:
-                if response.status_code != 503 or (delay := self._delay(attempt, response)) is None:
+                if response.status_code != 503 or (delay := self._delay(attempt, response,
+                                                                        time.monotonic() - first)) is None:
                     return self._parse(call, response)
                 err = None
             if delay is None:

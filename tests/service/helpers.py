@@ -93,8 +93,9 @@ class Server:
 
 
 @contextlib.contextmanager
-def uvicorn_server(tmp: Path, env: dict[str, str] | None = None, startup_s: float = 120.0) -> Iterator[Server]:
-    port = free_port()
+def uvicorn_server(tmp: Path, env: dict[str, str] | None = None, startup_s: float = 120.0,
+                   port: int | None = None) -> Iterator[Server]:
+    port = port or free_port()
     log = tmp / f"server-{port}.log"
     full_env = {k: v for k, v in os.environ.items() if not k.startswith("EQUIGQ_")}
     full_env.update({"EQUIGQ_LOG_LEVEL": "info", **(env or {})})
