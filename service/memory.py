@@ -33,7 +33,7 @@ __all__ = ["held_bytes", "rss_bytes", "Trimmer", "SESSION_OVERHEAD_BYTES"]
 log = logging.getLogger("equigq.service")
 
 #: Python objects around the buffers (the Session, ndarray and tensor headers, the scene, dicts):
-#: measured with tracemalloc at ~3 kB per one-crop session; rounded up.
+#: an estimate (not measured separately; the RSS-vs-count test bounds the whole).
 SESSION_OVERHEAD_BYTES = 4096
 #: glibc serves allocations from 128 KiB up with their own mmap (page-rounded) and prefixes the
 #: others with a 16-byte header.
