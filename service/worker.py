@@ -252,7 +252,11 @@ class InferenceWorker:
                                  retry_after_s=self.retry_after_s)
             self._pending += 1
         self._q.put(job)
-        waiters: set[asyncio.Future] = {asyncio.shield(job.future)}
+        shielded = asyncio.shield(job.future)
+        # its outcome is read through job.future below; retrieve it here so that asyncio does not
+        # report an exception "never retrieved"
+        shielded.add_done_callback(lambda f: f.cancelled() or f.exception())
+        waiters: set[asyncio.Future] = {shielded}
         gone = None
         if job.token is not None:
             gone = asyncio.ensure_future(job.token.wait())
