@@ -291,6 +291,7 @@ def plan_cem(
     admissibility: AdmissibilityParams = AdmissibilityParams(),
     sampler: str = SAMPLERS[0],
     instances: np.ndarray | None = None,
+    should_stop=None,
 ) -> PlanResult:
     """Refine grasps on every encoded crop with CEM, scored by ``ev``.
 
@@ -300,6 +301,9 @@ def plan_cem(
     Candidates failing a test get quality 0 (and are never returned); ``PlanResult.dropped``
     counts them by first failing test. One ``np.random.default_rng(seed)`` drives seeds and CEM:
     same inputs + seed -> same plan. instances: (K,) instance label per crop (-1: unknown).
+    should_stop: None or a callable that raises to abandon the plan (a service's client went away
+    or its time budget ran out); called before every batch of pose tests and every CEM round, so a
+    plan stops within one round. It never changes a plan that it lets finish.
     Timings: "sample", "cem_seeds", "cem_iter_<i>", "cem", "select", "total" (seconds), and
     "admissibility": the share of them spent in the pose tests.
     """
@@ -322,6 +326,8 @@ def plan_cem(
     t_tests = [0.0]
 
     def masks_of(R, t, g):
+        if should_stop is not None:
+            should_stop()
         t1 = time.perf_counter()
         m = pose_masks(R, t, g, centers, up=u, max_approach_deg=max_approach_deg, crop_radius=r_c, scene=scene,
                        params=admissibility)
@@ -342,6 +348,8 @@ def plan_cem(
     dropped = {r: 0 for r in REASONS}
 
     def score_fn(R: np.ndarray, t: np.ndarray, g: np.ndarray) -> np.ndarray:
+        if should_stop is not None:
+            should_stop()
         q = np.zeros(len(R), dtype=np.float32)
         c = np.zeros(len(R), dtype=np.float32)
         sc = np.zeros(len(R), dtype=np.float32)

@@ -60,6 +60,7 @@ def rank_candidates(
     admissibility: AdmissibilityParams = AdmissibilityParams(),
     sampler: str = SAMPLERS[0],
     instances: np.ndarray | None = None,
+    should_stop=None,
 ) -> PlanResult:
     """Score and sort candidates.
 
@@ -87,6 +88,8 @@ def rank_candidates(
     scene_tests = scene is not None and admissibility.any
 
     def masks_of(R, t, g):
+        if should_stop is not None:  # see plan_cem
+            should_stop()
         return pose_masks(R, t, g, centers, up=u, max_approach_deg=max_approach_deg, crop_radius=r_c, scene=scene,
                           params=admissibility)
 

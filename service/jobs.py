@@ -158,7 +158,8 @@ def plan_on_worker(ev: Any, s: Session, req: PlanRequest, up: np.ndarray) -> Any
 
     p = req.cem
     common = dict(scene=s.scene, up=up, max_approach_deg=req.max_approach_deg, seed=req.seed,
-                  admissibility=req.admissibility.params(), sampler=req.sampler, instances=s.instances)
+                  admissibility=req.admissibility.params(), sampler=req.sampler, instances=s.instances,
+                  should_stop=getattr(ev, "check", None))
     if req.method == "cem":
         params = CEMParams(iterations=p.iterations, samples=p.samples, elite_frac=p.elite_frac,
                            seeds_per_crop=p.seeds_per_crop, seed_noise_deg=p.seed_noise_deg)

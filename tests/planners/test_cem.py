@@ -166,3 +166,31 @@ def test_no_crops_gives_an_empty_plan_with_a_reason(ev):
 def test_plan_cem_bad_arguments(ev, enc, kwargs, name):
     with pytest.raises(ValueError, match=name):
         plan_cem(ev, enc, **kwargs)
+
+
+def test_should_stop_abandons_a_plan_within_a_round_and_never_changes_a_finished_one(ev, enc):
+    """The service's cancellation hook: a callable that raises stops plan_cem and rank_candidates
+    after at most one more round of tests; one that never raises gives the same plan as none."""
+    from planners import rank_candidates
+
+    calls = []
+
+    def stop_after(n):
+        def f():
+            calls.append(1)
+            if len(calls) > n:
+                raise TimeoutError("budget")
+        return f
+
+    with pytest.raises(TimeoutError):
+        plan_cem(ev, enc, params=CEMParams(iterations=10, samples=16, seeds_per_crop=8), should_stop=stop_after(3))
+    assert len(calls) == 4  # raised on the 4th check: the plan did not run its 10 rounds
+    a = plan_cem(ev, enc, params=CEMParams(iterations=3, samples=16, seeds_per_crop=8), seed=2)
+    b = plan_cem(ev, enc, params=CEMParams(iterations=3, samples=16, seeds_per_crop=8), seed=2, should_stop=lambda: None)
+    da, db = a.to_dict(), b.to_dict()
+    da.pop("timings"), db.pop("timings")
+    assert da == db
+    calls.clear()
+    with pytest.raises(TimeoutError):
+        rank_candidates(ev, enc, n_per_crop=8, should_stop=stop_after(0))
+    assert len(calls) == 1
