@@ -7,15 +7,15 @@ from __future__ import annotations
 
 from clients.async_client import AsyncGraspClient
 from clients.client import GraspClient
-from clients.errors import (ConnectionFailed, EquiGQError, InvalidInput, NoCrops, NotFound, NotReady, Overloaded,
-                            PayloadTooLarge, ServerError, SessionNotFound, Timeout, TransportError, Unauthorized,
-                            UnsupportedMediaType)
+from clients.errors import (BadRequest, ConnectionFailed, DeadlineExceeded, EquiGQError, InvalidInput, NoCrops,
+                            NotFound, NotReady, Overloaded, PayloadTooLarge, RequestTimeout, ServerError,
+                            SessionNotFound, ShuttingDown, Timeout, TransportError, Unauthorized, UnsupportedMediaType)
 from clients.types import CropInfo, Grasp, Plan, Scores, ServerInfo, Session, SessionInfo
 
 __all__ = [
     "GraspClient", "AsyncGraspClient",
     "Session", "SessionInfo", "CropInfo", "Scores", "Grasp", "Plan", "ServerInfo",
-    "EquiGQError", "InvalidInput", "NoCrops", "SessionNotFound", "Overloaded", "NotReady", "PayloadTooLarge",
-    "Unauthorized", "UnsupportedMediaType", "NotFound", "ServerError", "TransportError", "ConnectionFailed",
-    "Timeout",
+    "EquiGQError", "InvalidInput", "NoCrops", "SessionNotFound", "Overloaded", "NotReady", "ShuttingDown",
+    "PayloadTooLarge", "Unauthorized", "UnsupportedMediaType", "NotFound", "BadRequest", "RequestTimeout",
+    "DeadlineExceeded", "ServerError", "TransportError", "ConnectionFailed", "Timeout",
 ]

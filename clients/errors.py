@@ -7,7 +7,8 @@
      │    └── NoCrops            422 no_crops
      ├── SessionNotFound         404 session_not_found    (re-encoded transparently when possible)
      ├── Overloaded              503 overloaded           .retry_after_s (retried with back-off first)
-     │    └── NotReady           503 not_ready
+     │    ├── NotReady           503 not_ready
+     │    └── ShuttingDown       503 shutting_down        (the server stopped before answering)
      ├── PayloadTooLarge         413 payload_too_large
      ├── Unauthorized            401 unauthorized
      ├── UnsupportedMediaType    415 unsupported_media_type
@@ -31,7 +32,7 @@ from __future__ import annotations
 from typing import Any
 
 __all__ = [
-    "EquiGQError", "InvalidInput", "NoCrops", "SessionNotFound", "Overloaded", "NotReady", "PayloadTooLarge",
+    "EquiGQError", "InvalidInput", "NoCrops", "SessionNotFound", "Overloaded", "NotReady", "ShuttingDown", "PayloadTooLarge",
     "Unauthorized", "UnsupportedMediaType", "NotFound", "BadRequest", "RequestTimeout", "DeadlineExceeded",
     "ClientDisconnected", "ServerError", "TransportError", "ConnectionFailed",
     "Timeout", "error_for",
@@ -78,6 +79,10 @@ class Overloaded(EquiGQError):
 
 class NotReady(Overloaded):
     code = "not_ready"
+
+
+class ShuttingDown(Overloaded):
+    code = "shutting_down"
 
 
 class PayloadTooLarge(EquiGQError):
@@ -129,7 +134,7 @@ class Timeout(TransportError):
 
 
 _BY_CODE: dict[str, type[EquiGQError]] = {
-    c.code: c for c in (InvalidInput, NoCrops, SessionNotFound, Overloaded, NotReady, PayloadTooLarge,
+    c.code: c for c in (InvalidInput, NoCrops, SessionNotFound, Overloaded, NotReady, ShuttingDown, PayloadTooLarge,
                         Unauthorized, UnsupportedMediaType, NotFound, BadRequest, RequestTimeout, DeadlineExceeded,
                         ClientDisconnected)
 }

@@ -20,6 +20,7 @@ from service.jobs import warmup
 from service.memory import Trimmer
 from service.metrics import Metrics, MetricsMiddleware, RequestIdMiddleware
 from service.routers import api_router
+from service.server import CancelledAs503Middleware
 from service.routers.operations import RANDOM_INIT_WARNING, _version
 from service.schemas import EncodeRequest, PlanRequest, ScoreRequest
 from service.sessions import SessionStore
@@ -45,7 +46,8 @@ binary responses (arrays come back as `<f4` ndarray maps). The Python SDK uses i
 
 **Errors** are `{{"code", "detail", "field"}}`: 401 `unauthorized`, 404 `session_not_found`,
 413 `payload_too_large`, 415 `unsupported_media_type`, 422 `invalid_input` / `no_crops`,
-503 `overloaded` / `not_ready` (with `Retry-After`), 504 `deadline_exceeded` (a job ran past the
+503 `overloaded` / `not_ready` / `shutting_down` (with `Retry-After`; the last when a request was
+still running at the end of the graceful-shutdown timeout), 504 `deadline_exceeded` (a job ran past the
 server's time budget). From the HTTP layer, in the same format: 400 `bad_request` (malformed
 request line, headers or Content-Length), 408 `request_timeout` (headers or body too slow).
 
@@ -142,5 +144,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(api_router)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
     app.add_middleware(RequestIdMiddleware)
+    app.add_middleware(CancelledAs503Middleware, retry_after_s=max(1, round(settings.retry_after_s)))
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     return app

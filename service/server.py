@@ -26,8 +26,10 @@ granian would replace a server the test suite and deployment have been measured 
 """
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import json
-from typing import Any
+from typing import Any, Callable
 
 import h11
 from uvicorn.protocols.http.h11_impl import H11Protocol
@@ -43,6 +45,42 @@ def _canned(status: int, reason: str, code: str, detail: str, field: str | None 
     head = [f"HTTP/1.1 {status} {reason}", "content-type: application/json", f"content-length: {len(body)}",
             "connection: close", *(f"{k}: {v}" for k, v in extra)]
     return ("\r\n".join(head) + "\r\n\r\n").encode() + body
+
+
+class CancelledAs503Middleware:
+    """A request cancelled before it answered (uvicorn cancels what is still running when the
+    graceful-shutdown timeout ends) gets a JSON 503 ``shutting_down`` with Retry-After instead of
+    uvicorn's bare 500: the server is going away, the call itself was fine and may be retried on
+    another replica or after the restart. Outermost middleware, so it sees every send."""
+
+    def __init__(self, app: Callable, retry_after_s: int = 1) -> None:
+        self.app, self.retry_after_s = app, retry_after_s
+
+    async def __call__(self, scope: dict, receive: Callable, send: Callable) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def _send(message: dict) -> None:
+            nonlocal started
+            started = started or message["type"] == "http.response.start"
+            await send(message)
+
+        try:
+            await self.app(scope, receive, _send)
+        except asyncio.CancelledError:
+            if not started:
+                body = json.dumps({"code": "shutting_down", "field": None,
+                                   "detail": "the server shut down before this request finished; retry"}).encode()
+                with contextlib.suppress(Exception):  # the connection may be gone already
+                    await send({"type": "http.response.start", "status": 503,
+                                "headers": [(b"content-type", b"application/json"),
+                                            (b"content-length", str(len(body)).encode()),
+                                            (b"retry-after", str(self.retry_after_s).encode()),
+                                            (b"connection", b"close")]})
+                    await send({"type": "http.response.body", "body": body})
+            raise
 
 
 class GuardedH11Protocol(H11Protocol):

@@ -219,7 +219,8 @@ def test_full_queue_is_503_with_retry_after_then_retries_succeed(server_open, cl
         with pytest.raises(Overloaded) as e:
             impatient.score(s, POSES)
     assert e.value.retry_after_s == 1.0
-    with GraspClient(url, max_retries=30, backoff_s=0.2, max_backoff_s=1.0) as patient:
+    # a window long enough for the slow plan on a loaded 2-core machine (the default 20 s is not)
+    with GraspClient(url, max_retries=200, backoff_s=0.2, max_backoff_s=1.0, retry_window_s=180.0) as patient:
         out = patient.score(s, POSES)  # rides out the busy worker with back-off (may re-encode after TTL)
     busy.join()
     assert out.score.shape == (5,) and "plan" in result, result
@@ -228,7 +229,7 @@ def test_full_queue_is_503_with_retry_after_then_retries_succeed(server_open, cl
 
 
 def test_graceful_shutdown_drains_in_flight(tmp_path, tiny_weights, cloud):
-    env = {"EQUIGQ_WEIGHTS": str(tiny_weights)}
+    env = {"EQUIGQ_WEIGHTS": str(tiny_weights), "EQUIGQ_SHUTDOWN_GRACE_S": "180"}
     with uvicorn_server(tmp_path, env) as srv:
         with GraspClient(srv.url) as c:
             s = c.encode(cloud, centers=[[0, 0, 0]])
@@ -240,3 +241,31 @@ def test_graceful_shutdown_drains_in_flight(tmp_path, tiny_weights, cloud):
         assert srv.proc.wait(60) in (0, -15)
     assert len(result["plan"].grasps) == 1, srv.output()
     assert "Application shutdown complete" in srv.output()
+
+
+def test_request_still_running_after_the_shutdown_grace_gets_503_not_500(tmp_path, tiny_weights, cloud):
+    """uvicorn cancels what still runs when the graceful-shutdown timeout ends; the caller gets the
+    JSON 503 ``shutting_down`` (retryable), never a bare 500."""
+    from clients import ShuttingDown
+
+    env = {"EQUIGQ_WEIGHTS": str(tiny_weights), "EQUIGQ_SHUTDOWN_GRACE_S": "1"}
+    err: dict = {}
+    with uvicorn_server(tmp_path, env) as srv:
+        with GraspClient(srv.url) as c:
+            s = c.encode(cloud, centers=[[0, 0, 0]])
+
+        def run():
+            with GraspClient(srv.url, max_retries=0) as c2:
+                try:
+                    c2.plan(s.session_id, cem=SLOW_PLAN, top_k=1)  # several seconds, well over the grace
+                except Exception as e:  # noqa: BLE001 - the test inspects what the caller saw
+                    err["e"] = e
+
+        t = threading.Thread(target=run)
+        t.start()
+        _wait_busy(srv.url)
+        srv.terminate()
+        t.join(120)
+        srv.proc.wait(120)
+    assert isinstance(err.get("e"), ShuttingDown), (err, srv.output()[-2000:])
+    assert err["e"].status_code == 503 and err["e"].retry_after_s == 1.0
