@@ -67,7 +67,8 @@ def _jsonable(v: Any) -> Any:
 def _session_from(d: Mapping[str, Any], observation: dict[str, Any] | None) -> Session:
     return Session(session_id=d["session_id"], crops=[CropInfo.from_wire(c) for c in d.get("crops", [])],
                    crop_source=d.get("crop_source", ""), expires_in_s=float(d.get("expires_in_s", 0.0)),
-                   weights_id=d.get("weights_id", ""), timings=dict(d.get("timings", {})), _observation=observation)
+                   weights_id=d.get("weights_id", ""), timings=dict(d.get("timings", {})),
+                   observation=dict(d.get("observation") or {}), _observation=observation)
 
 
 class BaseGraspClient:
@@ -173,6 +174,32 @@ class BaseGraspClient:
             "max_crops": max_crops,
         })
 
+    @staticmethod
+    def _depth_observation(depth: Any, intrinsics: Any, camera_pose: Any, mask: Any, depth_scale: float | None,
+                           workspace: Any, max_range: float | None, centers: Any, up: Any,
+                           crop_radius: float | None, max_crops: int | None, plane: Any = None) -> dict[str, Any]:
+        """A depth frame as the server takes it. uint16 frames travel as they are (``<u2``, with
+        ``depth_scale``); float frames as float32 metres. K and the pose go as plain lists, i.e.
+        float64 in both forms: rounding them to float32 would move far points by ~0.1 um and could
+        change which points fall inside a crop."""
+        d = np.asarray(depth)
+        if d.dtype != np.uint16:
+            d = d.astype(np.float32) if d.dtype.kind == "f" else d
+        return _drop_none({
+            "depth": d,
+            "depth_scale": None if depth_scale is None else float(depth_scale),
+            "intrinsics": np.asarray(intrinsics, np.float64).tolist(),
+            "camera_pose": np.asarray(camera_pose, np.float64).tolist(),
+            "mask": None if mask is None else np.asarray(mask, np.int32),
+            "workspace": None if workspace is None else [float(x) for x in np.asarray(workspace, np.float64).ravel()],
+            "max_range": None if max_range is None else float(max_range),
+            "plane": None if plane is None else [float(x) for x in np.asarray(plane, np.float64).reshape(-1)],
+            "centers": None if centers is None else np.asarray(centers, dtype=np.float32),
+            "up": None if up is None else [float(x) for x in up],
+            "crop_radius": crop_radius,
+            "max_crops": max_crops,
+        })
+
     def _encode_call(self, observation: dict[str, Any]) -> Call:
         return Call("POST", "/encode", observation, lambda d: _session_from(d, observation),
                     idempotency_key=uuid.uuid4().hex)
@@ -220,7 +247,8 @@ class BaseGraspClient:
             return Plan([Grasp.from_wire(g) for g in d["grasps"]], d["method"], int(d["evaluations"]),
                         int(d.get("candidates", 0)), d.get("reason"), dict(d.get("timings", {})), handle,
                         {k: int(v) for k, v in (d.get("dropped") or {}).items()}, dict(d.get("seeds") or {}),
-                        None if plane is None else np.asarray(plane, np.float64), d.get("plane_source", "none"))
+                        None if plane is None else np.asarray(plane, np.float64), d.get("plane_source", "none"),
+                        d.get("target_crop"))
 
         # an inline observation becomes a session: same protection as /encode
         return Call("POST", "/plan", body, parse, idempotency_key=uuid.uuid4().hex if observation is not None else None)
@@ -263,8 +291,12 @@ class BaseGraspClient:
     @staticmethod
     def _plan_options(method: str, candidates: Any, candidate_positions: Any, candidate_quaternions: Any, crop: Any,
                       cem: Mapping[str, Any] | None, max_approach_deg: float, top_k: int | None, seed: int | None,
-                      up: Any, admissibility: Mapping[str, Any] | None = None, sampler: str | None = None) -> dict[str, Any]:
-        return {"admissibility": None if admissibility is None else dict(admissibility), "sampler": sampler,"method": method, "candidates": candidates, "candidate_positions": candidate_positions,
+                      up: Any, admissibility: Mapping[str, Any] | None = None, sampler: str | None = None,
+                      target: Any = None) -> dict[str, Any]:
+        if target is not None and not isinstance(target, (int, np.integer)):
+            target = [float(x) for x in np.asarray(target, np.float64).ravel()]
+        return {"target": None if target is None else (int(target) if isinstance(target, (int, np.integer)) else target),
+                "admissibility": None if admissibility is None else dict(admissibility), "sampler": sampler,"method": method, "candidates": candidates, "candidate_positions": candidate_positions,
                 "candidate_quaternions": candidate_quaternions, "crop": crop,
                 "cem": dict(cem) if cem is not None else None, "max_approach_deg": float(max_approach_deg),
                 "top_k": top_k, "seed": seed, "up": None if up is None else [float(x) for x in up]}

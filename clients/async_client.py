@@ -76,6 +76,32 @@ class AsyncGraspClient(BaseGraspClient):
         return await self._request(self._encode_call(self._observation(points, labels, centers, up, crop_radius,
                                                                        max_crops, plane)))
 
+    async def encode_depth(self, depth: Any, intrinsics: Any, camera_pose: Any, *, mask: Any = None,
+                     depth_scale: float | None = None, workspace: Any = None, max_range: float | None = None,
+                     centers: Any = None, up: Any = None, crop_radius: float | None = None,
+                     max_crops: int | None = None, plane: Any = None) -> Session:
+        """Upload a depth frame instead of a cloud: ``depth`` (H, W) metres (float) or sensor units
+        (uint16, with ``depth_scale``, e.g. 0.001), ``intrinsics`` K (3, 3), ``camera_pose``
+        T_world_camera (4, 4, OpenCV optical frame), ``mask`` (H, W) instance ids (0 = background),
+        ``workspace`` [x_lo, y_lo, z_lo, x_hi, y_hi, z_hi] world box; the server back-projects."""
+        obs = self._depth_observation(depth, intrinsics, camera_pose, mask, depth_scale, workspace, max_range,
+                                      centers, up, crop_radius, max_crops, plane)
+        return await self._request(self._encode_call(obs))
+
+    async def plan_depth(self, depth: Any, intrinsics: Any, camera_pose: Any, *, mask: Any = None,
+                   depth_scale: float | None = None, workspace: Any = None, max_range: float | None = None,
+                   centers: Any = None, up: Any = None, plane: Any = None, method: str = "cem",
+                   target: Any = None, cem: Mapping[str, Any] | None = None, max_approach_deg: float = 45.0,
+                   top_k: int | None = None, seed: int | None = 0, admissibility: Mapping[str, Any] | None = None,
+                   sampler: str | None = None, candidates: Any = None) -> Plan:
+        """Depth frame in, grasps out, in one call (``encode_depth`` + ``plan``); ``plan.session`` is
+        a handle for further plans on the same frame (e.g. ``target=`` the next object)."""
+        obs = self._depth_observation(depth, intrinsics, camera_pose, mask, depth_scale, workspace, max_range,
+                                      centers, up, None, None, plane)
+        opts = self._plan_options(method, candidates, None, None, None, cem, max_approach_deg, top_k, seed, None,
+                                  admissibility, sampler, target)
+        return await self._request(self._plan_call(None, obs, None, opts))
+
     async def score(self, session: Session | str, poses: Any = None, *, positions: Any = None,
                     quaternions: Any = None, crop: Any = None, admissibility: Mapping[str, Any] | None = None) -> Scores:
         return await self._with_session(session, lambda sid: self._score_call(sid, poses, positions, quaternions, crop,
@@ -86,10 +112,10 @@ class AsyncGraspClient(BaseGraspClient):
                    candidate_positions: Any = None, candidate_quaternions: Any = None, crop: Any = None,
                    cem: Mapping[str, Any] | None = None, max_approach_deg: float = 45.0, top_k: int | None = None,
                    seed: int | None = 0, plane: Any = None, admissibility: Mapping[str, Any] | None = None,
-             sampler: str | None = None) -> Plan:
+             sampler: str | None = None, target: Any = None) -> Plan:
         opts = self._plan_options(method, candidates, candidate_positions, candidate_quaternions, crop, cem,
                                   max_approach_deg, top_k, seed, up if session is not None else None,
-                                  admissibility, sampler)
+                                  admissibility, sampler, target)
         if session is None:
             obs = self._observation(points, labels, centers, up, None, None, plane)
             return await self._request(self._plan_call(None, obs, None, opts))

@@ -83,6 +83,32 @@ class GraspClient(BaseGraspClient):
         return self._request(self._encode_call(self._observation(points, labels, centers, up, crop_radius, max_crops,
                                                                 plane)))
 
+    def encode_depth(self, depth: Any, intrinsics: Any, camera_pose: Any, *, mask: Any = None,
+                     depth_scale: float | None = None, workspace: Any = None, max_range: float | None = None,
+                     centers: Any = None, up: Any = None, crop_radius: float | None = None,
+                     max_crops: int | None = None, plane: Any = None) -> Session:
+        """Upload a depth frame instead of a cloud: ``depth`` (H, W) metres (float) or sensor units
+        (uint16, with ``depth_scale``, e.g. 0.001), ``intrinsics`` K (3, 3), ``camera_pose``
+        T_world_camera (4, 4, OpenCV optical frame), ``mask`` (H, W) instance ids (0 = background),
+        ``workspace`` [x_lo, y_lo, z_lo, x_hi, y_hi, z_hi] world box; the server back-projects."""
+        obs = self._depth_observation(depth, intrinsics, camera_pose, mask, depth_scale, workspace, max_range,
+                                      centers, up, crop_radius, max_crops, plane)
+        return self._request(self._encode_call(obs))
+
+    def plan_depth(self, depth: Any, intrinsics: Any, camera_pose: Any, *, mask: Any = None,
+                   depth_scale: float | None = None, workspace: Any = None, max_range: float | None = None,
+                   centers: Any = None, up: Any = None, plane: Any = None, method: str = "cem",
+                   target: Any = None, cem: Mapping[str, Any] | None = None, max_approach_deg: float = 45.0,
+                   top_k: int | None = None, seed: int | None = 0, admissibility: Mapping[str, Any] | None = None,
+                   sampler: str | None = None, candidates: Any = None) -> Plan:
+        """Depth frame in, grasps out, in one call (``encode_depth`` + ``plan``); ``plan.session`` is
+        a handle for further plans on the same frame (e.g. ``target=`` the next object)."""
+        obs = self._depth_observation(depth, intrinsics, camera_pose, mask, depth_scale, workspace, max_range,
+                                      centers, up, None, None, plane)
+        opts = self._plan_options(method, candidates, None, None, None, cem, max_approach_deg, top_k, seed, None,
+                                  admissibility, sampler, target)
+        return self._request(self._plan_call(None, obs, None, opts))
+
     def score(self, session: Session | str, poses: Any = None, *, positions: Any = None, quaternions: Any = None,
               crop: Any = None, admissibility: Mapping[str, Any] | None = None) -> Scores:
         """Score (M, 4, 4) ``poses`` (or ``positions`` + xyzw ``quaternions``) against a session.
@@ -96,7 +122,7 @@ class GraspClient(BaseGraspClient):
              candidate_positions: Any = None, candidate_quaternions: Any = None, crop: Any = None,
              cem: Mapping[str, Any] | None = None, max_approach_deg: float = 45.0, top_k: int | None = None,
              seed: int | None = 0, plane: Any = None, admissibility: Mapping[str, Any] | None = None,
-             sampler: str | None = None) -> Plan:
+             sampler: str | None = None, target: Any = None) -> Plan:
         """Plan on a session, or on an inline cloud (``points``; the returned ``plan.session`` is a
         handle for further calls). ``admissibility``: scene tests, e.g. ``{"table": False,
         "free_space": False}`` for the paper's planner (defaults: service/README.md); ``sampler``:
@@ -104,7 +130,7 @@ class GraspClient(BaseGraspClient):
         candidates by test."""
         opts = self._plan_options(method, candidates, candidate_positions, candidate_quaternions, crop, cem,
                                   max_approach_deg, top_k, seed, up if session is not None else None,
-                                  admissibility, sampler)
+                                  admissibility, sampler, target)
         if session is None:
             obs = self._observation(points, labels, centers, up, None, None, plane)
             return self._request(self._plan_call(None, obs, None, opts))

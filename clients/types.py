@@ -31,6 +31,7 @@ class Session:
     expires_in_s: float
     weights_id: str
     timings: dict[str, float] = field(default_factory=dict)
+    observation: dict[str, Any] = field(default_factory=dict)  # depth frames: pixels, valid_pixels, points
     reencodes: int = 0
     _observation: dict[str, Any] | None = field(default=None, repr=False)
 
@@ -45,6 +46,7 @@ class Session:
     def _update(self, other: "Session") -> None:
         self.session_id, self.crops, self.crop_source = other.session_id, other.crops, other.crop_source
         self.expires_in_s, self.weights_id, self.timings = other.expires_in_s, other.weights_id, other.timings
+        self.observation = other.observation
 
 
 @dataclass(frozen=True)
@@ -90,13 +92,16 @@ class Grasp:
     crop: int
     width: float | None = None
     index: int | None = None
+    pre_grasp: np.ndarray | None = None  # (4, 4) T_world_pregrasp: the start of the straight approach
 
     @classmethod
     def from_wire(cls, d: dict) -> "Grasp":
+        pre = d.get("pre_grasp")
         return cls(np.asarray(d["matrix"], np.float64), np.asarray(d["position"], np.float64),
                    np.asarray(d["quaternion"], np.float64), float(d["quality"]), float(d["collision"]),
                    float(d["score"]), int(d["crop"]), None if d.get("width") is None else float(d["width"]),
-                   None if d.get("index") is None else int(d["index"]))
+                   None if d.get("index") is None else int(d["index"]),
+                   None if pre is None else np.asarray(pre, np.float64))
 
 
 @dataclass(frozen=True)
@@ -112,6 +117,11 @@ class Plan:
     seeds: dict[str, Any] = field(default_factory=dict)  # sampler, antipodal_pairs, admissible_seeds per crop
     plane: np.ndarray | None = None  # (4,) support plane the tests used
     plane_source: str = "none"
+    target_crop: int | None = None  # the crop ``target`` restricted planning to
+
+    @property
+    def best(self) -> Grasp | None:
+        return self.grasps[0] if self.grasps else None
 
     def __len__(self) -> int:
         return len(self.grasps)

@@ -6,7 +6,9 @@ as the nested list JSON would carry, or as an *ndarray map*::
 
     {"dtype": "<f4", "shape": [M, 4, 4], "data": <bin: C-order, little-endian bytes>}
 
-``dtype`` is one of ``<f4 <f8 <i4 <i8``; ``len(data)`` must equal ``prod(shape) * itemsize``.
+``dtype`` is one of ``<f4 <f8 <i4 <i8 <u2``; ``len(data)`` must equal ``prod(shape) * itemsize``.
+``<u2`` carries raw depth images as RGB-D drivers deliver them (uint16 in sensor units, e.g.
+millimetres with ``depth_scale`` 0.001): half the bytes of float32 and no conversion on the robot.
 Responses use ndarray maps of ``<f4`` (``<i4`` for indices) when the request's ``Accept`` header
 names ``application/msgpack``. Raw float32 avoids both the decimal round-trip of JSON (which costs
 more CPU than scoring a small batch) and any loss of precision.
@@ -34,7 +36,7 @@ __all__ = [
 MSGPACK = "application/msgpack"
 JSON = "application/json"
 BINARY_TYPES = (MSGPACK, "application/x-msgpack")
-_DTYPES = {"<f4": np.float32, "<f8": np.float64, "<i4": np.int32, "<i8": np.int64}
+_DTYPES = {"<f4": np.float32, "<f8": np.float64, "<i4": np.int32, "<i8": np.int64, "<u2": np.uint16}
 _ND_KEYS = frozenset(("dtype", "shape", "data"))
 #: Guard against a tiny header claiming a gigantic shape (the byte count check catches the rest).
 _MAX_NDIM = 4
@@ -56,9 +58,11 @@ def is_msgpack(content_type: str | None) -> bool:
 
 
 def encode_array(a: np.ndarray) -> dict[str, Any]:
-    """numpy array -> ndarray map (float -> ``<f4``, integer -> ``<i4``/``<i8``)."""
+    """numpy array -> ndarray map (float -> ``<f4``, uint16 -> ``<u2``, other integers -> ``<i4``/``<i8``)."""
     a = np.asarray(a)
-    if a.dtype.kind == "f":
+    if a.dtype == np.uint16:
+        a = a.astype("<u2", copy=False)
+    elif a.dtype.kind == "f":
         a = a.astype("<f4", copy=False)
     elif a.dtype.kind in "iub":
         a = a.astype("<i8" if a.size and (a.max() > 2**31 - 1 or a.min() < -(2**31)) else "<i4", copy=False)

@@ -18,7 +18,7 @@ from service.sessions import Session, SessionStore
 from service.settings import Settings
 from service.worker import CancelToken, InferenceWorker, JobStats
 
-__all__ = ["encode_observation", "check_crop", "crops_public", "timings", "warmup", "plan_on_worker",
+__all__ = ["encode_observation", "check_crop", "crops_public", "timings", "warmup", "plan_on_worker", "target_crop", "pre_grasp_pose",
            "score_admissibility", "client_watch", "idempotency_key"]
 
 _IDEM_KEY = re.compile(r"^[A-Za-z0-9._:-]{8,128}$")
@@ -152,19 +152,74 @@ async def _encode(req: ObservationFields, store: SessionStore, worker: Inference
     return session, stats, phases
 
 
-def plan_on_worker(ev: Any, s: Session, req: PlanRequest, up: np.ndarray) -> Any:
-    """``plan_cem`` or ``rank_candidates`` on a session with the request's parameters (runs on the worker)."""
+def pre_grasp_pose(matrix: np.ndarray, distance: float) -> np.ndarray:
+    """T_world_pregrasp: the grasp translated ``distance`` m along its own -z (back along the approach)."""
+    T = np.array(matrix, dtype=np.float64)
+    T[:3, 3] -= distance * T[:3, 2]
+    return T
+
+
+def target_crop(s: Session, target: int | np.ndarray | None) -> int | None:
+    """The crop a plan's ``target`` selects: an instance id -> the crop centred on that instance; a
+    world point -> the crop of the labelled object whose nearest observed point is closest (without
+    labels: the nearest crop centre, the best a clustered scene can say). 422 naming ``target``."""
+    if target is None:
+        return None
+    inst = np.asarray(s.instances if s.instances is not None else np.full(s.n_crops, -1), np.int64)
+    if isinstance(target, int):
+        hit = np.flatnonzero(inst == target)
+        if hit.size == 0:
+            known = sorted(int(i) for i in inst if i >= 0)
+            if not known:
+                raise InvalidInput(f"target: instance {target} unknown; this session's crops came from "
+                                   f"{s.crop_source}, not labels/mask (send a world point instead)", field="target")
+            raise InvalidInput(f"target: instance {target} has no crop in this session (crops are on instances "
+                               f"{known}; small or background instances get none)", field="target")
+        return int(hit[0])
+    p = np.asarray(target, np.float64)
+    if s.scene is not None and (inst >= 0).any():
+        pts, lab = np.asarray(s.scene.points, np.float64), np.asarray(s.scene.labels)
+        on = np.isin(lab, inst[inst >= 0])
+        if on.any():
+            nearest = int(lab[on][np.argmin(((pts[on] - p) ** 2).sum(1))])
+            return int(np.flatnonzero(inst == nearest)[0])
+    return int(np.argmin(((np.asarray(s.centers, np.float64) - p) ** 2).sum(1)))
+
+
+def _one_crop(enc: Any, k: int) -> Any:
+    """The encoded crops restricted to crop ``k`` (slices the cached features; worker thread only)."""
+    import dataclasses
+
+    sl = slice(k, k + 1)
+    return dataclasses.replace(enc, centers=enc.centers[sl], points=enc.points[sl], n_raw=enc.n_raw[sl],
+                               features=[f[sl] for f in enc.features])
+
+
+def plan_on_worker(ev: Any, s: Session, req: PlanRequest, up: np.ndarray, crop_k: int | None = None) -> Any:
+    """``plan_cem`` or ``rank_candidates`` on a session with the request's parameters (runs on the
+    worker); ``crop_k``: plan on that crop only (``target``), grasps keep the session's crop index."""
+    import dataclasses
+
     from planners import CEMParams, plan_cem, rank_candidates
 
     p = req.cem
+    enc, instances = s.encoded, s.instances
+    if crop_k is not None:
+        enc = _one_crop(enc, crop_k)
+        instances = None if instances is None else instances[crop_k:crop_k + 1]
     common = dict(scene=s.scene, up=up, max_approach_deg=req.max_approach_deg, seed=req.seed,
-                  admissibility=req.admissibility.params(), sampler=req.sampler, instances=s.instances)
+                  admissibility=req.admissibility.params(), sampler=req.sampler, instances=instances)
     if req.method == "cem":
         params = CEMParams(iterations=p.iterations, samples=p.samples, elite_frac=p.elite_frac,
                            seeds_per_crop=p.seeds_per_crop, seed_noise_deg=p.seed_noise_deg)
-        return plan_cem(ev, s.encoded, params=params, top_k=req.top_k or 5, **common)
-    return rank_candidates(ev, s.encoded, req.candidate_rotations, req.candidate_translations, crop=req.crop,
-                           top_k=req.top_k, n_per_crop=p.seeds_per_crop, noise_deg=p.seed_noise_deg, **common)
+        res = plan_cem(ev, enc, params=params, top_k=req.top_k or 5, **common)
+    else:
+        res = rank_candidates(ev, enc, req.candidate_rotations, req.candidate_translations,
+                              crop=req.crop if crop_k is None else None,
+                              top_k=req.top_k, n_per_crop=p.seeds_per_crop, noise_deg=p.seed_noise_deg, **common)
+    if crop_k is not None:
+        res.grasps = [dataclasses.replace(g, crop=crop_k) for g in res.grasps]
+    return res
 
 
 def score_admissibility(s: Session, R: np.ndarray, t: np.ndarray, adm: Any) -> tuple[list[bool], list[str | None]]:

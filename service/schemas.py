@@ -141,6 +141,63 @@ def _plane(v: Any, info: ValidationInfo) -> np.ndarray:
 Plane = _array_type(_plane, {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 4})
 
 
+def _image(v: Any, info: ValidationInfo) -> np.ndarray:
+    """An H x W array kept in its own dtype (uint16 depth stays integer until scaled; a float32
+    frame stays float32, so it back-projects bit for bit like the simulator's)."""
+    name = info.field_name
+    if isinstance(v, np.ndarray):
+        a = v
+    else:
+        try:
+            a = np.asarray(v)
+        except (ValueError, TypeError, OverflowError) as e:
+            raise ValueError(f"{name}: expected an H x W array of numbers ({e})") from None
+    if a.dtype.kind not in "fiub" or a.ndim != 2:
+        raise ValueError(f"{name}: expected an H x W array of numbers, got dtype {a.dtype} shape {a.shape}")
+    return a
+
+
+def _box(v: Any, info: ValidationInfo) -> np.ndarray:
+    from planners.camera import check_box
+
+    return check_box(_as_float_array(v, info.field_name), info.field_name)
+
+
+def _fixed(shape: tuple[int, ...]):
+    def check(v: Any, info: ValidationInfo) -> np.ndarray:
+        a = _as_float_array(v, info.field_name)
+        if a.shape != shape or not np.all(np.isfinite(a)):
+            raise ValueError(f"{info.field_name}: expected a finite {'x'.join(map(str, shape))} matrix, got shape {a.shape}")
+        return a
+    return check
+
+
+Image = _array_type(_image, _nested(2, _NUM))
+Box = _array_type(_box, {"type": "array", "items": _NUM, "minItems": 6, "maxItems": 6})
+Matrix33 = _array_type(_fixed((3, 3)), _nested(2, _NUM))
+Matrix44 = _array_type(_fixed((4, 4)), _nested(2, _NUM))
+
+
+def _target(v: Any, info: ValidationInfo) -> int | np.ndarray | None:
+    if v is None:
+        return None
+    if isinstance(v, bool):
+        raise ValueError("target: expected an instance id (integer) or a world point [x, y, z]")
+    if isinstance(v, (int, np.integer)):
+        return int(v)
+    a = _as_float_array(v, "target")
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"target: expected an instance id (integer) or a finite world point [x, y, z], got shape {a.shape}")
+    return a
+
+
+Target = Annotated[int | np.ndarray | None, PlainValidator(_target),
+                   PlainSerializer(lambda v: v.tolist() if isinstance(v, np.ndarray) else v, when_used="json"),
+                   WithJsonSchema({"anyOf": [{"type": "integer"},
+                                             {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3},
+                                             {"type": "null"}]})]
+
+
 class AdmissibilityPublic(BaseModel):
     """Scene tests a planned grasp must pass (planners/admissibility.py); all on by default.
     `table: false, free_space: false` is the paper's unconstrained planner."""
@@ -198,11 +255,31 @@ def _rt_from(poses, positions, quaternions, names: tuple[str, str, str]) -> tupl
     return quat_to_matrix(quaternions, quat).astype(np.float32), check_translations(positions, pos)
 
 
+_FRAME_FIELDS = ("depth_scale", "intrinsics", "camera_pose", "mask", "max_range")
+
+
 class ObservationFields(_Schema):
-    """Fields that describe one observation to crop and encode."""
+    """Fields that describe one observation to crop and encode: a world-frame cloud (``points``,
+    ``labels``) or a depth frame (``depth``, ``intrinsics``, ``camera_pose``, ``mask``), which is
+    back-projected into one (``service/depth.py``) before anything else sees it."""
 
     points: Points | None = Field(None, description="(N, 3) float32 points in metres, world frame; "
                                                     "N <= max_points (GET /info)")
+    depth: Image | None = Field(None, description="(H, W) depth image instead of points: metres along the optical "
+                                "axis (float), or sensor units (uint16, msgpack dtype '<u2') times `depth_scale`; "
+                                "0 / NaN = no return")
+    depth_scale: float | None = Field(None, gt=0, le=1.0, description="metres per depth unit (e.g. 0.001 for "
+                                      "millimetre uint16 frames); required with integer depth")
+    intrinsics: Matrix33 | None = Field(None, description="(3, 3) pinhole K in pixels, OpenCV convention: pixel "
+                                        "(u, v) = (column, row) at image coordinates (u, v)")
+    camera_pose: Matrix44 | None = Field(None, description="(4, 4) T_world_camera (camera -> world), OpenCV optical "
+                                         "frame: x right, y down, z forward")
+    mask: Image | None = Field(None, description="(H, W) integer instance id per pixel, 0 = background (-> label "
+                               "-1); crops are centred on the instances, as with labels")
+    max_range: float | None = Field(None, gt=0, le=100.0, description="metres; depth beyond it is dropped "
+                                    "(default: keep every finite depth > 0)")
+    workspace: Box | None = Field(None, description="[x_lo, y_lo, z_lo, x_hi, y_hi, z_hi] world-frame box; points "
+                                  "outside are dropped (depth frames and clouds alike)")
     labels: Labels | None = Field(None, description="(N,) integer instance id per point (crops centred on instances); "
                                                     "optional")
     centers: Centers | None = Field(None, description="(K, 3) explicit crop centres in metres; K <= max_crops; optional")
@@ -217,9 +294,33 @@ class ObservationFields(_Schema):
                                 "through the lowest observed point is used (plan responses say which: "
                                 "plane_source). `up` still sets the approach-angle limit")
 
+    _observation: dict[str, Any] | None = PrivateAttr(None)
+
+    @property
+    def observation_summary(self) -> dict[str, Any] | None:
+        """How the cloud was made, when it came from a depth frame or was clipped (responses carry it)."""
+        return self._observation
+
     @model_validator(mode="after")
     def _check_observation(self, info: ValidationInfo) -> "ObservationFields":
         u = _check_up(self.up)
+        if self.depth is not None:
+            self._from_depth(info)
+        else:
+            for name in _FRAME_FIELDS:
+                if getattr(self, name) is not None:
+                    raise ValueError(f"{name}: belongs to a depth frame; send depth + intrinsics + camera_pose")
+            if self.workspace is not None and self.points is not None:
+                from planners.camera import in_box
+
+                n_in = len(self.points)
+                keep = in_box(self.points, self.workspace)
+                if not keep.any():
+                    raise ValueError(f"workspace: none of the {n_in} points lies inside the box")
+                if self.labels is not None and len(self.labels) == n_in:
+                    self.labels = self.labels[keep]
+                self.points = self.points[keep]
+                self._observation = {"source": "points", "points_sent": n_in, "points": int(keep.sum())}
         if self.plane is not None and float(self.plane[:3] @ u) <= 0.1:
             raise ValueError(f"plane: its normal {np.round(self.plane[:3], 4).tolist()} must point into the free "
                              f"half-space, the side `up` {list(self.up)} points to (n . up > 0.1)")
@@ -230,11 +331,35 @@ class ObservationFields(_Schema):
             raise ValueError(f"max_crops: {self.max_crops} exceeds the limit of {limit}")
         return self
 
+    def _from_depth(self, info: ValidationInfo) -> None:
+        from service.depth import frame_to_cloud
+
+        if self.points is not None:
+            raise ValueError("depth: give either points or a depth frame, not both")
+        if self.labels is not None:
+            raise ValueError("labels: with a depth frame, send instance ids as `mask` (H x W, 0 = background)")
+        for name in ("intrinsics", "camera_pose"):
+            if getattr(self, name) is None:
+                raise ValueError(f"{name}: required with depth")
+        cloud = frame_to_cloud(self.depth, self.intrinsics, self.camera_pose, mask=self.mask,
+                               depth_scale=self.depth_scale, workspace=self.workspace, max_range=self.max_range)
+        limit = _limit(info, "max_points", 200_000)
+        if len(cloud.points) > limit:
+            raise ValueError(f"depth: {len(cloud.points)} valid pixels exceed the limit of {limit} points; send a "
+                             f"workspace box, a max_range or a smaller frame")
+        self.points, self.labels = cloud.points, cloud.labels
+        self._observation = cloud.summary()
+
 
 class EncodeRequest(ObservationFields):
-    """``POST /encode``: crop an observation, encode every crop once, keep the features in a session."""
+    """``POST /encode``: crop an observation (a cloud or a depth frame), encode every crop once,
+    keep the features in a session."""
 
-    points: Points = Field(..., description="(N, 3) float32 points in metres, world frame; 1 <= N <= max_points")
+    @model_validator(mode="after")
+    def _needs_observation(self) -> "EncodeRequest":
+        if self.points is None and self.depth is None:
+            raise ValueError("points: give points (N, 3) or a depth frame (depth + intrinsics + camera_pose)")
+        return self
 
 
 class Timings(BaseModel):
@@ -259,6 +384,8 @@ class EncodeResponse(_Schema):
     crop_source: str = Field(..., description="how centres were chosen: labels | explicit | clusters")
     expires_in_s: float = Field(..., description="idle seconds left before the session expires")
     weights_id: str
+    observation: dict[str, Any] | None = Field(None, description="depth frames: pixels, valid_pixels and points "
+                                               "kept (after max_range and workspace); clipped clouds: points kept")
     timings: Timings
 
 
@@ -355,16 +482,22 @@ class PlanRequest(ObservationFields):
                                                                  "Dex-Net 2.0 style) or `normal_pairs` (3-D normal "
                                                                  "pairs on the crop points, the earlier sampler)")
     top_k: int | None = Field(None, ge=1, le=20_000, description="grasps returned; default 5 (cem), all (rank)")
+    target: Target = Field(None, description="plan on one object only: an instance id (a `labels` / `mask` value) "
+                           "or a world point [x, y, z] (the object nearest it); its crop alone is planned on")
     seed: int | None = Field(0, ge=0, description="planner seed (same seed + session -> same grasps); null = random")
     _R: np.ndarray | None = PrivateAttr(None)
     _t: np.ndarray | None = PrivateAttr(None)
 
     @model_validator(mode="after")
     def _check_plan(self) -> "PlanRequest":
-        if (self.session_id is None) == (self.points is None):
-            raise ValueError("session_id: give either session_id or an inline observation (points), exactly one")
+        inline = self.points is not None or self.depth is not None
+        if (self.session_id is None) == (not inline):
+            raise ValueError("session_id: give either session_id or an inline observation (points or depth), "
+                             "exactly one")
         if self.session_id is not None and (self.labels is not None or self.centers is not None):
             raise ValueError("labels: labels/centers describe an inline observation; not allowed with session_id")
+        if self.session_id is not None and self.workspace is not None:
+            raise ValueError("workspace: clips an inline observation; not allowed with session_id")
         if self.session_id is not None and self.plane is not None:
             raise ValueError("plane: the support plane belongs to an observation (sent with /encode or inline "
                              "points); a session keeps the one it was encoded with")
@@ -403,6 +536,9 @@ class GraspPublic(_Schema):
     width: float | None = Field(None, description="estimated jaw opening in metres (null: no crop point between "
                                                   "the fingers)")
     index: int | None = Field(None, description="rank: the candidate's row in the request")
+    pre_grasp: Matrix = Field(..., description="(4, 4) T_world_pregrasp: the grasp moved pre_grasp_distance_m "
+                              "(GET /info gripper) back along its approach axis (-z): where the straight approach "
+                              "the admissibility tests swept starts")
 
 
 class PlanResponse(_Schema):
@@ -412,6 +548,8 @@ class PlanResponse(_Schema):
     expires_in_s: float
     weights_id: str
     method: str
+    target_crop: int | None = Field(None, description="the crop `target` selected (planning was restricted to it)")
+    observation: dict[str, Any] | None = Field(None, description="inline depth frame: pixels, valid_pixels, points")
     grasps: list[GraspPublic] = Field(..., description="best first")
     evaluations: int = Field(..., description="candidates the network scored (inadmissible ones are not)")
     candidates: int = Field(..., description="candidates generated or given")

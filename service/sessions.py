@@ -23,7 +23,20 @@ import numpy as np
 
 from service.errors import PayloadTooLarge, SessionNotFound
 
-__all__ = ["Session", "SessionStore"]
+__all__ = ["Session", "SessionStore", "LastPlan"]
+
+
+@dataclass(frozen=True)
+class LastPlan:
+    """The grasps the latest /plan on a session returned, kept for the session viewer (a few
+    hundred bytes per grasp; replaced by the next plan)."""
+
+    method: str
+    target_crop: int | None
+    matrices: np.ndarray  # (G, 4, 4) float32 T_world_grasp, best first
+    scores: np.ndarray  # (G,) float32
+    crops: np.ndarray  # (G,) int32
+    widths: np.ndarray  # (G,) float32 estimated opening, NaN unknown
 
 
 @dataclass
@@ -40,6 +53,7 @@ class Session:
     scene: Any = None  # planners.ObservedScene: voxel copy of the cloud, labels, support plane
     instances: np.ndarray | None = None  # (K,) instance label each crop is centred on (-1: none)
     idempotency_key: str | None = None  # the client's Idempotency-Key of the /encode that made it
+    last_plan: LastPlan | None = None  # what the session viewer draws
     id: str = field(default_factory=lambda: secrets.token_urlsafe(16))
     created_at: float = 0.0
     last_used: float = 0.0

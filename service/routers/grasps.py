@@ -10,8 +10,9 @@ from fastapi import APIRouter, Request, Response
 from service.deps import ApiKey, SettingsDep, StoreDep, WorkerDep
 from service.errors import InvalidInput
 from service.jobs import (check_crop, client_watch, crops_public, encode_observation, idempotency_key, plan_on_worker,
-                          score_admissibility, timings)
+                          pre_grasp_pose, score_admissibility, target_crop, timings)
 from service.routers._responses import errors
+from service.sessions import LastPlan
 from service.schemas import GraspPublic, PlanRequest, PlanResponse, ScoreRequest, ScoreResponse
 from service.transport import body_openapi, parse_body, respond
 
@@ -71,15 +72,27 @@ async def _plan(request: Request, req: PlanRequest, settings, store, worker, tok
         raise InvalidInput(f"cem: {s.n_crops} crop(s) x seeds_per_crop exceed max_poses ({settings.max_poses})",
                            field="cem")
     check_crop(req.crop, s.n_crops)
+    if req.target is not None and req.crop is not None:
+        raise InvalidInput("target: selects the crop itself; send target or crop, not both", field="target")
+    crop_k = target_crop(s, req.target)
     up = np.asarray(req.up, np.float64) if "up" in req.model_fields_set else s.up
-    res, stats = await worker.call(lambda ev: plan_on_worker(ev, s, req, up), label=f"plan_{req.method}",
+    res, stats = await worker.call(lambda ev: plan_on_worker(ev, s, req, up, crop_k), label=f"plan_{req.method}",
                                    token=token)
+    back = req.admissibility.pre_grasp_m
     grasps = [GraspPublic(matrix=g.matrix, position=g.position, quaternion=g.quaternion, quality=g.quality,
-                          collision=g.collision, score=g.score, crop=g.crop, width=g.width, index=g.index)
+                          collision=g.collision, score=g.score, crop=g.crop, width=g.width, index=g.index,
+                          pre_grasp=pre_grasp_pose(g.matrix, back))
               for g in res.grasps]
+    s.last_plan = LastPlan(method=req.method, target_crop=crop_k,
+                           matrices=np.asarray([g.matrix for g in res.grasps], np.float32).reshape(-1, 4, 4),
+                           scores=np.asarray([g.score for g in res.grasps], np.float32),
+                           crops=np.asarray([g.crop for g in res.grasps], np.int32),
+                           widths=np.asarray([np.nan if g.width is None else g.width for g in res.grasps], np.float32))
     planner_ms = {f"planner_{k}_ms": 1e3 * v for k, v in res.timings.items() if k in ("sample", "cem", "score", "total")}
     body = PlanResponse(session_id=s.id, crops=crops_public(s), crop_source=s.crop_source,
-                        expires_in_s=store.expires_in(s), weights_id=s.weights_id, method=req.method, grasps=grasps, evaluations=int(res.evaluations),
+                        expires_in_s=store.expires_in(s), weights_id=s.weights_id, method=req.method,
+                        target_crop=crop_k, observation=req.observation_summary, grasps=grasps,
+                        evaluations=int(res.evaluations),
                         candidates=int(res.candidates), reason=res.reason, dropped=res.dropped,
                         seeds={k: v for k, v in res.info.items() if k in ("sampler", "antipodal_pairs", "admissible_seeds")},
                         plane=None if s.scene is None or s.scene.plane is None else [float(v) for v in s.scene.plane],

@@ -21,6 +21,18 @@ GRIPPER = {
     "max_opening_m": hand.MAX_OPENING,
     "finger_depth_m": hand.FINGER_DEPTH,
     "pre_grasp_distance_m": hand.PRE_GRASP_DISTANCE,
+    # what a motion planner needs to turn T_world_grasp into arm targets without reading our docs
+    "tcp_to_flange_m": round(hand.TCP_OFFSET, 5),
+    "finger_length_m": hand.FINGER_LENGTH,
+    "finger_width_m": hand.FINGER_WIDTH,
+    "finger_thickness_m": hand.FINGER_THICKNESS,
+    # the panda_hand link (hand.obj's frame, where the hand mounts on the arm) in the grasp frame, as
+    # sim/gripper.py places it; a real Panda adds its own flange -> panda_hand yaw (-45 deg)
+    "T_grasp_hand_link": [[0.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, round(-hand.TCP_OFFSET, 5)],
+                       [0.0, 0.0, 0.0, 1.0]],
+    "pre_grasp": "T_world_pregrasp = T_world_grasp @ Trans(0, 0, -pre_grasp_m): the straight approach along +z "
+                 "ends at the grasp; /plan returns it per grasp (pre_grasp_m = admissibility.pre_grasp_m, "
+                 "default pre_grasp_distance_m)",
     "boxes": hand.describe(),
     "model": "Franka Panda hand",
     "frame": "T_world_grasp: x = closing axis, z = approach (hand -> object), y = z x x; t = TCP between fingertips",

@@ -29,7 +29,7 @@ async def encode(request: Request, settings: SettingsDep, store: StoreDep, worke
                                                           key=idempotency_key(request))
     body = EncodeResponse(session_id=session.id, crops=crops_public(session), crop_source=session.crop_source,
                           expires_in_s=store.expires_in(session), weights_id=session.weights_id,
-                          timings=timings(t0, stats, parse_ms=parse_ms, **phases))
+                          observation=req.observation_summary, timings=timings(t0, stats, parse_ms=parse_ms, **phases))
     return await respond(request, body)
 
 
