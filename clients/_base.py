@@ -265,6 +265,9 @@ class BaseGraspClient:
 
         return Call("GET", f"/sessions/{session_id}", None, parse)
 
+    def _view_url_call(self, session_id: str) -> Call:
+        return Call("POST", f"/sessions/{session_id}/view-token", None, lambda d: self.base_url + d["path"])
+
     @staticmethod
     def _delete_call(session_id: str) -> Call:
         return Call("DELETE", f"/sessions/{session_id}", None, lambda d: None, ok=204)

@@ -124,6 +124,11 @@ class AsyncGraspClient(BaseGraspClient):
     async def get_session(self, session: Session | str) -> SessionInfo:
         return await self._request(self._get_session_call(self._session_id(session)))
 
+    async def view_url(self, session: Session | str) -> str:
+        """A browser link to the session viewer (cloud, crops, last plan's grasps), carrying a
+        short-lived view token instead of the API key (valid ``EQUIGQ_VIEW_TOKEN_TTL_S``, 300 s)."""
+        return await self._request(self._view_url_call(self._session_id(session)))
+
     async def delete_session(self, session: Session | str) -> None:
         await self._request(self._delete_call(self._session_id(session)))
 

@@ -15,7 +15,8 @@ from service.sessions import SessionStore
 from service.settings import Settings
 from service.worker import InferenceWorker
 
-__all__ = ["SettingsDep", "StoreDep", "WorkerDep", "MetricsDep", "EvaluatorDep", "require_api_key", "ApiKey"]
+__all__ = ["SettingsDep", "StoreDep", "WorkerDep", "MetricsDep", "EvaluatorDep", "require_api_key", "key_accepted",
+           "ApiKey"]
 
 
 def get_app_settings(request: Request) -> Settings:
@@ -51,14 +52,19 @@ _api_key_header = APIKeyHeader(name="X-API-Key", auto_error=False,
                                description="required when the server has EQUIGQ_API_KEYS set")
 
 
+def key_accepted(settings: Settings, key: str | None) -> bool:
+    """``key`` matches one configured key (constant-time compare)."""
+    given = (key or "").encode()
+    return bool(key) and any(hmac.compare_digest(given, k.get_secret_value().encode()) for k in settings.api_keys)
+
+
 async def require_api_key(settings: SettingsDep, key: Annotated[str | None, Security(_api_key_header)]) -> None:
-    """401 unless auth is off or ``X-API-Key`` matches one configured key (constant-time compare)."""
+    """401 unless auth is off or ``X-API-Key`` matches one configured key."""
     if not settings.auth_enabled:
         return
     if not key:
         raise Unauthorized("X-API-Key: header missing")
-    given = key.encode()
-    if not any(hmac.compare_digest(given, k.get_secret_value().encode()) for k in settings.api_keys):
+    if not key_accepted(settings, key):
         raise Unauthorized("X-API-Key: key not accepted")
 
 

@@ -106,8 +106,8 @@ class Unauthorized(EquiGQError):
     status_code = 401
     code = "unauthorized"
 
-    def __init__(self, detail: str) -> None:
-        super().__init__(detail, field="X-API-Key", headers={"WWW-Authenticate": "APIKey"})
+    def __init__(self, detail: str, field: str = "X-API-Key") -> None:
+        super().__init__(detail, field=field, headers={"WWW-Authenticate": "APIKey"})
 
 
 class UnsupportedMediaType(EquiGQError):

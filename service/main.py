@@ -20,6 +20,7 @@ from service.jobs import warmup
 from service.memory import Trimmer
 from service.metrics import Metrics, MetricsMiddleware, RequestIdMiddleware
 from service.routers import api_router
+from service.viewer import ViewTokens
 from service.routers.operations import RANDOM_INIT_WARNING, _version
 from service.schemas import EncodeRequest, PlanRequest, ScoreRequest
 from service.sessions import SessionStore
@@ -138,6 +139,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                   lifespan=lifespan)
     app.state.settings, app.state.store, app.state.worker, app.state.metrics = settings, store, worker, metrics
     app.state.trimmer = trimmer
+    app.state.view_tokens = ViewTokens(settings.view_token_ttl_s)
     install_handlers(app)
     app.include_router(api_router)
     app.add_middleware(MetricsMiddleware, metrics=metrics)

@@ -18,7 +18,7 @@ from model.pose import as_points, check_translations, poses_to_rt, quat_to_matri
 __all__ = [
     "EncodeRequest", "EncodeResponse", "CropPublic", "SessionPublic", "ScoreRequest", "ScoreResponse",
     "CEMParamsPublic", "AdmissibilityPublic", "PlanRequest", "PlanResponse", "GraspPublic", "InfoResponse", "HealthResponse",
-    "ReadyResponse", "ErrorResponse", "Timings",
+    "ReadyResponse", "ErrorResponse", "Timings", "ViewTokenResponse",
 ]
 
 
@@ -561,6 +561,12 @@ class PlanResponse(_Schema):
     plane: list[float] | None = Field(None, description="support plane [nx, ny, nz, d] the tests used")
     plane_source: str = Field("none", description="given | fitted | lowest_point | none")
     timings: Timings
+
+
+class ViewTokenResponse(_Schema):
+    token: str = Field(..., description="opens GET /sessions/{id}/view?token=... for this session only")
+    path: str = Field(..., description="the viewer's URL path, token included")
+    expires_in_s: float
 
 
 class HealthResponse(_Schema):

@@ -67,6 +67,8 @@ class Settings(BaseSettings):
     # --- security / ops ----------------------------------------------------------------------
     api_keys: Annotated[tuple[SecretStr, ...], NoDecode] = Field(
         (), description="accepted X-API-Key values (comma-separated in the env); empty = auth off")
+    view_token_ttl_s: float = Field(300.0, gt=0, le=86_400, description="lifetime of a session-viewer token "
+                                    "(POST /sessions/{id}/view-token)")
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     shutdown_grace_s: float = Field(30.0, ge=0, description="time in-flight requests get to finish on SIGTERM")
 

@@ -39,3 +39,29 @@ def session_id(client: TestClient, cloud: np.ndarray) -> str:
     r = client.post("/encode", json={"points": cloud.tolist(), "centers": [[0, 0, 0], [0.02, 0, 0]]})
     assert r.status_code == 200, r.text
     return r.json()["session_id"]
+
+
+#: two cubes and a duck, not touching, at fixed poses (no physics: rendering only)
+_OBJECTS = (("cube_small", (0.0, 0.0, 0.025)), ("cube_small", (0.09, 0.05, 0.025)), ("duck", (-0.08, -0.06, 0.03)))
+
+
+@pytest.fixture(scope="session")
+def frame():
+    """One 320x240 view of the scene: what a cell's camera gives, and the simulator's own cloud."""
+    from sim.scene import ObjectSpec, SceneSpec, build_scene
+    from sim.world import CameraSpec
+
+    objs = tuple(ObjectSpec(o, 1.0, p, (0.0, 0.0, 0.0, 1.0)) for o, p in _OBJECTS)
+    cam = CameraSpec(distance=0.8, tilt=np.radians(25.0), azimuth=0.7, width=320, height=240)
+    scene = build_scene(SceneSpec(seed=0, object_set="pybullet", objects=objs, camera=cam))
+    try:
+        data = scene.render()
+        seg = data.segmentation
+        inst = np.full(seg.shape, -1, np.int64)
+        for i, b in enumerate(scene.bodies):
+            inst[seg == b.uid] = i
+    finally:
+        scene.world.close()
+    mask = (inst + 1).astype(np.int32)  # segmentation-mask convention: 0 = background
+    labels = np.where(data.labels >= 0, data.labels + 1, -1)  # the same ids on the cloud path
+    return data, mask, labels

@@ -17,6 +17,12 @@ def test_health_ready_info(client, tiny_weights):
     info = client.get("/info").json()
     assert info["name"] == "tiny-test" and info["random_init"] is False and info["warning"] is None
     assert info["gripper"]["max_opening_m"] == 0.08 and info["gripper"]["quaternion_order"] == "xyzw"
+    g = info["gripper"]
+    # hand geometry in numbers (issue 16): TCP -> hand link 0.0584 + 0.0538 m, fingers 5 cm deep
+    assert g["tcp_to_flange_m"] == 0.1122 and g["finger_depth_m"] == 0.05 and g["pre_grasp_distance_m"] == 0.05
+    T = np.asarray(g["T_grasp_hand_link"])
+    np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3))
+    assert T[2, 3] == -0.1122 and g["boxes"]["closing_region"]["lo"][2] == -0.05
     assert info["limits"]["max_points"] == 20_000 and info["limits"]["max_poses"] >= 10_000
     assert info["crop_radius"] == 0.1 and info["transports"]["binary"] == wire.MSGPACK
     assert info["config"]["n_points"] == 64 and info["auth"] is False
