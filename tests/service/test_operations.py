@@ -49,7 +49,8 @@ def test_openapi_documents_both_transports_and_error_codes(client):
     assert spec["components"]["schemas"]["ScoreRequest"]["properties"]["poses"]["description"].startswith("(M, 4, 4)")
     assert {"404", "422", "503"} <= set(spec["paths"]["/score"]["post"]["responses"])
     ops = {op["operationId"] for p in spec["paths"].values() for op in p.values()}
-    assert ops == {"encode", "get_session", "delete_session", "score", "plan", "health", "ready", "info", "metrics"}
+    assert ops == {"encode", "get_session", "delete_session", "score", "plan", "health", "ready", "info", "metrics",
+                   "view_token", "view_session"}
 
 
 def test_default_model_serves_the_shipped_weights():
