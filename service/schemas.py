@@ -310,22 +310,21 @@ class ObservationFields(_Schema):
             for name in _FRAME_FIELDS:
                 if getattr(self, name) is not None:
                     raise ValueError(f"{name}: belongs to a depth frame; send depth + intrinsics + camera_pose")
-            if self.workspace is not None and self.points is not None:
-                from planners.camera import in_box
-
-                n_in = len(self.points)
-                keep = in_box(self.points, self.workspace)
-                if not keep.any():
-                    raise ValueError(f"workspace: none of the {n_in} points lies inside the box")
-                if self.labels is not None and len(self.labels) == n_in:
-                    self.labels = self.labels[keep]
-                self.points = self.points[keep]
-                self._observation = {"source": "points", "points_sent": n_in, "points": int(keep.sum())}
         if self.plane is not None and float(self.plane[:3] @ u) <= 0.1:
             raise ValueError(f"plane: its normal {np.round(self.plane[:3], 4).tolist()} must point into the free "
                              f"half-space, the side `up` {list(self.up)} points to (n . up > 0.1)")
         if self.points is not None and self.labels is not None and len(self.labels) != len(self.points):
             raise ValueError(f"labels: {len(self.labels)} labels for {len(self.points)} points")
+        if self.depth is None and self.workspace is not None and self.points is not None:
+            from planners.camera import in_box
+
+            n_in = len(self.points)
+            keep = in_box(self.points, self.workspace)
+            if not keep.any():
+                raise ValueError(f"workspace: none of the {n_in} points lies inside the box")
+            self.points = self.points[keep]
+            self.labels = None if self.labels is None else self.labels[keep]
+            self._observation = {"source": "points", "points_sent": n_in, "points": int(keep.sum())}
         limit = _limit(info, "max_crops", 32)
         if self.max_crops is not None and self.max_crops > limit:
             raise ValueError(f"max_crops: {self.max_crops} exceeds the limit of {limit}")
