@@ -41,12 +41,28 @@ def _as_float_array(v: Any, field: str) -> np.ndarray:
         raise ValueError(f"{field}: expected a rectangular array of numbers ({e})") from None
 
 
+#: Largest |coordinate| (metres) of points, centres, positions and plane offsets. Finite is not
+#: enough: a cloud spanning 1e30 m makes Open3D's voxel grid refuse it (a RuntimeError, a 500) and
+#: overflows the int64 voxel keys of the scene copy; 1 km is far beyond any robot cell and keeps
+#: every voxel index (2 km / 3 mm per axis) exact.
+MAX_COORD_M = 1000.0
+
+
+def _bounded(a: np.ndarray, field: str) -> np.ndarray:
+    """``a`` (rows of coordinates) when every value is within ±MAX_COORD_M; else the first bad row."""
+    flat = np.abs(a.reshape(len(a), -1)) if a.ndim > 1 else np.abs(a)[:, None]
+    bad = np.flatnonzero((flat > MAX_COORD_M).any(axis=1))
+    if bad.size:
+        raise ValueError(f"{field}[{int(bad[0])}]: coordinates beyond ±{MAX_COORD_M:g} m")
+    return a
+
+
 def _points(v: Any, info: ValidationInfo) -> np.ndarray:
     a = _as_float_array(v, info.field_name)
     limit = _limit(info, "max_points", 200_000)
     if a.ndim == 2 and len(a) > limit:
         raise ValueError(f"{info.field_name}: {len(a)} points exceed the limit of {limit}")
-    return as_points(a, info.field_name, min_count=1)
+    return _bounded(as_points(a, info.field_name, min_count=1), info.field_name)
 
 
 def _centers(v: Any, info: ValidationInfo) -> np.ndarray:
@@ -54,7 +70,7 @@ def _centers(v: Any, info: ValidationInfo) -> np.ndarray:
     limit = _limit(info, "max_crops", 32)
     if a.ndim == 2 and len(a) > limit:
         raise ValueError(f"{info.field_name}: {len(a)} centres exceed the limit of {limit} crops")
-    return as_points(a, info.field_name, min_count=1)
+    return _bounded(as_points(a, info.field_name, min_count=1), info.field_name)
 
 
 def _labels(v: Any, info: ValidationInfo) -> np.ndarray:
@@ -81,6 +97,8 @@ def _pose_rows(v: Any, info: ValidationInfo, width: tuple[int, ...]) -> np.ndarr
     if not np.all(np.isfinite(a)):
         i = int(np.flatnonzero(~np.isfinite(a.reshape(len(a), -1)).all(axis=1))[0])
         raise ValueError(f"{info.field_name}[{i}]: contains NaN or inf")
+    # translations only: a rotation block holds unit-scale numbers that the orthonormality test checks
+    _bounded(a[:, :3, 3] if width == (4, 4) else a if width == (3,) else a[:, :0], info.field_name)
     return a
 
 
@@ -100,13 +118,22 @@ def _nested(depth: int, inner: dict[str, Any]) -> dict[str, Any]:
     return s
 
 
+def _rows(*widths: int) -> dict[str, Any]:
+    """At least one row of fixed ``widths``: the shape the validators enforce, stated in the OpenAPI so
+    that clients (and schemathesis) know that points are (N, 3) and poses (M, 4, 4)."""
+    s: dict[str, Any] = _NUM
+    for w in reversed(widths):
+        s = {"type": "array", "items": s, "minItems": w, "maxItems": w}
+    return {"type": "array", "items": s, "minItems": 1}
+
+
 _NUM = {"type": "number"}
-Points = _array_type(_points, _nested(2, _NUM))
-Centers = _array_type(_centers, _nested(2, _NUM))
+Points = _array_type(_points, _rows(3))
+Centers = _array_type(_centers, _rows(3))
 Labels = _array_type(_labels, _nested(1, {"type": "integer"}))
-Poses = _array_type(lambda v, i: _pose_rows(v, i, (4, 4)), _nested(3, _NUM))
-Positions = _array_type(lambda v, i: _pose_rows(v, i, (3,)), _nested(2, _NUM))
-Quaternions = _array_type(lambda v, i: _pose_rows(v, i, (4,)), _nested(2, _NUM))
+Poses = _array_type(lambda v, i: _pose_rows(v, i, (4, 4)), _rows(4, 4))
+Positions = _array_type(lambda v, i: _pose_rows(v, i, (3,)), _rows(3))
+Quaternions = _array_type(lambda v, i: _pose_rows(v, i, (4,)), _rows(4))
 FloatArray = _array_type(lambda v, i: np.asarray(v, np.float32), _nested(1, _NUM))
 Matrix = _array_type(lambda v, i: np.asarray(v, np.float64), _nested(2, _NUM))
 Vector = _array_type(lambda v, i: np.asarray(v, np.float64), _nested(1, _NUM))
@@ -135,7 +162,10 @@ Vec3 = Annotated[tuple[float, float, float], Field(description="3-vector")]
 def _plane(v: Any, info: ValidationInfo) -> np.ndarray:
     from planners.scene import check_plane
 
-    return check_plane(_as_float_array(v, info.field_name), info.field_name)
+    p = check_plane(_as_float_array(v, info.field_name), info.field_name)
+    if abs(p[3]) > MAX_COORD_M:
+        raise ValueError(f"{info.field_name}: offset d = {p[3]:g} m is beyond ±{MAX_COORD_M:g} m")
+    return p
 
 
 Plane = _array_type(_plane, {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 4})

@@ -84,3 +84,42 @@ def test_wire_decodes_ordinary_nesting_and_refuses_deep_nesting():
         deep = [deep]
     with pytest.raises(wire.WireError, match="nested deeper"):
         wire.unpack(msgpack.packb({"x": deep}))
+
+
+# -- found by `make fuzz` (bench/reliability/fuzz.py) -------------------------------------------------
+@pytest.mark.parametrize("binary", [False, True])
+def test_finite_but_astronomic_coordinates_are_422_not_500(client, binary):
+    # float32 points spanning ~1e38 m are finite, but Open3D's voxel grid raised "voxel_size is too
+    # small" (RuntimeError -> 500) on them; coordinates beyond 1 km are now refused by name
+    pts = np.zeros((40, 3), np.float32)
+    pts[:, 0] = np.linspace(-3e38, 3e38, 40)
+    if binary:
+        r = client.post("/encode", content=wire.pack({"points": pts}), headers={"Content-Type": wire.MSGPACK})
+    else:
+        r = client.post("/encode", json={"points": pts.tolist()})
+    assert r.status_code == 422, r.text
+    assert r.json()["field"] == "points" and "1000 m" in r.json()["detail"], r.json()
+
+
+def test_coordinates_just_inside_the_bound_are_served(client, cloud):
+    pts = cloud[:200] + np.float32(999.0)  # a cloud 1 km off the origin is still a valid cloud
+    r = client.post("/encode", json={"points": pts.tolist(), "centers": [[999.0, 999.0, 999.0]]})
+    assert r.status_code == 200, r.text
+
+
+@pytest.mark.parametrize("field, body", [
+    ("centers", {"centers": [[0, 0, 2e6]]}),
+    ("plane", {"plane": [0, 0, 1, -5e4]}),
+])
+def test_astronomic_centres_and_plane_offsets_are_422(client, cloud, field, body):
+    r = client.post("/encode", json={"points": cloud[:50].tolist(), **body})
+    assert r.status_code == 422 and r.json()["field"] == field, r.text
+
+
+@pytest.mark.parametrize("field, extra", [
+    ("poses", {"poses": [[[1, 0, 0, 1e5], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]]}),
+    ("positions", {"positions": [[0, -1e9, 0]], "quaternions": [[0, 0, 0, 1]]}),
+])
+def test_astronomic_grasp_positions_are_422(client, session_id, field, extra):
+    r = client.post("/score", json={"session_id": session_id, **extra})
+    assert r.status_code == 422 and r.json()["field"] == field, r.text
