@@ -1,4 +1,6 @@
 # Two entry points (README): `make run` and `make test`. Both build .venv on first use.
+# The reliability suite (service/README.md, bench/RESULTS.md) is `make fuzz` and `make soak`: long
+# runs against a live server, kept out of `make test`.
 PY      ?= python3
 VENV    := .venv
 BIN     := $(VENV)/bin
@@ -8,7 +10,7 @@ OS_LIBS := libusb-1.0-0 libgl1 libegl1 libx11-6 libudev1 libgomp1
 HOST    ?= 0.0.0.0
 PORT    ?= 8000
 
-.PHONY: run test os-deps venv bench clean
+.PHONY: run test os-deps venv bench clean fuzz soak
 
 os-deps:
 	@missing=""; for p in $(OS_LIBS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
@@ -38,6 +40,29 @@ run: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest tests
+
+# schemathesis and hypothesis: only the reliability suite needs them
+REL_STAMP := $(VENV)/.installed-reliability
+REL_OUT   ?= bench/out/reliability
+NICE      ?=
+FUZZ_CASES ?= 12000
+SOAK_SESSIONS ?= 5000
+SOAK_ROBOT_S ?= 90
+
+$(REL_STAMP): $(STAMP) pyproject.toml
+	$(BIN)/pip install -q -e '.[test,reliability]'
+	@touch $(REL_STAMP)
+
+# schemathesis (JSON + msgpack, every operation) then the hand-made bad-body battery (~8 min + 40 s here)
+fuzz: $(REL_STAMP)
+	$(NICE) $(BIN)/python -m bench.reliability.fuzz --cases $(FUZZ_CASES) --out $(REL_OUT)/fuzz.json
+	$(NICE) $(BIN)/python -m bench.reliability.battery --out $(REL_OUT)/battery.json
+
+# session churn + RSS, slow-loris, kill -9 + restart under SDK load, 20 robots (~12 min here);
+# one part alone: .venv/bin/python -m bench.reliability.soak --part churn|slowloris|restart|robots
+soak: $(REL_STAMP)
+	$(NICE) $(BIN)/python -m bench.reliability.soak --part all --sessions $(SOAK_SESSIONS) \
+	  --duration $(SOAK_ROBOT_S) --out $(REL_OUT)/soak.json
 
 bench: $(STAMP)
 	$(BIN)/equigq bench model
