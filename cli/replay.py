@@ -7,7 +7,7 @@ from typing import Optional
 import typer
 
 app = typer.Typer(no_args_is_help=True, add_completion=False,
-                  help="Simulated robot-cell episodes against a service: run, report, check, resend, figure.")
+                  help="Simulated robot-cell episodes against a service: run, report, check, resend, figure, view.")
 
 #: evaluator label -> model config name served (EQUIGQ_MODEL_NAME); the shipped weights of that
 #: config are used when they exist (model/weights/<name>.pt), else the service announces random init.
@@ -59,6 +59,8 @@ def run(
     torch_threads: Optional[int] = typer.Option(None, help="EQUIGQ_TORCH_THREADS of the local server"),
     server_nice: int = typer.Option(0, help="nice level of the local server process"),
     api_key: Optional[str] = typer.Option(None, envvar="EQUIGQ_API_KEY", help="X-API-Key for --url"),
+    viewer: bool = typer.Option(False, help="also write each episode's viewer page next to its log "
+                                "(<episode>.html; see `equigq replay view`)"),
 ) -> None:
     """Run the isolated and/or cluttered suites; finished episodes (their log exists) are skipped,
     so an interrupted run resumes. Writes OUT/report.md, OUT/report.json and OUT/episode.png."""
@@ -120,10 +122,15 @@ def run(
                                f"plan {sum(x['time']['encode_s'] + x['time']['plan_s'] for x in a):.1f} s, "
                                f"episode {rec['wall_s']['episode']:.1f} s")
 
-                for _ in run_suite(client, episodes, lambda kind: EpisodeConfig(kind, pcfg, store_clouds=clouds,
+                for rec in run_suite(client, episodes, lambda kind: EpisodeConfig(kind, pcfg, store_clouds=clouds,
                                                                          plane=TABLE_PLANE if plane == "table" else None),
                                    folder, on_episode=show, extra={"evaluator": label}):
                     n += 1
+                    page = folder / f"{rec['episode']}.html"  # next to run_suite's <episode>.msgpack
+                    if viewer and rec["attempts"] and not page.exists():
+                        from clients.replay.view import write_episode_page
+
+                        write_episode_page(rec, page)
                 typer.echo(f"  {label}/{method}: {n} episodes in {time.perf_counter() - t0:.0f} s")
     _report(out)
 
@@ -211,3 +218,58 @@ def figure(log: Path = typer.Argument(...), attempt: int = typer.Option(0),
     from clients.replay.figure import plot_attempt
 
     typer.echo(plot_attempt(load_log(log), attempt, out))
+
+
+@app.command("view")
+def view(
+    log: Path = typer.Argument(..., metavar="LOG_OR_DIR", help="a log file, or a folder of logs (searched recursively)"),
+    episode: Optional[str] = typer.Option(None, help="which log of a folder: its index in sorted path order "
+                                          "(0-based) or its episode id; default: the only one, or every one "
+                                          "(a page next to each log)"),
+    attempt: int = typer.Option(0, help="the attempt shown first (0-based); the page steps through all of them"),
+    out: Optional[Path] = typer.Option(None, help="the HTML file (one episode); default: <log>.html next to the log"),
+) -> None:
+    """The session viewer's page for a logged episode: each attempt's cloud (the voxel copy the
+    session held, coloured by instance), crop spheres, the plan's grasps coloured by score with
+    the executed (best) one highlighted, and the outcome. Self-contained HTML, opens offline."""
+    from clients.replay.episode import load_log
+    from clients.replay.view import write_episode_page
+
+    if not log.exists():
+        raise typer.BadParameter(f"{log} does not exist", param_hint="LOG_OR_DIR")
+    files = sorted(log.rglob("*.msgpack")) if log.is_dir() else [log]
+    if not files:
+        raise typer.BadParameter(f"no *.msgpack episode logs under {log}", param_hint="LOG_OR_DIR")
+    if episode is not None:
+        if episode.lstrip("-").isdigit():
+            k = int(episode)
+            if not 0 <= k < len(files):
+                raise typer.BadParameter(f"no episode {k}: {log} holds {len(files)} episode log(s), "
+                                         f"indices 0..{len(files) - 1}", param_hint="--episode")
+            files = [files[k]]
+        else:
+            match = [f for f in files if f.stem == episode]
+            if not match:
+                raise typer.BadParameter(f"no episode {episode!r} under {log} (ids are the log names, e.g. "
+                                         f"{files[0].stem!r})", param_hint="--episode")
+            files = match[:1]
+    if out is not None and len(files) > 1:
+        raise typer.BadParameter(f"{log} holds {len(files)} episodes: pick one with --episode, or leave --out out "
+                                 "for a page next to each log", param_hint="--out")
+    for f in files:
+        try:
+            lg = load_log(f)
+        except ValueError as e:
+            raise typer.BadParameter(str(e), param_hint="LOG_OR_DIR")
+        n = len(lg["attempts"])
+        if n == 0:
+            if len(files) == 1:
+                raise typer.BadParameter(f"episode {lg['episode']} has no attempts (end {lg['end']!r}): nothing to show",
+                                         param_hint="--episode")
+            continue
+        if not 0 <= attempt < n:
+            if len(files) == 1:
+                raise typer.BadParameter(f"episode {lg['episode']} has {n} attempt(s), indices 0..{n - 1}",
+                                         param_hint="--attempt")
+        page = write_episode_page(lg, out or f.with_suffix(".html"), attempt=min(max(attempt, 0), n - 1))
+        typer.echo(f"{lg['episode']}: {n} attempt(s) -> {page}")

@@ -26,7 +26,7 @@ import numpy as np
 
 from planners import hand
 
-__all__ = ["ViewTokens", "page_data", "render_page", "MAX_VIEW_POINTS"]
+__all__ = ["ViewTokens", "view_frame", "page_data", "episode_page_data", "render_page", "MAX_VIEW_POINTS"]
 
 #: Points drawn per page: enough to read a scene's shape (the observed scene is a 3 mm voxel copy,
 #: typically 10-40k points), small enough that the page stays ~1 MB and orbits smoothly.
@@ -66,35 +66,68 @@ def _gripper_segments() -> list[list[list[float]]]:
     return [[list(map(float, a)), list(map(float, b))] for a, b in segs]
 
 
-def page_data(session: Any, crop_radius: float, max_points: int = MAX_VIEW_POINTS) -> dict[str, Any]:
-    """What the page draws, as plain lists (millimetre-rounded coordinates keep it small)."""
-    scene = session.scene
-    pts = np.zeros((0, 3), np.float32) if scene is None else np.asarray(scene.points, np.float32)
-    lab = np.zeros(0, np.int64) if scene is None else np.asarray(scene.labels, np.int64)
+def view_frame(points, labels, centers, crop_radius: float, *, instances=None, matrices=(), scores=(),
+               crops=(), plan: dict[str, Any] | None = None, plane=None,
+               max_points: int = MAX_VIEW_POINTS) -> dict[str, Any]:
+    """One observation as the page draws it, from plain arrays (no session, no server): the cloud
+    (N, 3) with its instance labels (N,) (-1: background), crop centres (K, 3) of radius
+    ``crop_radius`` (``instances`` (K,): the label each is centred on, -1 unknown), and the plan's
+    grasps best first (``matrices`` (G, 4, 4) T_world_grasp, ``scores`` (G,), ``crops`` (G,)).
+    Millimetre-rounded plain lists keep the page small. The live view (``page_data``) and
+    ``equigq replay view`` (``clients/replay/view.py``) both build their pages from this."""
+    pts = np.asarray(points, np.float32).reshape(-1, 3)
+    lab = np.full(len(pts), -1, np.int64) if labels is None else np.asarray(labels, np.int64).reshape(-1)
+    if lab.shape != (len(pts),):
+        raise ValueError(f"labels: expected shape ({len(pts)},), got {lab.shape}")
     total = len(pts)
     if total > max_points:
-        # a fixed stride, not a random draw: the same session always gives the same page
+        # a fixed stride, not a random draw: the same observation always gives the same page
         keep = np.linspace(0, total - 1, max_points).astype(np.int64)
         pts, lab = pts[keep], lab[keep]
-    plan = session.last_plan
-    grasps = []
-    if plan is not None:
-        for i in range(len(plan.scores)):
-            grasps.append({"matrix": np.round(plan.matrices[i].astype(np.float64), 5).tolist(),
-                           "score": round(float(plan.scores[i]), 5), "crop": int(plan.crops[i])})
+    cen = np.asarray(centers, np.float64).reshape(-1, 3)
+    inst = None if instances is None else np.asarray(instances).reshape(-1)
+    mats = np.asarray(matrices, np.float64).reshape(-1, 4, 4)
+    grasps = [{"matrix": np.round(mats[i], 5).tolist(), "score": round(float(scores[i]), 5), "crop": int(crops[i])}
+              for i in range(len(mats))]
     return {
-        "session_id": session.id,
         "points": np.round(pts.astype(np.float64), 4).ravel().tolist(),
         "labels": lab.tolist(),
         "points_total": int(total),
         "crops": [{"center": [round(float(v), 4) for v in c], "radius": float(crop_radius),
-                   "instance": int(session.instances[k]) if session.instances is not None else -1}
-                  for k, c in enumerate(np.asarray(session.centers))],
+                   "instance": int(inst[k]) if inst is not None else -1} for k, c in enumerate(cen)],
         "grasps": grasps,
-        "plan": None if plan is None else {"method": plan.method, "target_crop": plan.target_crop},
-        "gripper": _gripper_segments(),
-        "plane": None if scene is None or scene.plane is None else [float(v) for v in scene.plane],
+        "plan": plan,
+        "plane": None if plane is None else [float(v) for v in plane],
     }
+
+
+def page_data(session: Any, crop_radius: float, max_points: int = MAX_VIEW_POINTS) -> dict[str, Any]:
+    """The live page's data: the session's observed (voxel) cloud, its crops, its last plan."""
+    scene = session.scene
+    plan = session.last_plan
+    frame = view_frame(
+        np.zeros((0, 3), np.float32) if scene is None else scene.points,
+        np.zeros(0, np.int64) if scene is None else scene.labels,
+        session.centers, crop_radius, instances=session.instances,
+        matrices=() if plan is None else plan.matrices, scores=() if plan is None else plan.scores,
+        crops=() if plan is None else plan.crops,
+        plan=None if plan is None else {"method": plan.method, "target_crop": plan.target_crop},
+        plane=None if scene is None else scene.plane, max_points=max_points)
+    return {"session_id": session.id, **frame, "gripper": _gripper_segments()}
+
+
+def episode_page_data(frames: list[dict[str, Any]], episode: dict[str, Any],
+                      start: int = 0) -> dict[str, Any]:
+    """A page of several observations (``view_frame`` dicts, e.g. the attempts of a replayed
+    episode), stepped through with the arrow keys or the page's buttons; ``frames[k]["meta"]``
+    (optional) is a dict of short facts shown for frame k (outcome, ...), ``episode`` those shown
+    for all. ``start``: the frame shown first (the page's ``?attempt=K`` overrides it)."""
+    if not frames:
+        raise ValueError("frames: expected at least one observation")
+    if not 0 <= start < len(frames):
+        raise ValueError(f"start: expected 0..{len(frames) - 1}, got {start}")
+    return {"session_id": None, "frames": frames, "start": int(start), "episode": dict(episode),
+            "gripper": _gripper_segments()}
 
 
 def render_page(data: dict[str, Any], nonce: str) -> str:

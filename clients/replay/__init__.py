@@ -9,6 +9,7 @@ simulation protocol (CONVENTIONS.md, "Evaluation protocol").
 ``stats``       GSR / DR ratios and their cluster-bootstrap standard errors
 ``report``      logs -> table rows, markdown + JSON
 ``figure``      PNG of one attempt (cloud, crops, executed grasp)
+``view``        the service's session-viewer page for a logged episode (one observation per attempt)
 ``server``      ``local_server``: ``equigq serve`` in a child process on a free loopback port
 ==============  ==========================================================================
 

@@ -123,6 +123,27 @@ def test_report_and_figure(episode, tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_viewer_page_of_the_logged_episode(episode, tmp_path):
+    """`equigq replay view` on a real log: one frame per attempt, the crop radius /info gave, the
+    voxel copy the session held (scene_points is not logged: the voxel count is checked in
+    tests/replay/test_view.py), the plan's grasps best first."""
+    from tests.replay.test_view import page_data
+
+    log, path = episode
+    assert log["server"]["crop_radius"] > 0
+    page = tmp_path / "e2e.html"
+    res = subprocess.run([sys.executable, "-c", "from cli import app; app()", "replay", "view", str(path), "--out",
+                          str(page)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stdout + res.stderr
+    data = page_data(page.read_text())
+    assert len(data["frames"]) == len(log["attempts"])
+    for a, fr in zip(log["attempts"], data["frames"]):
+        assert 0 < len(fr["points"]) // 3 <= a["n_points"] and fr["meta"]["outcome"] == a["outcome"]
+        assert len(fr["grasps"]) == len(a["plan"]["response"]["grasps"])
+        assert len(fr["crops"]) == len(a["encode"]["response"]["crops"])
+        assert {c["radius"] for c in fr["crops"]} <= {log["server"]["crop_radius"]}
+
+
 def test_suites_are_seeded_and_cover_objects_evenly():
     a, b = isolated_episodes(4, 3, seed=5), isolated_episodes(4, 3, seed=5)
     assert a == b and len(a) == 12 and len({e.cluster for e in a}) == 4
@@ -133,7 +154,7 @@ def test_suites_are_seeded_and_cover_objects_evenly():
 
 def test_harness_side_imports_no_torch():
     code = ("import sys; import clients.replay.episode, clients.replay.suite, clients.replay.report, "
-            "clients.replay.figure, sim.scene, sim.trial, sim.clutter, sim.gripper, cli.replay; "
+            "clients.replay.figure, clients.replay.view, sim.scene, sim.trial, sim.clutter, sim.gripper, cli.replay; "
             "sys.exit('torch' in sys.modules)")
     assert subprocess.run([sys.executable, "-c", code], cwd=ROOT, timeout=120).returncode == 0
 
@@ -142,11 +163,12 @@ def test_replay_cli_run_against_url(server, tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-c", "from cli import app; app()", "replay", "run", "--url", server.url, "--setting",
            "isolated", "--n-objects", "2", "--poses", "1", "--cem-iterations", "1", "--cem-samples", "8",
-           "--cem-seeds", "16", "--out", str(out)]
+           "--cem-seeds", "16", "--out", str(out), "--viewer"]
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stdout + res.stderr
     logs = sorted((out / "tiny-test" / "cem").glob("isolated-*.msgpack"))
     assert len(logs) == 2
+    assert sorted(p.stem for p in logs) == sorted(p.stem for p in (out / "tiny-test" / "cem").glob("*.html"))
     rows = json.loads((out / "report.json").read_text())["rows"]
     assert [(r["evaluator"], r["planner"], r["setting"], r["episodes"], r["clusters"]) for r in rows] == \
         [("tiny-test", "cem", "isolated", 2, 2)]
