@@ -137,13 +137,17 @@ class Gripper:
         dist = float(np.linalg.norm(T_target.t - start.t))
         n = max(1, int(np.ceil(dist / (speed * self.world.time_step))))
         _, quat = pose_to_pq(T_target)  # once: the orientation is constant along the line
-        p = self.world.p
-        for i in range(1, n + 1):
-            T = Pose(T_target.R, start.t + (T_target.t - start.t) * (i / n))
-            p.changeConstraint(self.constraint, T.t.tolist(), quat, maxForce=self.hand_force)
-            self.world.step()
-            if abort_on_contact and len(self.world.p.getContactPoints(bodyA=self.body.uid)) > 0:
-                self.T_world_tcp = T
+        # All waypoints at once (the same float operations as one at a time, so the same path):
+        # per-step Pose objects and attribute lookups were a tenth of a trial's Python time.
+        frac = np.arange(1, n + 1, dtype=np.float64)[:, None] / n
+        path = (start.t + (T_target.t - start.t) * frac).tolist()
+        change, step, contacts = self.world.p.changeConstraint, self.world.step, self.world.p.getContactPoints
+        uid, cid, force = self.body.uid, self.constraint, self.hand_force
+        for pos in path:
+            change(cid, pos, quat, maxForce=force)
+            step()
+            if abort_on_contact and len(contacts(bodyA=uid)) > 0:
+                self.T_world_tcp = Pose(T_target.R, np.asarray(pos))
                 return False
         self.T_world_tcp = T_target
         return True

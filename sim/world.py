@@ -91,8 +91,9 @@ class World:
         self.bodies.pop(body.uid, None)
 
     def step(self, n: int = 1) -> None:
+        step = self.p.stepSimulation  # one lookup: BulletClient builds a partial per attribute access
         for _ in range(n):
-            self.p.stepSimulation()
+            step()
         self.sim_time += n * self.time_step
 
     def save_state(self) -> int:
