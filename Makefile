@@ -6,8 +6,9 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 # open3d links these at import time; Debian package names. chromium: the session viewer's
-# test draws the page in a real headless browser (tests/service/test_viewer.py).
-OS_LIBS := libusb-1.0-0 libgl1 libegl1 libx11-6 libudev1 libgomp1 chromium
+# test draws the page in a real headless browser (tests/service/test_viewer.py). redis-server: the
+# Redis session store's tests start a real one on a free port (tests/service/test_redis_store.py).
+OS_LIBS := libusb-1.0-0 libgl1 libegl1 libx11-6 libudev1 libgomp1 chromium redis-server
 HOST    ?= 0.0.0.0
 PORT    ?= 8000
 
@@ -17,12 +18,12 @@ os-deps:
 	@missing=""; for p in $(OS_LIBS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
 	if [ -n "$$missing" ]; then \
 	  if [ "$$(id -u)" = "0" ] && command -v apt-get >/dev/null; then \
-	    echo "installing OS packages (open3d libraries, chromium for the viewer test):$$missing"; \
+	    echo "installing OS packages (open3d libraries, chromium for the viewer test, redis-server for the store tests):$$missing"; \
 	    (apt-get install -y --no-install-recommends $$missing >/dev/null 2>&1 || \
 	     (apt-get update >/dev/null && apt-get install -y --no-install-recommends $$missing >/dev/null)) || \
 	     { echo "ERROR: could not apt-get install$$missing"; exit 1; }; \
 	  else \
-	    echo "ERROR: missing OS packages (open3d libraries, chromium for the viewer test):$$missing"; \
+	    echo "ERROR: missing OS packages (open3d libraries, chromium for the viewer test, redis-server for the store tests):$$missing"; \
 	    echo "       install them as root: apt-get install -y$$missing"; exit 1; \
 	  fi; \
 	fi
@@ -31,7 +32,7 @@ $(STAMP): pyproject.toml
 	$(MAKE) os-deps
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[test]'
+	$(BIN)/pip install -q -e '.[test,scale]'
 	@touch $(STAMP)
 
 venv: $(STAMP)
