@@ -9,13 +9,13 @@ from clients.async_client import AsyncGraspClient
 from clients.client import GraspClient
 from clients.errors import (BadRequest, ConnectionFailed, DeadlineExceeded, EquiGQError, InvalidInput, NoCrops,
                             NotFound, NotReady, Overloaded, PayloadTooLarge, RequestTimeout, ServerError,
-                            SessionNotFound, ShuttingDown, Timeout, TransportError, Unauthorized, UnsupportedMediaType)
+                            SessionNotFound, ShuttingDown, StoreUnavailable, Timeout, TransportError, Unauthorized, UnsupportedMediaType)
 from clients.types import CropInfo, Grasp, Plan, Scores, ServerInfo, Session, SessionInfo
 
 __all__ = [
     "GraspClient", "AsyncGraspClient",
     "Session", "SessionInfo", "CropInfo", "Scores", "Grasp", "Plan", "ServerInfo",
-    "EquiGQError", "InvalidInput", "NoCrops", "SessionNotFound", "Overloaded", "NotReady", "ShuttingDown",
+    "EquiGQError", "InvalidInput", "NoCrops", "SessionNotFound", "Overloaded", "NotReady", "StoreUnavailable", "ShuttingDown",
     "PayloadTooLarge", "Unauthorized", "UnsupportedMediaType", "NotFound", "BadRequest", "RequestTimeout",
     "DeadlineExceeded", "ServerError", "TransportError", "ConnectionFailed", "Timeout",
 ]

@@ -8,6 +8,7 @@
      ├── SessionNotFound         404 session_not_found    (re-encoded transparently when possible)
      ├── Overloaded              503 overloaded           .retry_after_s (retried with back-off first)
      │    ├── NotReady           503 not_ready
+     │    ├── StoreUnavailable   503 store_unavailable    (the server's shared session store is down)
      │    └── ShuttingDown       503 shutting_down        (the server stopped before answering)
      ├── PayloadTooLarge         413 payload_too_large
      ├── Unauthorized            401 unauthorized
@@ -32,7 +33,7 @@ from __future__ import annotations
 from typing import Any
 
 __all__ = [
-    "EquiGQError", "InvalidInput", "NoCrops", "SessionNotFound", "Overloaded", "NotReady", "ShuttingDown", "PayloadTooLarge",
+    "EquiGQError", "InvalidInput", "NoCrops", "SessionNotFound", "Overloaded", "NotReady", "StoreUnavailable", "ShuttingDown", "PayloadTooLarge",
     "Unauthorized", "UnsupportedMediaType", "NotFound", "BadRequest", "RequestTimeout", "DeadlineExceeded",
     "ClientDisconnected", "ServerError", "TransportError", "ConnectionFailed",
     "Timeout", "error_for",
@@ -79,6 +80,10 @@ class Overloaded(EquiGQError):
 
 class NotReady(Overloaded):
     code = "not_ready"
+
+
+class StoreUnavailable(Overloaded):
+    code = "store_unavailable"
 
 
 class ShuttingDown(Overloaded):
@@ -134,7 +139,8 @@ class Timeout(TransportError):
 
 
 _BY_CODE: dict[str, type[EquiGQError]] = {
-    c.code: c for c in (InvalidInput, NoCrops, SessionNotFound, Overloaded, NotReady, ShuttingDown, PayloadTooLarge,
+    c.code: c for c in (InvalidInput, NoCrops, SessionNotFound, Overloaded, NotReady, StoreUnavailable, ShuttingDown,
+                        PayloadTooLarge,
                         Unauthorized, UnsupportedMediaType, NotFound, BadRequest, RequestTimeout, DeadlineExceeded,
                         ClientDisconnected)
 }

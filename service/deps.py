@@ -11,7 +11,7 @@ from fastapi.security import APIKeyHeader
 
 from service.errors import NotReady, Unauthorized
 from service.metrics import Metrics
-from service.sessions import SessionStore
+from service.stores import Store
 from service.settings import Settings
 from service.worker import InferenceWorker
 
@@ -23,7 +23,7 @@ def get_app_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_store(request: Request) -> SessionStore:
+def get_store(request: Request) -> Store:
     return request.app.state.store
 
 
@@ -43,7 +43,7 @@ def get_evaluator(worker: Annotated[InferenceWorker, Depends(get_worker)]):
 
 
 SettingsDep = Annotated[Settings, Depends(get_app_settings)]
-StoreDep = Annotated[SessionStore, Depends(get_store)]
+StoreDep = Annotated[Store, Depends(get_store)]
 WorkerDep = Annotated[InferenceWorker, Depends(get_worker)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 EvaluatorDep = Annotated[object, Depends(get_evaluator)]

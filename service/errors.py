@@ -7,7 +7,8 @@
      │    └── NoCrops           422 no_crops           (the observation yields no crop to encode)
      ├── SessionNotFound        404 session_not_found  (unknown, expired or evicted session)
      ├── Overloaded             503 overloaded         (queue full / wait too long; Retry-After set)
-     │    └── NotReady          503 not_ready          (model not loaded yet, or draining)
+     │    ├── NotReady          503 not_ready          (model not loaded yet, or draining)
+     │    └── StoreUnavailable  503 store_unavailable  (the shared session store, Redis, unreachable)
      ├── PayloadTooLarge        413 payload_too_large  (body over the limit, counted while streaming)
      ├── Unauthorized           401 unauthorized       (X-API-Key missing or wrong)
      ├── UnsupportedMediaType   415 unsupported_media_type (body neither JSON nor msgpack)
@@ -38,6 +39,7 @@ __all__ = [
     "SessionNotFound",
     "Overloaded",
     "NotReady",
+    "StoreUnavailable",
     "PayloadTooLarge",
     "Unauthorized",
     "UnsupportedMediaType",
@@ -95,6 +97,11 @@ class Overloaded(EquiGQError):
 
 class NotReady(Overloaded):
     code = "not_ready"
+
+
+class StoreUnavailable(Overloaded):
+    # an Overloaded: clients already back off and retry those, which is right for a Redis restart
+    code = "store_unavailable"
 
 
 class PayloadTooLarge(EquiGQError):

@@ -15,7 +15,7 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
 from clients import wire
-from service.errors import install_handlers
+from service.errors import EquiGQError, install_handlers
 from service.jobs import warmup
 from service.memory import Trimmer
 from service.metrics import Metrics, MetricsMiddleware, RequestIdMiddleware
@@ -24,7 +24,7 @@ from service.server import CancelledAs503Middleware
 from service.viewer import ViewTokens
 from service.routers.operations import RANDOM_INIT_WARNING, _version
 from service.schemas import EncodeRequest, PlanRequest, ScoreRequest
-from service.sessions import SessionStore
+from service.stores import Store, make_store
 from service.settings import Settings, get_settings
 from service.worker import InferenceWorker
 
@@ -57,7 +57,7 @@ request line, headers or Content-Length), 408 `request_timeout` (headers or body
 """
 
 
-async def _sweep(store: SessionStore, trimmer: Trimmer, every_s: float) -> None:
+async def _sweep(store: Store, trimmer: Trimmer, every_s: float) -> None:
     while True:
         await asyncio.sleep(every_s)
         n = store.sweep()
@@ -108,7 +108,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     metrics = Metrics()
     trimmer = Trimmer(int(settings.trim_slack_mb * 2**20))
-    store = SessionStore(settings.session_budget_bytes, settings.session_ttl_s, on_free=trimmer.freed)
+    store = make_store(settings, on_free=trimmer.freed)
     worker = InferenceWorker(
         lambda: _load(settings), queue_size=settings.queue_size, max_batch_poses=settings.max_batch_poses,
         batch_window_ms=settings.batch_window_ms, queue_timeout_s=settings.queue_timeout_s,
@@ -120,6 +120,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         log.info("settings: %s", settings.public_dict())
+        ping = getattr(store, "ping", None)
+        if ping is not None:
+            try:  # a Redis that is down now may be up by the first request: serve, answering 503 meanwhile
+                ping()
+                log.info("session store: %s", store._safe_url())
+            except EquiGQError:
+                log.warning("session store %s unreachable at start-up: session calls answer 503 store_unavailable "
+                            "until it is back", store._safe_url())
         worker.start()
         await worker.wait_loaded()
         ev = worker.evaluator

@@ -153,6 +153,9 @@ class SessionStore:
         except SessionNotFound:
             return None
 
+    def update(self, s: Session) -> None:
+        """``s`` was changed in place (its latest plan): nothing to write back in this process."""
+
     def delete(self, session_id: str) -> None:
         with self._lock:
             if session_id not in self._items:

@@ -35,6 +35,12 @@ class Settings(BaseSettings):
     session_ttl_s: float = Field(600.0, gt=0, description="idle time after which a session expires")
     session_budget_mb: float = Field(1024.0, gt=0, description="measured bytes sessions hold (crops, features, "
                                      "scene cloud + labels, overhead) before LRU eviction")
+    session_store: str | None = Field(None, description="where sessions live: unset = this process (LRU + TTL); "
+                                      "redis://host:port/db = a Redis shared by every replica (pip install '.[scale]')")
+    session_cache_mb: float = Field(64.0, gt=0, description="Redis store only: decoded sessions each replica keeps "
+                                    "locally (LRU by measured bytes) so repeated /score calls do not refetch them")
+    session_store_timeout_s: float = Field(0.5, gt=0, le=30, description="Redis store only: connect/read timeout of "
+                                           "one store call; beyond -> 503 store_unavailable")
     trim_slack_mb: float = Field(16.0, ge=0, description="RSS growth since the last malloc_trim that triggers "
                                  "the next one (glibc; also after sessions are freed)")
 
@@ -88,6 +94,35 @@ class Settings(BaseSettings):
                 raise ValueError("each API key needs at least 8 characters")
         return v
 
+    @field_validator("session_store", mode="before")
+    @classmethod
+    def _store_url(cls, v: Any) -> Any:
+        if v is None or (isinstance(v, str) and not v.strip()):
+            return None  # EQUIGQ_SESSION_STORE= (empty) means the default, as unset does
+        if not isinstance(v, str):
+            return v
+        from urllib.parse import urlsplit
+
+        v = v.strip()
+        u = urlsplit(v)
+        if u.scheme not in ("redis", "rediss", "unix"):
+            raise ValueError(f"session_store: expected redis://host:port/db (or rediss://, unix://), got scheme "
+                             f"{u.scheme or 'none'!r}")
+        try:
+            u.port  # urlsplit checks the port only when asked
+        except ValueError:
+            raise ValueError("session_store: the port is not a number in 1..65535") from None
+        if u.scheme != "unix" and not u.hostname:
+            raise ValueError("session_store: no host in the URL (redis://host:port/db)")
+        db = u.path.strip("/")
+        if u.scheme != "unix" and db and not (db.isdigit() and int(db) < 16_384):
+            raise ValueError(f"session_store: the database {db!r} must be a number (redis://host:port/0)")
+        import importlib.util
+
+        if importlib.util.find_spec("redis") is None:
+            raise ValueError("session_store: a Redis store needs the 'redis' package: pip install '.[scale]'")
+        return v
+
     @field_validator("weights")
     @classmethod
     def _weights_exist(cls, v: Path | None) -> Path | None:
@@ -113,6 +148,12 @@ class Settings(BaseSettings):
         """All settings with secrets masked (for the start-up log and ``equigq serve``)."""
         d = self.model_dump(mode="json")
         d["api_keys"] = ["***"] * len(self.api_keys)
+        if self.session_store:  # a password may sit in the URL
+            from urllib.parse import urlsplit
+
+            u = urlsplit(self.session_store)
+            if u.password:
+                d["session_store"] = self.session_store.replace(f":{u.password}@", ":***@")
         return d
 
 

@@ -88,6 +88,7 @@ async def _plan(request: Request, req: PlanRequest, settings, store, worker, tok
                            scores=np.asarray([g.score for g in res.grasps], np.float32),
                            crops=np.asarray([g.crop for g in res.grasps], np.int32),
                            widths=np.asarray([np.nan if g.width is None else g.width for g in res.grasps], np.float32))
+    store.update(s)  # another replica's viewer must draw this plan too
     planner_ms = {f"planner_{k}_ms": 1e3 * v for k, v in res.timings.items() if k in ("sample", "cem", "score", "total")}
     body = PlanResponse(session_id=s.id, crops=crops_public(s), crop_source=s.crop_source,
                         expires_in_s=store.expires_in(s), weights_id=s.weights_id, method=req.method,
