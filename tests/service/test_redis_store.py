@@ -1,0 +1,214 @@
+"""The Redis session store against a real ``redis-server`` (Debian's; `make test` installs it),
+started on a free port per module: two app instances sharing it act as two replicas."""
+from __future__ import annotations
+
+import shutil
+import subprocess
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from clients import GraspClient
+from service.main import create_app
+from tests.service.conftest import small_settings
+from tests.service.helpers import blob, free_port, top_down_poses
+
+redis = pytest.importorskip("redis", reason="the Redis store needs the 'redis' package: pip install '.[scale]'")
+if shutil.which("redis-server") is None:
+    pytest.skip("redis-server not installed (make os-deps installs Debian's redis-server)", allow_module_level=True)
+
+
+class RedisProc:
+    """One redis-server without persistence, so that a restart really loses every session."""
+
+    def __init__(self) -> None:
+        self.port = free_port()
+        self.url = f"redis://127.0.0.1:{self.port}/0"
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        self.proc = subprocess.Popen(["redis-server", "--port", str(self.port), "--bind", "127.0.0.1",
+                                      "--save", "", "--appendonly", "no"],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        r = redis.Redis.from_url(self.url)
+        for _ in range(200):
+            try:
+                r.ping()
+                return
+            except redis.exceptions.ConnectionError:
+                time.sleep(0.02)
+        raise RuntimeError("redis-server did not start")
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+
+    def client(self):
+        return redis.Redis.from_url(self.url)
+
+
+@pytest.fixture(scope="module")
+def rds():
+    r = RedisProc()
+    r.start()
+    yield r
+    r.kill()
+
+
+@pytest.fixture(scope="module")
+def replicas(rds, tiny_weights):
+    # a 0.05 MB local cache holds about one session: the other replica's reads must go to Redis
+    s = small_settings(tiny_weights, session_store=rds.url, session_cache_mb=0.05)
+    with TestClient(create_app(s)) as a, TestClient(create_app(s)) as b:
+        yield a, b
+
+
+def _encode(c: TestClient, seed: int = 0) -> str:
+    pts = blob(np.random.default_rng(seed))
+    r = c.post("/encode", json={"points": pts.tolist(), "centers": [[0, 0, 0], [0.02, 0, 0]]})
+    assert r.status_code == 200, r.text
+    return r.json()["session_id"]
+
+
+def _score(c: TestClient, sid: str, poses: np.ndarray):
+    return c.post("/score", json={"session_id": sid, "poses": poses.tolist()})
+
+
+def test_encode_on_a_score_on_b_same_numbers(replicas, rds):
+    a, b = replicas
+    sid = _encode(a)
+    poses = top_down_poses(np.random.default_rng(1), 64)
+    ra, rb = _score(a, sid, poses), _score(b, sid, poses)
+    assert ra.status_code == rb.status_code == 200, (ra.text, rb.text)
+    for k in ("quality", "collision", "score"):
+        np.testing.assert_array_equal(np.asarray(ra.json()[k]), np.asarray(rb.json()[k]))
+    assert np.ptp(ra.json()["score"]) > 0  # real, varying numbers, not a constant
+    ga, gb = a.get(f"/sessions/{sid}").json(), b.get(f"/sessions/{sid}").json()
+    assert ga["crops"] == gb["crops"] and ga["weights_id"] == gb["weights_id"]
+    # b's second call is served from its local cache: no second transfer
+    store_b = b.app.state.store
+    fetches = store_b.fetches
+    assert _score(b, sid, poses).json()["score"] == rb.json()["score"]
+    assert store_b.fetches == fetches
+    # in Redis with the session TTL (600 s), nothing pickled
+    key = f"equigq:s:{sid}"
+    ttl_ms = rds.client().pttl(key)
+    assert 590_000 < ttl_ms <= 600_000
+    assert not rds.client().hget(key, "b").startswith(b"\x80")  # pickle's PROTO opcode
+
+
+def test_plan_on_a_viewer_data_on_b(replicas):
+    a, b = replicas
+    sid = _encode(a, seed=2)
+    b.get(f"/sessions/{sid}")  # b caches the session before the plan exists
+    r = a.post("/plan", json={"session_id": sid, "method": "rank", "top_k": 3,
+                              "admissibility": {"table": False, "free_space": False}})
+    assert r.status_code == 200, r.text
+    s_b = b.app.state.store.get(sid, touch=False)
+    assert s_b.last_plan is not None and s_b.last_plan.method == "rank"
+    np.testing.assert_allclose(s_b.last_plan.scores, [g["score"] for g in r.json()["grasps"]], rtol=1e-6)
+
+
+def test_delete_on_a_is_seen_by_b(replicas):
+    a, b = replicas
+    sid = _encode(a, seed=3)
+    poses = top_down_poses(np.random.default_rng(1), 8)
+    assert _score(b, sid, poses).status_code == 200  # now cached on b
+    assert a.delete(f"/sessions/{sid}").status_code == 204
+    for c in (a, b):
+        r = _score(c, sid, poses)
+        assert r.status_code == 404 and r.json()["code"] == "session_not_found"
+        assert c.get(f"/sessions/{sid}").status_code == 404
+    r = b.delete(f"/sessions/{sid}")
+    assert r.status_code == 404 and r.json()["code"] == "session_not_found"
+
+
+def test_ttl_expiry_refreshed_by_either_replica(rds, tiny_weights):
+    s = small_settings(tiny_weights, session_store=rds.url, session_ttl_s=1.0)
+    with TestClient(create_app(s)) as a, TestClient(create_app(s)) as b:
+        sid = _encode(a)
+        time.sleep(0.6)
+        assert b.get(f"/sessions/{sid}").status_code == 200  # refreshes the shared TTL
+        time.sleep(0.6)  # 1.2 s after the encode, 0.6 s after b's touch
+        r = a.get(f"/sessions/{sid}")
+        assert r.status_code == 200 and 0.3 < r.json()["expires_in_s"] <= 1.0
+        time.sleep(1.2)
+        for c in (a, b):  # a has it cached: the cache must not outlive the Redis key
+            r = c.get(f"/sessions/{sid}")
+            assert r.status_code == 404 and r.json()["code"] == "session_not_found"
+        assert rds.client().exists(f"equigq:s:{sid}") == 0
+
+
+def test_redis_killed_then_restarted(tiny_weights):
+    rp = RedisProc()
+    rp.start()
+    try:
+        s = small_settings(tiny_weights, session_store=rp.url, retry_after_s=2.0)
+        with TestClient(create_app(s)) as a:
+            sdk = GraspClient("http://testserver", transport=a._transport)
+            pts = blob(np.random.default_rng(5))
+            poses = top_down_poses(np.random.default_rng(1), 16)
+            session = sdk.encode(pts)
+            before = sdk.score(session, poses).score
+            rp.kill()
+            for r in (_score(a, session.session_id, poses), a.get(f"/sessions/{session.session_id}"),
+                      a.post("/encode", json={"points": pts.tolist()})):
+                assert r.status_code == 503, r.text
+                assert r.json()["code"] == "store_unavailable" and r.headers["retry-after"] == "2"
+            rp.start()  # same port, empty: every session is gone
+            r = _score(a, session.session_id, poses)
+            assert r.status_code == 404 and r.json()["code"] == "session_not_found"
+            after = sdk.score(session, poses)  # the SDK re-encodes from the points it kept
+            np.testing.assert_allclose(after.score, before, rtol=1e-5, atol=1e-6)
+            sdk.close()
+    finally:
+        rp.kill()
+
+
+def test_two_replicas_concurrent_load_lose_no_session(replicas):
+    a, b = replicas
+    poses = top_down_poses(np.random.default_rng(1), 16)
+
+    def robot(i: int) -> tuple[str, list[float]]:
+        enc, sc = (a, b) if i % 2 else (b, a)
+        sid = _encode(enc, seed=100 + i)
+        out = []
+        for _ in range(3):
+            r = _score(sc, sid, poses)
+            assert r.status_code == 200, r.text
+            out.append(r.json()["score"])
+            sc, enc = enc, sc
+        assert out[0] == out[1] == out[2]
+        return sid, out[0]
+
+    with ThreadPoolExecutor(8) as pool:
+        done = list(pool.map(robot, range(24)))
+    assert len({sid for sid, _ in done}) == 24
+    for sid, _ in done:
+        assert a.get(f"/sessions/{sid}").status_code == 200
+        assert b.get(f"/sessions/{sid}").status_code == 200
+
+
+def test_store_url_validated_and_default_install_needs_no_redis():
+    import sys
+
+    from pydantic import ValidationError
+
+    from service.settings import Settings
+
+    for bad in ("http://h:6379/0", "redis://h:99999/0", "redis://h:6379/x"):
+        with pytest.raises(ValidationError, match="session_store"):
+            Settings(session_store=bad)
+    # without the package: the in-memory default builds, a Redis URL is refused at start-up, by name
+    # sys.modules[name] = None: both import and importlib.util.find_spec then say 'not installed'
+    code = ("import sys; sys.modules['redis'] = None\n"
+            "from service.main import create_app; from service.settings import Settings\n"
+            "create_app(Settings(warmup=False))\n"
+            "try:\n    Settings(session_store='redis://127.0.0.1:1/0')\nexcept Exception as e:\n"
+            "    assert \"pip install '.[scale]'\" in str(e), e; print('refused')\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "refused" in out.stdout, out.stderr[-2000:]
