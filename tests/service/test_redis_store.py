@@ -212,3 +212,32 @@ def test_store_url_validated_and_default_install_needs_no_redis():
             "    assert \"pip install '.[scale]'\" in str(e), e; print('refused')\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and "refused" in out.stdout, out.stderr[-2000:]
+
+
+def test_idempotency_key_is_shared_by_replicas(replicas):
+    a, b = replicas
+    pts = blob(np.random.default_rng(7)).tolist()
+    h = {"Idempotency-Key": "robot-7-pick-0001"}
+    ra = a.post("/encode", json={"points": pts}, headers=h)
+    rb = b.post("/encode", json={"points": pts}, headers=h)  # the retry lands on the other replica
+    assert ra.status_code == rb.status_code == 200
+    assert ra.json()["session_id"] == rb.json()["session_id"]
+
+
+def test_stuck_redis_times_out_as_503(rds, tiny_weights):
+    import os
+    import signal
+
+    s = small_settings(tiny_weights, session_store=rds.url, session_store_timeout_s=0.2)
+    with TestClient(create_app(s)) as a:
+        sid = _encode(a)
+        os.kill(rds.proc.pid, signal.SIGSTOP)  # accepts connections, never answers
+        try:
+            t0 = time.perf_counter()
+            r = a.get(f"/sessions/{sid}")
+            took = time.perf_counter() - t0
+        finally:
+            os.kill(rds.proc.pid, signal.SIGCONT)
+        assert r.status_code == 503 and r.json()["code"] == "store_unavailable" and "retry-after" in r.headers
+        assert took < 1.5  # the timeout, once retried; not a hung request
+        assert a.get(f"/sessions/{sid}").status_code == 200  # Redis answers again: same session
