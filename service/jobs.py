@@ -14,7 +14,8 @@ from fastapi import Request
 from service.errors import InvalidInput, NoCrops
 from service.memory import held_bytes
 from service.schemas import CropPublic, PlanRequest, Timings, ObservationFields
-from service.sessions import Session, SessionStore
+from service.sessions import Session
+from service.stores import Store
 from service.settings import Settings
 from service.worker import CancelToken, InferenceWorker, JobStats
 
@@ -103,7 +104,7 @@ def _encode_on_worker(ev: Any, req: ObservationFields, max_crops: int) -> tuple[
         "crops_ms": 1e3 * (t1 - t0), "scene_ms": 1e3 * (t2 - t1), "encode_ms": 1e3 * (time.perf_counter() - t2)}
 
 
-async def encode_observation(req: ObservationFields, store: SessionStore, worker: InferenceWorker,
+async def encode_observation(req: ObservationFields, store: Store, worker: InferenceWorker,
                              settings: Settings, token: CancelToken | None = None,
                              key: str | None = None) -> tuple[Session, JobStats | None, dict[str, float]]:
     """Crop + encode on the worker, store as a new session (may evict least-recently-used ones).
@@ -135,7 +136,7 @@ async def encode_observation(req: ObservationFields, store: SessionStore, worker
     return await _encode(req, store, worker, settings, token, None)
 
 
-async def _encode(req: ObservationFields, store: SessionStore, worker: InferenceWorker, settings: Settings,
+async def _encode(req: ObservationFields, store: Store, worker: InferenceWorker, settings: Settings,
                   token: CancelToken | None, key: str | None) -> tuple[Session, JobStats, dict[str, float]]:
     ev = worker.evaluator
     if req.crop_radius is not None and abs(req.crop_radius - ev.crop_radius) > 1e-9:

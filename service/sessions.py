@@ -84,6 +84,9 @@ class SessionStore:
     def __len__(self) -> int:
         return len(self._items)
 
+    def __contains__(self, session_id: object) -> bool:
+        return session_id in self._items
+
     @property
     def bytes_held(self) -> int:
         return self._bytes

@@ -262,7 +262,7 @@ class RedisSessionStore:
             s.created_at, s.last_used = created, last
         self._versions[s.id] = version
         for sid in list(self._versions):
-            if sid not in self._cache._items:  # evicted from the cache by this add
+            if sid not in self._cache:  # evicted from the cache by this add
                 del self._versions[sid]
 
     def ping(self) -> None:
@@ -383,7 +383,7 @@ class RedisSessionStore:
     def sweep(self) -> int:
         """Local only: Redis expires the shared keys itself."""
         n = self._cache.sweep()
-        for sid in [sid for sid in self._versions if sid not in self._cache._items]:
+        for sid in [sid for sid in self._versions if sid not in self._cache]:
             del self._versions[sid]
         return n
 
