@@ -84,6 +84,9 @@ class SessionStore:
     def __len__(self) -> int:
         return len(self._items)
 
+    def __contains__(self, session_id: object) -> bool:
+        return session_id in self._items
+
     @property
     def bytes_held(self) -> int:
         return self._bytes
@@ -152,6 +155,9 @@ class SessionStore:
             return self.get(sid)
         except SessionNotFound:
             return None
+
+    def update(self, s: Session) -> None:
+        """``s`` was changed in place (its latest plan): nothing to write back in this process."""
 
     def delete(self, session_id: str) -> None:
         with self._lock:
