@@ -116,3 +116,30 @@ def test_label_grasp_checkpoints_stop_like_apply_stops(box_scene):
         assert (lab.trials, lab.successes) == (int(t[0]), int(round(q[0] * t[0])))
         seen.add(lab.trials)
     assert len(seen) >= 2, seen  # more than one stopping point was exercised
+
+
+def test_compare_shortcuts_on_known_sequences():
+    """Rows of the shortcut table on hand-made outcome sequences: a shortcut that flips one of
+    four grasps across 0.5 agrees 75 %, costs are CPU per trial times trials run."""
+    from sim.agreement import PHYSICS_SHORTCUTS, compare_shortcuts
+
+    full = np.zeros((4, 25), dtype=bool)
+    full[0] = True  # q 1
+    full[1, :20] = True
+    full[1, 1] = False  # q 19/25; 4 of the first 5, 9 of the first 10
+    full[2, ::2] = True  # q 13/25
+    freeze = full.copy()
+    freeze[2, 0] = False  # q 12/25: crosses 0.5
+    outs = {k: full.copy() for k in PHYSICS_SHORTCUTS}
+    outs["freeze beyond 5 cm"] = freeze
+    cpu = dict.fromkeys(PHYSICS_SHORTCUTS, 100.0)
+    cpu["freeze beyond 5 cm"] = 50.0
+    res = compare_shortcuts(outs, cpu, np.array([0, 0, 3, 8]))
+    rows = {r["rule"]: r for r in res["rows"]}
+    fz = rows["freeze beyond 5 cm (25 trials)"]
+    assert fz["binary_agreement@0.5"] == 0.75 and fz["trial_cost"] == 0.5
+    assert fz["mean_abs_robustness_diff"] == round(1 / 25 / 4, 4) and fz["trial_outcome_agreement"] == round(1 - 1 / 100, 4)
+    fast = next(r for r in res["rows"] if r["rule"].startswith("fast protocol: freeze beyond 5 cm"))
+    # 0: 5 of 5 -> stop at 5; 1: 9 of 10 -> stop at 10; 2: 2/5, 4/10, 7/15 -> all 25; 3: 0 of 5 -> 5
+    assert fast["mean_trials"] == (5 + 10 + 25 + 5) / 4
+    assert [k["sampler"] for k in res["by_sampler"]] == ["antipodal_free", "near_shallow", "cem_gaussian"]
