@@ -28,7 +28,7 @@ async def view_token(session_id: str, request: Request, store: StoreDep) -> View
 
 
 @router.get("/sessions/{session_id}/view", operation_id="view_session", response_class=HTMLResponse,
-            responses={**errors(401, 404), 200: {"content": {"text/html": {}},
+            responses={**errors(401, 404, 422, json=True), 200: {"content": {"text/html": {}},
                                                  "description": "self-contained HTML page (no external requests)"}})
 async def view_session(session_id: str, request: Request, settings: SettingsDep, store: StoreDep,
                        worker: WorkerDep, token: Annotated[str | None, Query(max_length=200)] = None) -> HTMLResponse:

@@ -53,6 +53,19 @@ def test_openapi_documents_both_transports_and_error_codes(client):
                    "view_token", "view_session"}
 
 
+def test_error_answers_of_the_html_viewer_are_documented_as_json(client):
+    """The viewer route answers HTML, its errors JSON: the spec must say so (schemathesis' content-type
+    check failed on it), and the 404 it documents is what it sends."""
+    spec = client.get("/openapi.json").json()
+    responses = spec["paths"]["/sessions/{session_id}/view"]["get"]["responses"]
+    assert list(responses["200"]["content"]) == ["text/html"]
+    for code in ("401", "404", "422"):
+        assert list(responses[code]["content"]) == ["application/json"], code
+    r = client.get("/sessions/nope/view")
+    assert r.status_code == 404 and r.headers["content-type"].startswith("application/json")
+    assert r.json()["code"] == "session_not_found"
+
+
 def test_default_model_serves_the_shipped_weights():
     """No checkpoint configured -> the shipped default (model/weights/equigqnet.pt) when it exists,
     never silently a random init."""
