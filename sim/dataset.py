@@ -471,6 +471,25 @@ def stats(out: str | os.PathLike) -> dict:
                                "collision_rate": float(col[m].mean()) if m.any() else None,
                                "positive_rate": float((r[m] >= 0.5).mean()) if m.any() else None}
     mix = _identity_of(man["config"])["mix"]
+    # Which object set each grasp's object comes from: the part of its id before the first "/"
+    # ("household/...", "random_urdfs/..."); ids without one (or a grasp whose spec does not list
+    # its instance) belong to the folder's own set.
+    spec_objs = {si: [o["object_id"] for o in json.loads(js)["objects"]] for si, js in d["specs"].items()}
+
+    def object_of(si, i) -> str:
+        ids = spec_objs.get(int(si), [])
+        return ids[int(i)] if 0 <= int(i) < len(ids) else man["config"]["object_set"]
+
+    grasp_objs = [object_of(si, i) for si, i in zip(d["scene"], d["instance"])]
+    group = np.array([o.split("/", 1)[0] if "/" in o else man["config"]["object_set"] for o in grasp_objs],
+                     dtype=object)
+    per_set = {}
+    for g in sorted(set(group.tolist())):
+        m = group == g
+        free = m & ~col
+        per_set[g] = {"n": int(m.sum()), "n_unique_objects": len({grasp_objs[j] for j in np.flatnonzero(m)}),
+                      "positive_rate": float((r[m] >= 0.5).mean()), "collision_rate": float(col[m].mean()),
+                      "positive_rate_collision_free": float((r[free] >= 0.5).mean()) if free.any() else None}
     return {
         "folder": str(out), "split": man["config"]["split"], "n_scenes": len(d["specs"]),
         "n_object_instances": len(objs), "n_unique_objects": len(set(objs)), "n_grasps": n,
@@ -479,7 +498,7 @@ def stats(out: str | os.PathLike) -> dict:
         "mean_robustness_collision_free": float(r[~col].mean()) if (~col).any() else None,
         "mean_trials_per_collision_free_grasp": float(d["trials"][~col].mean()) if (~col).any() else None,
         "robustness_histogram": {"edges": edges.round(2).tolist(), "counts": hist.tolist()},
-        "mix": man.get("mix") or mix_record(mix), "per_sampler": per,
+        "mix": man.get("mix") or mix_record(mix), "per_sampler": per, "per_object_set": per_set,
         "grasps_per_cpu_second": man["totals"]["grasps_per_cpu_second"],
         "collision_free_grasps_per_cpu_second": round(float((~col).sum()) / man["totals"]["cpu_seconds"], 3)
         if man["totals"]["cpu_seconds"] else None,
@@ -515,6 +534,10 @@ def format_stats(s: dict) -> str:
         target = f"{100 * want[k]:.0f} %" if k in want else "-"
         lines.append(f"    {v.get('code', ''):>1} {k:<15} n={v['n']:<7} share {pct(v.get('share'))} / {target:<5} "
                      f"collision {pct(v['collision_rate'])}, positive {pct(v['positive_rate'])}")
+    for k, v in (s.get("per_object_set") or {}).items():
+        lines.append(f"  object set {k:<13} n={v['n']:<7} objects {v['n_unique_objects']:<4} positive "
+                     f"{pct(v['positive_rate'])}, collision {pct(v['collision_rate'])}, positive when "
+                     f"collision-free {pct(v['positive_rate_collision_free'])}")
     lines.append("  robustness histogram (all grasps):")
     e, c = s["robustness_histogram"]["edges"], s["robustness_histogram"]["counts"]
     top = max(c) if c and max(c) else 1

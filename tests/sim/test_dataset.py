@@ -344,6 +344,9 @@ def test_stats_report_every_sampler_code(tmp_path):
     assert set(per) == {k.name.lower() for k in Sampler} and s["mix"]["name"] == "v2"
     assert per["near_sideways"] == {"code": 5, "n": 1, "share": 1 / n, "collision_rate": 0.0, "positive_rate": 0.0}
     assert per["near_table"]["collision_rate"] == 1.0 and per["cem_gaussian"]["positive_rate"] == 1.0
+    # a spec without its objects listed: every grasp counts for the folder's own object set
+    assert s["per_object_set"] == {"pybullet": {"n": n, "n_unique_objects": 1, "positive_rate": (n - 2) / n,
+                                                "collision_rate": 1 / n, "positive_rate_collision_free": (n - 2) / (n - 1)}}
     text = format_stats(s)
     for k in Sampler:
         assert k.name.lower() in text
