@@ -36,11 +36,8 @@ def trial_outcomes(scene, gripper, pose, target: int, rng: np.random.Generator, 
 def summarise(outcomes: np.ndarray, early_stop: int = 5, n_trials: int = 25) -> dict:
     """``outcomes`` (G, 25) bool -> agreement of (early_stop k over n_trials) with the full 25."""
     full = outcomes.mean(axis=1)
-    head = outcomes[:, :max(early_stop, 1)]
-    unanimous = (head.all(axis=1) | (~head).all(axis=1)) if early_stop else np.zeros(len(full), dtype=bool)
-    cheap_full = outcomes[:, :n_trials].mean(axis=1)
-    cheap = np.where(unanimous, head.mean(axis=1), cheap_full)
-    trials = np.where(unanimous, early_stop, n_trials)
+    cheap, trials = apply_stops(outcomes[:, :n_trials], early_stop)
+    unanimous = trials < n_trials
     return {"rule": f"{n_trials} trials, stop after {early_stop} unanimous" if early_stop else f"{n_trials} trials",
             "n_grasps": int(len(full)),
             "mean_abs_robustness_diff": round(float(np.abs(cheap - full).mean()), 4),
