@@ -22,7 +22,7 @@ app = typer.Typer(no_args_is_help=True)
 
 #: the paper's Table III rows for the models this project trains (percent).
 PAPER = {"equigqnet": (91.23, 85.70, 96.27), "early_fusion_c": (91.37, 85.98, 96.24),
-         "pointnetgpd": (91.09, 84.17, 95.99), "graspgen": (88.35, 76.89, 93.32)}
+         "pointnetgpd_published": (91.09, 84.17, 95.99), "graspgen": (88.35, 76.89, 93.32)}
 
 
 def evaluate_checkpoint(weights: Path, data: Path, device: str = "cpu", progress: bool = False) -> dict:

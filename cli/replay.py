@@ -11,8 +11,9 @@ app = typer.Typer(no_args_is_help=True, add_completion=False,
 
 #: evaluator label -> model config name served (EQUIGQ_MODEL_NAME); the shipped weights of that
 #: config are used when they exist (model/weights/<name>.pt), else the service announces random init.
-EVALUATORS = {"equigqnet": "equigqnet", "early_fusion_c": "early_fusion_c", "pointnetgpd": "pointnetgpd",
-              "late_fusion": "graspgen"}
+EVALUATORS = {"equigqnet": "equigqnet", "early_fusion_c": "early_fusion_c", "pointnetgpd_light": "pointnetgpd_light",
+              "pointnetgpd_published": "pointnetgpd_published", "late_fusion": "graspgen",
+              "pointnetgpd": "pointnetgpd_light"}  # the light model's label before the published one existed
 
 
 #: --admissibility values -> the PlanRequest.admissibility switches (service/README.md)
@@ -273,3 +274,59 @@ def view(
                                          param_hint="--attempt")
         page = write_episode_page(lg, out or f.with_suffix(".html"), attempt=min(max(attempt, 0), n - 1))
         typer.echo(f"{lg['episode']}: {n} attempt(s) -> {page}")
+
+
+@app.command("select")
+def select(
+    run: Path = typer.Argument(..., help="training run folder (candidates/step-*.pt, metrics.jsonl)"),
+    candidate: list[Path] = typer.Option([], help="repeatable: checkpoints to compare instead of the run's candidates"),
+    every: int = typer.Option(1, min=1, help="play every k-th candidate (and always the last)"),
+    n_objects: int = typer.Option(10, min=0, help="isolated: validation objects"),
+    poses: int = typer.Option(2, min=1, help="isolated: poses per object"),
+    scenes: int = typer.Option(4, min=0, help="cluttered: scenes of 5 objects"),
+    objects: str = typer.Option("mixed", help="object set (its val split is used; never test)"),
+    split: str = typer.Option("val", help="val | train (test is refused)"),
+    seed: int = typer.Option(0, help="suite seed"),
+    out: Optional[Path] = typer.Option(None, help="logs and selection.json; default RUN/selection"),
+    copy: bool = typer.Option(True, help="copy the winner to RUN/selected.pt"),
+    torch_threads: int = typer.Option(1, help="EQUIGQ_TORCH_THREADS of each candidate's server"),
+    server_nice: int = typer.Option(0, help="nice level of the servers"),
+) -> None:
+    """Checkpoint selection by the cell (clients/replay/select.py): every candidate plays the same
+    seeded validation suite with the default planner; the best GSR wins (val AUROC shown beside)."""
+    from clients import GraspClient
+    from clients.replay import EpisodeConfig, PlannerConfig
+    from clients.replay.episode import TABLE_PLANE
+    from clients.replay.select import SelectionSuite, candidate_checkpoints, select_checkpoint
+    from clients.replay.server import local_server
+    from clients.replay.suite import run_suite
+
+    try:
+        suite = SelectionSuite(n_objects=n_objects, poses=poses, scenes=scenes, object_set=objects, split=split,
+                               seed=seed)
+        cands = list(candidate) or candidate_checkpoints(run)
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from e
+    if not candidate and every > 1:
+        cands = cands[::-1][::every][::-1]  # keeps the last one
+    out = out or run / "selection"
+
+    def play(ck: Path, episodes, folder: Path) -> list[dict]:
+        env = {"EQUIGQ_WEIGHTS": str(ck.resolve()), "EQUIGQ_WARMUP": "true", "EQUIGQ_TORCH_THREADS": str(torch_threads)}
+        done = [folder / f"{e.episode_id}.msgpack" for e in episodes]
+        if all(p.exists() for p in done):  # resumed selection: no server needed
+            from clients.replay.episode import load_log
+
+            return [load_log(p) for p in done]
+        with local_server(env, nice=server_nice, log_dir=out / "server-logs") as srv, GraspClient(srv.url) as client:
+            cfg = lambda kind: EpisodeConfig(kind, PlannerConfig(method="cem"), store_clouds=False, plane=TABLE_PLANE)
+            logs = list(run_suite(client, episodes, cfg, folder, extra={"evaluator": ck.stem}))
+        typer.echo(f"  {ck.name}: {sum(lg['successes'] for lg in logs)} successes in {len(logs)} episodes")
+        return logs
+
+    typer.echo(f"selection: {len(cands)} candidates x {len(suite.episodes())} episodes ({objects}/{split}, seed {seed})")
+    res = select_checkpoint(cands, suite, out, play, run=run, copy_to=(run / "selected.pt") if copy else None)
+    for r in res["candidates"]:
+        auroc = f"{100 * r['val_auroc']:.1f}" if r.get("val_auroc") is not None else "-"
+        typer.echo(f"  {Path(r['checkpoint']).name:<22} cell {100 * r['score']:5.1f} %  val AUROC {auroc}")
+    typer.echo(f"selected {res['selected']} (cell score {100 * res['selected_score']:.1f} %); {out / 'selection.json'}")

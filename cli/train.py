@@ -13,6 +13,14 @@ def train(
     out: Path = typer.Option(..., help="run folder: last.pt (resumable), final.pt, log.jsonl, metrics.jsonl"),
     val: Path | None = typer.Option(None, help="validation dataset folder, evaluated at every epoch end"),
     epochs: float = typer.Option(5.0, help="passes over the data (paper 5); fractions allowed"),
+    budget_grasps: int | None = typer.Option(None, help="grasp samples to train on (overrides --epochs: "
+                                             "epochs = budget / training grasps)"),
+    lr_decay_every: float | None = typer.Option(None, help="epochs between x0.95 lr steps; default: epochs / 25, "
+                                                "the paper's 25 steps (0.2 epoch of 5) spread over the run"),
+    val_every_grasps: int | None = typer.Option(None, help="validate (and keep a candidate checkpoint) every N "
+                                                "grasp samples; default: at every epoch end"),
+    patience: int | None = typer.Option(None, help="stop after this many validations without val-loss gain "
+                                        "(the plateau); default: run the whole budget"),
     lr: float | None = typer.Option(None, help="initial lr (default: the config's, paper 1e-3; GraspGen 1e-4)"),
     n_points: int | None = typer.Option(None, help="points per crop (paper 1024); lower only for a budget, say why"),
     grasps_per_crop: int = typer.Option(32, help="grasps sharing one crop encoding"),
@@ -33,13 +41,19 @@ def train(
     from sim.trainset import GraspTrainSet
 
     cfg = get_config(config, **({"n_points": n_points} if n_points else {}))
-    try:
-        tc = TrainConfig(epochs=epochs, lr=lr, precision=precision, seed=seed, threads=threads)
-    except ValueError as e:
-        raise typer.BadParameter(str(e)) from e
     src = GraspTrainSet(data, cfg.n_points, cfg.crop_radius, grasps_per_crop=grasps_per_crop,
                         crops_per_batch=crops_per_batch, augment=True, seed=seed, max_grasps=max_grasps,
                         progress=progress)
+    if budget_grasps is not None:
+        if budget_grasps < 1:
+            raise typer.BadParameter(f"expected >= 1, got {budget_grasps}", param_hint="--budget-grasps")
+        epochs = budget_grasps / src.n_grasps
+    try:
+        tc = TrainConfig(epochs=epochs, lr=lr, precision=precision, seed=seed, threads=threads,
+                         lr_decay_every=lr_decay_every if lr_decay_every is not None else epochs / 25,
+                         val_every_grasps=val_every_grasps, patience=patience)
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from e
     vsrc = None
     if val is not None:
         vsrc = GraspTrainSet(val, cfg.n_points, cfg.crop_radius, grasps_per_crop=128, crops_per_batch=4,
@@ -48,9 +62,11 @@ def train(
                + (f", val {vsrc.n_grasps} grasps" if vsrc else "") + f"; out {out}")
     trainer = Trainer(cfg, tc, src, out, val_src=vsrc, device=device, progress=progress)
     n_par = sum(p.numel() for p in trainer.net.parameters())
-    typer.echo(f"{n_par:,} parameters, {trainer.steps_per_epoch} steps/epoch, {trainer.total_steps} steps, "
-               f"lr {trainer.base_lr:g}, {precision}, threads {torch.get_num_threads()}")
+    typer.echo(f"{n_par:,} parameters, {trainer.steps_per_epoch} steps/epoch, {trainer.total_steps} steps "
+               f"({epochs:.2f} epochs), lr {trainer.base_lr:g} x{tc.lr_decay} every {tc.lr_decay_every:.3g} epochs, "
+               f"{precision}, threads {torch.get_num_threads()}")
     meta = trainer.fit(resume=resume)
     last = meta["history"][-1] if meta["history"] else {}
     typer.echo(json.dumps({"final": str(out / "final.pt"), "train_seconds": meta["train_seconds"],
-                           "seen_grasps": meta["seen_grasps"], "val": last}, indent=1))
+                           "seen_grasps": meta["seen_grasps"], "stop_reason": meta["stop_reason"], "val": last},
+                          indent=1))

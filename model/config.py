@@ -52,6 +52,10 @@ class ModelConfig:
     #: (x = closing axis +-, y +-, z from, z to) and the fixed number of region points.
     gpd_region: tuple[float, float, float, float] = (0.055, 0.025, -0.07, 0.01)
     gpd_points: int = 256
+    #: PointNetGPD as published (Liang et al. 2019, ``PointNetCls``): a learned 3x3 input transform
+    #: (T-Net: 64-128-1024 conv, 512-256 FC), BN without ReLU on the last point-wise layer, and no
+    #: in-region-fraction input to the head. False: the light PointNetGPD-style variant.
+    gpd_published: bool = False
     #: PointNet widths (PointNetGPD encoder and the GraspGen-style object embedding).
     pointnet_widths: tuple[int, ...] = (64, 128, 256)
     #: the initial learning rate the paper used for this model (GraspGen: 1e-4 for stability).
@@ -121,15 +125,24 @@ CONFIGS: dict[str, ModelConfig] = {
                     description="(g) canon. rotation + global translation, GVN-DGCNN, shared encoding"),
         ModelConfig(name="h_rotmaf_dgcnn", rot_fusion="maf", trans_fusion="maf", **_DGCNN,
                     description="(h) MAF rotation (9-D pose) + MAF translation, DGCNN, shared encoding"),
-        ModelConfig(name="pointnetgpd", kind="pointnetgpd", encoder="dgcnn",
-                    description="PointNetGPD-style early fusion: PointNet on the points in the gripper closing region"),
+        ModelConfig(name="pointnetgpd_light", kind="pointnetgpd", encoder="dgcnn",
+                    description="PointNetGPD-style (light) early fusion: PointNet 64-128-256 on 256 points in "
+                                "the gripper closing region"),
+        # Liang et al. 2019 as released (PointNetGPD/main_1v.py: grasp_points_num=750, PointNetCls k=2;
+        # model/pointnet.py: T-Net + conv 64-128-1024 + FC 512-256): see CONVENTIONS.md "Model names".
+        ModelConfig(name="pointnetgpd_published", kind="pointnetgpd", encoder="dgcnn", gpd_published=True,
+                    gpd_points=750, pointnet_widths=(64, 128, 1024), head_widths=(512, 256),
+                    description="PointNetGPD as published (Liang et al. 2019): T-Net + PointNet 64-128-1024 "
+                                "on 750 closing-region points, FC 512-256"),
         ModelConfig(name="graspgen", kind="graspgen", encoder="dgcnn", lr=1e-4,
                     description="GraspGen-style late-fusion discriminator: shared PointNet object embedding + pose MLP"),
     ]
 }
 ALIASES = {"a": "a_global_dgcnn", "b": "b_canon_global_dgcnn", "c": "early_fusion_c", "d": "d_canon_canon_dgcnn",
            "e": "e_vn_dgcnn", "f": "f_global_gvn", "g": "g_canon_global_gvn", "h": "h_rotmaf_dgcnn",
-           "late_fusion": "graspgen", "early_fusion": "early_fusion_c"}
+           "late_fusion": "graspgen", "early_fusion": "early_fusion_c",
+           # the light model's name until the published architecture joined it (old commands, old runs)
+           "pointnetgpd": "pointnetgpd_light"}
 
 
 def get_config(name: str | ModelConfig, **overrides) -> ModelConfig:

@@ -63,13 +63,16 @@ class MidLevelActionFusion(nn.Module):
 
 
 class QualityHead(nn.Module):
-    """The lightweight MLP after pooling: (M, D) -> (M, 2) logits of robustness q and collision c."""
+    """The lightweight MLP after pooling: (M, D) -> (M, 2) logits of robustness q and collision c.
+    ``pointnet_cls``: PointNet's classifier instead (Linear-BN-ReLU), as PointNetGPD publishes it."""
 
-    def __init__(self, d_in: int, widths: tuple[int, ...], negative_slope: float = 0.2) -> None:
+    def __init__(self, d_in: int, widths: tuple[int, ...], negative_slope: float = 0.2,
+                 pointnet_cls: bool = False) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         for w in widths:
-            layers += [nn.Linear(d_in, w), nn.LeakyReLU(negative_slope)]
+            layers += ([nn.Linear(d_in, w), nn.BatchNorm1d(w), nn.ReLU()] if pointnet_cls
+                       else [nn.Linear(d_in, w), nn.LeakyReLU(negative_slope)])
             d_in = w
         layers.append(nn.Linear(d_in, 2))
         self.mlp = nn.Sequential(*layers)

@@ -96,12 +96,14 @@ class GraspQualityNet(nn.Module):
 
 
 class PointNet(nn.Module):
-    """Shared point-wise MLP (Linear-BN-ReLU) + max pool: (M, N, 3) -> (M, widths[-1])."""
+    """Shared point-wise MLP (Linear-BN-ReLU) + max pool: (M, N, 3) -> (M, widths[-1]).
+    ``last_relu=False``: PointNet's own choice of BN without ReLU on the last layer, before pooling."""
 
-    def __init__(self, widths: tuple[int, ...]) -> None:
+    def __init__(self, widths: tuple[int, ...], last_relu: bool = True) -> None:
         super().__init__()
         self.layers = nn.ModuleList()
         self.bns = nn.ModuleList()
+        self.last_relu = last_relu
         d = 3
         for w in widths:
             self.layers.append(nn.Linear(d, w))
@@ -109,21 +111,48 @@ class PointNet(nn.Module):
             d = w
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        for lin, bn in zip(self.layers, self.bns):
+        last = len(self.layers) - 1
+        for i, (lin, bn) in enumerate(zip(self.layers, self.bns)):
             y = lin(x)
-            x = torch.relu(bn(y.reshape(-1, y.shape[-1])).view(y.shape))
+            x = bn(y.reshape(-1, y.shape[-1])).view(y.shape)
+            if i < last or self.last_relu:
+                x = torch.relu(x)
         return x.amax(dim=1)
 
 
+class InputTransform(nn.Module):
+    """PointNet's T-Net: a 3x3 matrix ``A = I + f(P)`` predicted from the points, applied as
+    ``P A`` (rows). f: point-wise 64-128-1024, max pool, FC 512-256-9 (BN + ReLU between)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.points = PointNet((64, 128, 1024))
+        self.fc = nn.Sequential(nn.Linear(1024, 512), nn.BatchNorm1d(512), nn.ReLU(),
+                                nn.Linear(512, 256), nn.BatchNorm1d(256), nn.ReLU(), nn.Linear(256, 9))
+        # Start at the identity, as the published T-Net effectively does (zero-mean output + I).
+        nn.init.zeros_(self.fc[-1].weight)
+        nn.init.zeros_(self.fc[-1].bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        A = self.fc(self.points(x)).view(-1, 3, 3) + torch.eye(3, device=x.device, dtype=x.dtype)
+        return torch.bmm(x, A)
+
+
 class PointNetGPDNet(nn.Module):
-    """PointNetGPD-style early fusion (Liang et al. 2019): the crop points inside the gripper's
-    closing region, expressed in the grasp frame, encoded by a PointNet for every candidate."""
+    """PointNetGPD early fusion (Liang et al. 2019): the crop points inside the gripper's closing
+    region, expressed in the grasp frame, encoded by a PointNet for every candidate. Two variants
+    (``cfg.gpd_published``): the published ``PointNetCls`` (T-Net, 64-128-1024, BN-ReLU classifier)
+    and the light one (64-128-256, in-region fraction appended, LeakyReLU head)."""
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        self.pointnet = PointNet(cfg.pointnet_widths)
-        self.head = QualityHead(cfg.pointnet_widths[-1] + 1, cfg.head_widths, cfg.leaky_slope)
+        pub = cfg.gpd_published
+        self.stn = InputTransform() if pub else None
+        self.pointnet = PointNet(cfg.pointnet_widths, last_relu=not pub)
+        # published: PointNetCls's classifier, its k = 2 classes replaced by our (q, c) logits
+        self.head = QualityHead(cfg.pointnet_widths[-1] + (0 if pub else 1), cfg.head_widths, cfg.leaky_slope,
+                                pointnet_cls=pub)
 
     def encode(self, points: torch.Tensor) -> list[torch.Tensor]:
         return []
@@ -146,8 +175,10 @@ class PointNetGPDNet(nn.Module):
 
     def forward_points(self, points: torch.Tensor, R: torch.Tensor, t_rel: torch.Tensor) -> torch.Tensor:
         region, frac = self.closing_region(points, R, t_rel)
-        h = self.pointnet(region / self.cfg.crop_radius)
-        return self.head(torch.cat([h, frac.unsqueeze(-1)], dim=-1))
+        x = region / self.cfg.crop_radius
+        if self.stn is not None:
+            return self.head(self.pointnet(self.stn(x)))
+        return self.head(torch.cat([self.pointnet(x), frac.unsqueeze(-1)], dim=-1))
 
     def forward_cached(self, cache, R, t_rel):  # pragma: no cover - never shared
         raise RuntimeError("PointNetGPD re-encodes every candidate; use forward_points")

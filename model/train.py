@@ -35,7 +35,7 @@ from model.config import ModelConfig
 from model.metrics import table_iii
 from model.network import build_network
 
-__all__ = ["GraspBatch", "BatchSource", "TrainConfig", "Trainer", "grasp_loss", "batch_logits", "predict",
+__all__ = ["GraspBatch", "BatchSource", "TrainConfig", "Trainer", "plateaued", "grasp_loss", "batch_logits", "predict",
            "load_training_checkpoint"]
 
 log = logging.getLogger(__name__)
@@ -89,6 +89,16 @@ class TrainConfig:
     log_every: int = 10
     #: evaluate on the validation source at every epoch end (when one is given).
     validate: bool = True
+    #: validate every this many grasp samples instead of at epoch ends (long runs on small data
+    #: want a curve finer than epochs; large data wants more than one point per epoch).
+    val_every_grasps: int | None = None
+    #: stop when validation loss has not improved by ``min_delta`` (relative) for this many
+    #: validations in a row: the plateau. None: run the whole budget.
+    patience: int | None = None
+    min_delta: float = 1e-3
+    #: keep every validated state as ``candidates/step-XXXXXXX.pt`` (weights only): what
+    #: checkpoint selection by the cell suite chooses among.
+    keep_candidates: bool = True
 
     def __post_init__(self) -> None:
         if self.epochs <= 0:
@@ -97,6 +107,19 @@ class TrainConfig:
             raise ValueError(f"precision: expected 'bf16' or 'fp32', got {self.precision!r}")
         if not (0 < self.lr_decay <= 1) or self.lr_decay_every <= 0:
             raise ValueError("lr_decay must be in (0, 1] and lr_decay_every > 0")
+        if self.val_every_grasps is not None and self.val_every_grasps < 1:
+            raise ValueError(f"val_every_grasps: expected >= 1, got {self.val_every_grasps}")
+        if self.patience is not None and self.patience < 1:
+            raise ValueError(f"patience: expected >= 1, got {self.patience}")
+
+
+def plateaued(val_losses: list[float], patience: int | None, min_delta: float = 1e-3) -> bool:
+    """True when the last ``patience`` validation losses all failed to beat the best one before
+    them by a relative ``min_delta``."""
+    if patience is None or len(val_losses) <= patience:
+        return False
+    best = min(val_losses[:-patience])
+    return all(v > best * (1 - min_delta) for v in val_losses[-patience:])
 
 
 def grasp_loss(logits: torch.Tensor, q: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -204,6 +227,7 @@ class Trainer:
         self.seen_grasps = 0
         self.train_seconds = 0.0
         self.history: list[dict] = []
+        self.stop_reason: str | None = None
 
     # -- schedule ---------------------------------------------------------------------------------
     def lr_at(self, step: int) -> float:
@@ -215,7 +239,8 @@ class Trainer:
         return {"train_config": asdict(self.tc), "base_lr": self.base_lr, "step": self.step,
                 "total_steps": self.total_steps, "steps_per_epoch": self.steps_per_epoch,
                 "epochs_done": self.step / self.steps_per_epoch, "seen_grasps": self.seen_grasps,
-                "train_seconds": round(self.train_seconds, 1), "data": self.train_src.describe(),
+                "train_seconds": round(self.train_seconds, 1), "stop_reason": self.stop_reason,
+                "data": self.train_src.describe(),
                 "val_data": self.val_src.describe() if self.val_src is not None else None,
                 "machine": _machine(), "history": self.history}
 
@@ -252,6 +277,7 @@ class Trainer:
         self.train_seconds = float(ck["train"]["train_seconds"])
         torch.set_rng_state(ck["train"]["torch_rng"])
         self.history = list(ck["meta"].get("history", []))
+        self.stop_reason = ck["meta"].get("stop_reason")
         log.info("resumed %s at step %d / %d", path, self.step, self.total_steps)
 
     # -- loop -------------------------------------------------------------------------------------
@@ -280,9 +306,34 @@ class Trainer:
                  seconds=round(time.perf_counter() - t0, 1))
         return m
 
+    def _validation_due(self, epoch_end: bool, seen_before: int) -> bool:
+        if not self.tc.validate or self.val_src is None:
+            return False
+        n = self.tc.val_every_grasps
+        if n is None:
+            return epoch_end
+        return self.seen_grasps // n > seen_before // n or self.step == self.total_steps
+
+    def _record_validation(self, bar) -> None:
+        m = self.validate()
+        m["seen_grasps"] = self.seen_grasps
+        m["train_seconds"] = round(self.train_seconds, 1)
+        self.history.append(m)
+        with open(self.out / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(m) + "\n")
+        if self.tc.keep_candidates:
+            self.save(self.out / "candidates" / f"step-{self.step:07d}.pt", resumable=False)
+        msg = (f"{self.cfg.name} step {self.step} ({m['epoch']:.2f} ep, {self.seen_grasps:,} grasps): val loss "
+               f"{m['val_loss']:.4f} acc {m['acc']:.4f} AP {m['ap']:.4f} AUROC {m['auroc']:.4f} "
+               f"coll-acc {m['coll_acc']:.4f}")
+        (bar.write if bar is not None else print)(msg)
+        if plateaued([h["val_loss"] for h in self.history], self.tc.patience, self.tc.min_delta):
+            self.stop_reason = f"plateau: no val-loss gain of {self.tc.min_delta:g} in {self.tc.patience} validations"
+            (bar.write if bar is not None else print)(f"{self.cfg.name}: {self.stop_reason}; stopping")
+
     def fit(self, resume: bool = True) -> dict:
-        """Train to ``total_steps`` (resuming from ``out/last.pt`` when present); returns the
-        final meta (history of validations included) and writes ``final.pt``."""
+        """Train to ``total_steps`` or to a validation plateau (resuming from ``out/last.pt`` when
+        present); returns the final meta (history of validations included) and writes ``final.pt``."""
         self.out.mkdir(parents=True, exist_ok=True)
         last = self.out / "last.pt"
         if resume and last.exists():
@@ -297,9 +348,10 @@ class Trainer:
         last_ckpt = time.time()
         ema, t_win, g_win = None, time.perf_counter(), 0
         try:
-            while self.step < self.total_steps:
+            while self.step < self.total_steps and self.stop_reason is None:
                 epoch, index = divmod(self.step, self.steps_per_epoch)
                 t0 = time.perf_counter()
+                seen_before = self.seen_grasps
                 batch = self.train_src.batch(epoch, index)
                 r = self.train_step(batch)
                 self.train_seconds += time.perf_counter() - t0
@@ -318,15 +370,10 @@ class Trainer:
                 if bar is not None:
                     bar.update(1)
                 epoch_end = self.step % self.steps_per_epoch == 0 or self.step == self.total_steps
-                if epoch_end and self.tc.validate and self.val_src is not None:
-                    m = self.validate()
-                    self.history.append(m)
-                    with open(self.out / "metrics.jsonl", "a") as f:
-                        f.write(json.dumps(m) + "\n")
-                    msg = (f"{self.cfg.name} epoch {m['epoch']:.2f}: val loss {m['val_loss']:.4f} acc {m['acc']:.4f} "
-                           f"AP {m['ap']:.4f} AUROC {m['auroc']:.4f} coll-acc {m['coll_acc']:.4f}")
-                    (bar.write if bar is not None else print)(msg)
-                if epoch_end or time.time() - last_ckpt > self.tc.checkpoint_every_s:
+                validated = self._validation_due(epoch_end, seen_before)
+                if validated:
+                    self._record_validation(bar)
+                if epoch_end or validated or time.time() - last_ckpt > self.tc.checkpoint_every_s:
                     self.save(last)
                     last_ckpt = time.time()
         finally:

@@ -31,7 +31,7 @@ __all__ = ["summarise", "group_key", "load_logs", "to_markdown", "compare_markdo
 #: than ours (IPA-3D1K, Thingi10K, Dex-Net adversarial): context, not a target the same test measures.
 PAPER = {
     "equigqnet": {"IPA-3D1K": (100.0, 99.8, 95.2), "Thingi10K": (89.5, 86.0, 92.2), "Dex-Net": 95.3, "plan_s": 0.478},
-    "pointnetgpd": {"IPA-3D1K": (99.9, 97.9, 92.2), "Thingi10K": (92.9, 91.0, 92.8), "Dex-Net": 94.7, "plan_s": 3.308},
+    "pointnetgpd_published": {"IPA-3D1K": (99.9, 97.9, 92.2), "Thingi10K": (92.9, 91.0, 92.8), "Dex-Net": 94.7, "plan_s": 3.308},
     "graspgen": {"IPA-3D1K": (98.9, 94.1, 91.6), "Thingi10K": (81.4, 71.1, 69.2), "Dex-Net": 81.2, "plan_s": 0.254},
     # ablation (c), Thingi10K cluttered only (method.tex, "Effect of Early Scene-Grasp Fusion")
     "early_fusion_c": {"Thingi10K": (None, 85.6, 89.0)},

@@ -24,9 +24,9 @@ train() { nice -n 10 .venv/bin/equigq train --config "$1" "${COMMON[@]}" --out "
 # The slowest model (re-encodes every grasp) runs alongside the other three, which run in turn.
 train early_fusion_c &
 train equigqnet
-train pointnetgpd
+train pointnetgpd_light
 train graspgen
 wait
 nice -n 10 .venv/bin/equigq eval --data "$RUNS/data/val" --json "$RUNS/table3.json" \
   -w "$RUNS/equigqnet/final.pt" -w "$RUNS/early_fusion_c/final.pt" \
-  -w "$RUNS/pointnetgpd/final.pt" -w "$RUNS/graspgen/final.pt" | tee "$RUNS/table3.txt"
+  -w "$RUNS/pointnetgpd_light/final.pt" -w "$RUNS/graspgen/final.pt" | tee "$RUNS/table3.txt"

@@ -48,7 +48,8 @@ def test_score_equals_reencode(cloud, config):
     np.testing.assert_allclose(fast.score, ref.score, atol=1e-5)
 
 
-@pytest.mark.parametrize("config", ["equigqnet", "early_fusion_c", "pointnetgpd", "graspgen", "a_global_dgcnn"])
+@pytest.mark.parametrize("config", ["equigqnet", "early_fusion_c", "pointnetgpd_light", "pointnetgpd_published",
+                                    "graspgen", "a_global_dgcnn"])
 def test_scores_invariant_under_a_rigid_motion_of_everything(cloud, config):
     """Moving cloud, crop centres and grasps by one rigid transform leaves every score unchanged
     (models that fuse the pose in the crop's own frame are only invariant to translations)."""
@@ -58,7 +59,7 @@ def test_scores_invariant_under_a_rigid_motion_of_everything(cloud, config):
     M = 5
     R = random_rotations(M, rng)
     t = rng.normal(scale=0.03, size=(M, 3))
-    rotate = config in ("equigqnet", "early_fusion_c", "pointnetgpd")
+    rotate = config in ("equigqnet", "early_fusion_c", "pointnetgpd_light", "pointnetgpd_published")
     R0 = random_rotations(1, rng)[0] if rotate else np.eye(3)
     t0 = np.array([0.4, -0.2, 0.7])
     base = ev.score(ev.encode(cloud, centers), R, t)

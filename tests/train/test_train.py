@@ -8,7 +8,7 @@ import torch
 
 from model.config import get_config
 from model.evaluator import GraspEvaluator
-from model.train import TrainConfig, Trainer, grasp_loss, predict
+from model.train import TrainConfig, Trainer, grasp_loss, plateaued, predict
 from sim.trainset import GraspTrainSet
 
 N_POINTS = 64  # k = 20 neighbours still fit; keeps the suite fast on two cores
@@ -30,8 +30,8 @@ def _loss(net, cfg, src) -> float:
 # PointNetGPD sees only the crop points in its closing region; since the clouds hold the table
 # (issue 12), 64 crop points leave few object points there, and on this toy set it needs ~10
 # epochs to drop the loss by 20 % (measured: x0.98 after 6, x0.52 after 10, x0.39 after 12).
-@pytest.mark.parametrize("name, epochs", [("equigqnet", 6), ("early_fusion_c", 4), ("pointnetgpd", 12),
-                                          ("graspgen", 6)])
+@pytest.mark.parametrize("name, epochs", [("equigqnet", 6), ("early_fusion_c", 4), ("pointnetgpd_light", 12),
+                                          ("pointnetgpd_published", 12), ("graspgen", 6)])
 def test_tiny_training_run_reduces_the_loss(toy_data, cache_dir, tmp_path, name, epochs):
     cfg = get_config(name, n_points=N_POINTS)
     train, fixed = _sources(toy_data, cache_dir, cfg)
@@ -100,3 +100,38 @@ def test_lr_decays_by_0p95_every_fifth_of_an_epoch(toy_data, cache_dir, tmp_path
     assert tr.total_steps == 5 * tr.steps_per_epoch
     opt = tr.opt.param_groups[0]
     assert opt["weight_decay"] == 1e-2 and isinstance(tr.opt, torch.optim.AdamW)
+
+
+def test_plateau_rule():
+    assert not plateaued([1.0, 0.9, 0.8], patience=2)
+    assert not plateaued([1.0, 0.9, 0.95, 0.85], patience=2)  # the last one is a new best
+    assert plateaued([1.0, 0.9, 0.95, 0.9], patience=2)  # 0.9 does not beat 0.9 by 0.1 %
+    assert not plateaued([1.0, 0.9, 0.95, 0.899], patience=2, min_delta=1e-3)  # beats 0.9 * 0.999
+    assert not plateaued([1.0, 0.9, 0.95, 0.96], patience=None)
+    assert not plateaued([0.9, 0.95], patience=2)  # nothing to compare against yet
+
+
+def test_validation_every_n_grasps_keeps_candidates_and_stops_on_a_plateau(toy_data, cache_dir, tmp_path):
+    cfg = get_config("graspgen", n_points=N_POINTS)
+    train, fixed = _sources(toy_data, cache_dir, cfg)
+    every = train.n_grasps // 3
+    # lr 0 cannot improve anything: the loss stays flat, so patience 2 stops after 3 validations
+    tc = TrainConfig(epochs=4, lr=0.0, val_every_grasps=every, patience=2, checkpoint_every_s=1e9)
+    meta = Trainer(cfg, tc, train, tmp_path / "flat", val_src=fixed, progress=False).fit()
+    flat_step = meta["step"]
+    assert meta["stop_reason"] and meta["stop_reason"].startswith("plateau")
+    assert len(meta["history"]) == 3
+    seen = [h["seen_grasps"] for h in meta["history"]]
+    assert all(b > a for a, b in zip(seen, seen[1:])) and all(s // every == i + 1 for i, s in enumerate(seen))
+    cands = sorted((tmp_path / "flat" / "candidates").glob("step-*.pt"))
+    assert [int(c.stem.split("-")[1]) for c in cands] == [h["step"] for h in meta["history"]]
+    assert meta["seen_grasps"] < 4 * train.n_grasps
+    # without patience the whole budget runs, one candidate per validation
+    tc = TrainConfig(epochs=2, lr=1e-3, val_every_grasps=every, checkpoint_every_s=1e9)
+    meta = Trainer(cfg, tc, train, tmp_path / "learn", val_src=fixed, progress=False).fit()
+    assert meta["seen_grasps"] == 2 * train.n_grasps
+    assert len(meta["history"]) == len(list((tmp_path / "learn" / "candidates").glob("step-*.pt")))
+    # resuming a stopped run does not train further
+    again = Trainer(cfg, TrainConfig(epochs=4, lr=0.0, val_every_grasps=every, patience=2, checkpoint_every_s=1e9),
+                    train, tmp_path / "flat", val_src=fixed, progress=False).fit()
+    assert again["step"] == flat_step and len(again["history"]) == 3
