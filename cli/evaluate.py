@@ -184,6 +184,17 @@ def ground_truth_map(spec, positions: np.ndarray, R: np.ndarray, n_trials: int, 
         world.close()
 
 
+def map_rank_correlation(q: np.ndarray, gt: np.ndarray) -> float:
+    """Spearman's rho between predicted q and the simulated robustness at the same grid points
+    (ties averaged); NaN when either is constant (no ranking to compare)."""
+    from scipy.stats import spearmanr
+
+    q, gt = np.ravel(q), np.ravel(gt)
+    if np.ptp(q) == 0 or np.ptp(gt) == 0:
+        return float("nan")
+    return float(spearmanr(q, gt).statistic)
+
+
 def _cached_ground_truth(path: Path, key: dict) -> np.ndarray | None:
     """The simulated grid of an earlier run with the same object, pose, grid and trials (the
     simulation is seeded, so it would come out the same; it is the slow part of the map)."""
@@ -244,22 +255,26 @@ def robustness_map(
     height = float(max(centroid[2], obj[:, 2].max() - 0.03))
     R = top_down_rotation(math.radians(yaw_deg))
     P = map_grid(centroid, extent, grid, height)
-    names, ids, maps = [], [], []
+    Pg = map_grid(centroid, extent, gt_grid, height)
+    names, ids, maps, at_gt = [], [], [], []
     for w in weights:
         ev = GraspEvaluator.from_checkpoint(w)
-        res = ev.score(ev.encode(pts, centroid[None].astype(np.float32)), np.repeat(R[None], len(P), 0), P, crop=0)
+        enc = ev.encode(pts, centroid[None].astype(np.float32))
+        res = ev.score(enc, np.repeat(R[None], len(P), 0), P, crop=0)
         names.append(ev.name)
         ids.append(ev.weights_id)
         maps.append(res.quality.reshape(grid, grid))
-    panels = list(zip(_panel_labels(names, ids), maps))
+        at_gt.append(ev.score(enc, np.repeat(R[None], len(Pg), 0), Pg, crop=0).quality)
+    labels = _panel_labels(names, ids)
+    panels = list(zip(labels, maps))
     gt = None
     key = {"object_id": oid, "scene_seed": scene_seed, "yaw_deg": yaw_deg, "height": height, "extent": extent,
            "gt_grid": gt_grid, "gt_trials": trials, "seed": seed}
     if not no_gt:
         gt = _cached_ground_truth(out.with_suffix(".json"), key)
         if gt is None:
-            Pg = map_grid(centroid, extent, gt_grid, height)
             gt = ground_truth_map(spec, Pg, R, trials, seed).reshape(gt_grid, gt_grid)
+    rho = {lab: map_rank_correlation(q, gt) for lab, q in zip(labels, at_gt)} if gt is not None else {}
     ncol = 1 + (gt is not None) + len(panels)
     fig, axes = plt.subplots(1, ncol, figsize=(2.6 * ncol, 2.9), squeeze=False)
     axes = axes[0]
@@ -274,7 +289,7 @@ def robustness_map(
         col += 1
     for name, m in panels:
         im = axes[col].imshow(m, origin="lower", extent=lim, vmin=0, vmax=1, cmap="magma")
-        axes[col].set_title(name, fontsize=9)
+        axes[col].set_title(name + (f"\nSpearman {rho[name]:.2f}" if name in rho else ""), fontsize=9)
         col += 1
     for ax in axes:
         ax.set_xlim(lim[0], lim[1])
@@ -288,6 +303,9 @@ def robustness_map(
     fig.savefig(out, dpi=120, bbox_inches="tight")
     plt.close(fig)
     side = {**key, "centroid": centroid.tolist(), "predictions": {n: m.round(4).tolist() for n, m in panels},
-            "ground_truth": gt.round(4).tolist() if gt is not None else None}
+            "ground_truth": gt.round(4).tolist() if gt is not None else None, "rank_correlation": rho}
     out.with_suffix(".json").write_text(json.dumps(side))
+    for lab, r in rho.items():
+        typer.echo(f"{lab}: Spearman rank correlation of q with the simulated robustness over the "
+                   f"{gt_grid}x{gt_grid} grid: {r:.3f}")
     typer.echo(f"wrote {out}" + ("" if gt is not None else " (predictions only: --no-gt)"))

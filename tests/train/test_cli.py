@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+import pytest
 import torch
 from typer.testing import CliRunner
 
@@ -34,6 +36,7 @@ def test_train_then_eval_table_and_map(toy_data, cache_dir, tmp_path, monkeypatc
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     side = json.loads(png.with_suffix(".json").read_text())
     assert len(side["ground_truth"]) == 3 and len(side["predictions"]["graspgen"]) == 9
+    assert set(side["rank_correlation"]) == {"graspgen"} and "Spearman" in r.output
     # a second map of the same grasp grid reuses the simulated ground truth; other trials do not
     r = CliRunner().invoke(app, ["eval", "map", "--weights", str(run / "final.pt"), "--out", str(png),
                                  "--grid", "9", "--gt-grid", "3", "--trials", "1"])
@@ -48,6 +51,17 @@ def test_train_then_eval_table_and_map(toy_data, cache_dir, tmp_path, monkeypatc
     assert r.exit_code == 0, r.output
     keys = list(json.loads(png.with_suffix(".json").read_text())["predictions"])
     assert len(keys) == 2 and len(set(keys)) == 2 and all(k.startswith("graspgen ") for k in keys), keys
+
+
+def test_map_rank_correlation():
+    from cli.evaluate import map_rank_correlation
+
+    gt = np.array([[0.0, 0.2], [0.5, 1.0]])
+    assert map_rank_correlation(gt * 0.3 + 0.1, gt) == pytest.approx(1.0)  # any monotone map ranks alike
+    assert map_rank_correlation(1 - gt, gt) == pytest.approx(-1.0)
+    assert np.isnan(map_rank_correlation(np.full(4, 0.5), gt))
+    # one swapped pair of four: rho = 1 - 6 * 2 / (4 * 15) = 0.8
+    assert map_rank_correlation(np.array([0.0, 0.5, 0.2, 1.0]), gt) == pytest.approx(0.8)
 
 
 def test_panel_labels_are_distinct():
