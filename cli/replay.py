@@ -180,6 +180,32 @@ def compare(runs: list[str] = typer.Argument(..., help="LABEL=FOLDER pairs, one 
     typer.echo(compare_markdown(labelled))
 
 
+@app.command("paired")
+def paired(ref: str = typer.Argument(..., help="LABEL=FOLDER of the reference evaluator (e.g. equigqnet)"),
+           others: list[str] = typer.Argument(..., help="LABEL=FOLDER of each evaluator compared with it"),
+           json_out: Optional[Path] = typer.Option(None, "--json", help="also write the rows here")) -> None:
+    """Paired comparison on the same scenes: each evaluator's GSR (and DR) minus the reference's,
+    with the paired cluster-bootstrap SE, and whether the reference is within one SE of it."""
+    import json
+
+    from clients.replay.report import load_logs, paired_markdown, paired_rows
+
+    def parse(item: str):
+        if "=" not in item:
+            raise typer.BadParameter(f"expected LABEL=FOLDER, got {item!r}")
+        label, folder = item.split("=", 1)
+        if not Path(folder).is_dir():
+            raise typer.BadParameter(f"{folder} is not a folder")
+        return label, load_logs([Path(folder)])
+
+    ref_label, ref_logs = parse(ref)
+    # rows are "reference minus other": the issue asks whether the reference is below another
+    labelled = [(lab, paired_rows(logs, ref_logs)) for lab, logs in map(parse, others)]
+    typer.echo(paired_markdown([(f"{ref_label} − {lab}", rows) for lab, rows in labelled]))
+    if json_out is not None:
+        json_out.write_text(json.dumps({lab: rows for lab, rows in labelled}, indent=1) + "\n")
+
+
 @app.command("check")
 def check(logs: list[Path] = typer.Argument(..., help="log files or folders")) -> None:
     """Replay logged episodes without a server: rebuild each scene, execute the logged grasps and

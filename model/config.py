@@ -130,8 +130,10 @@ CONFIGS: dict[str, ModelConfig] = {
                                 "the gripper closing region"),
         # Liang et al. 2019 as released (PointNetGPD/main_1v.py: grasp_points_num=750, PointNetCls k=2;
         # model/pointnet.py: T-Net + conv 64-128-1024 + FC 512-256): see CONVENTIONS.md "Model names".
+        # Liang et al. take the closing-region points from the whole cloud; 2,048 crop points (v2
+        # crops: median 2,899 raw points) keep the region from being mostly repeats of a few points.
         ModelConfig(name="pointnetgpd_published", kind="pointnetgpd", encoder="dgcnn", gpd_published=True,
-                    gpd_points=750, pointnet_widths=(64, 128, 1024), head_widths=(512, 256),
+                    n_points=2048, gpd_points=750, pointnet_widths=(64, 128, 1024), head_widths=(512, 256),
                     description="PointNetGPD as published (Liang et al. 2019): T-Net + PointNet 64-128-1024 "
                                 "on 750 closing-region points, FC 512-256"),
         ModelConfig(name="graspgen", kind="graspgen", encoder="dgcnn", lr=1e-4,

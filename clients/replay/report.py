@@ -23,9 +23,10 @@ from typing import Any, Iterable
 import numpy as np
 
 from clients.replay.episode import OUTCOMES, load_log
-from clients.replay.stats import N_RESAMPLES, cluster_bootstrap_se, ratio
+from clients.replay.stats import N_RESAMPLES, cluster_bootstrap_se, paired_difference, ratio
 
-__all__ = ["summarise", "group_key", "load_logs", "to_markdown", "compare_markdown", "write_report", "PAPER"]
+__all__ = ["summarise", "group_key", "load_logs", "to_markdown", "compare_markdown", "write_report", "paired_rows",
+           "paired_markdown", "PAPER"]
 
 #: Paper, simulation results with CEM (GSR %, DR %, planning time s at N_q = 5). Other object sets
 #: than ours (IPA-3D1K, Thingi10K, Dex-Net adversarial): context, not a target the same test measures.
@@ -164,3 +165,48 @@ def compare_markdown(labelled: list[tuple[str, list[dict[str, Any]]]]) -> str:
                      f"{_pct(clu.get('dr'), clu.get('dr_se')) if clu else '–'} | {bd(clu)} | {t(iso)} / {t(clu)} | "
                      f"{any_r['weights_id']} |")
     return head + "\n".join(lines) + "\n"
+
+
+def _per_cluster(logs: list[dict[str, Any]], kind: str) -> dict[str, np.ndarray]:
+    out: dict[str, np.ndarray] = {}
+    for lg in logs:
+        if lg["kind"] == kind:
+            out.setdefault(lg["cluster"], np.zeros(4))
+            out[lg["cluster"]] += (lg["successes"], lg["n_attempts"], lg["removed"], lg["initial_objects"])
+    return out
+
+
+def paired_rows(ref: list[dict[str, Any]], other: list[dict[str, Any]], n_resamples: int = N_RESAMPLES,
+                seed: int = 0) -> list[dict[str, Any]]:
+    """``other - ref`` per setting on the clusters both played (GSR; DR too for cluttered), with
+    the paired cluster-bootstrap SE (``stats.paired_difference``). ``within_1se``: the difference
+    is not below -1 SE (the issue's parity test: ``other`` not worse than ``ref`` by more than one SE)."""
+    rows = []
+    for kind in ("isolated", "cluttered"):
+        a, b = _per_cluster(other, kind), _per_cluster(ref, kind)
+        common = sorted(set(a) & set(b))
+        if len(common) < 2:
+            continue
+        A, B = np.array([a[c] for c in common]), np.array([b[c] for c in common])
+        row = {"setting": kind, "clusters": len(common), "unmatched": len(set(a) ^ set(b))}
+        for name, (n, d) in (("gsr", (0, 1)), ("dr", (2, 3))) if kind == "cluttered" else (("gsr", (0, 1)),):
+            diff, se = paired_difference(A[:, n], A[:, d], B[:, n], B[:, d], n_resamples, seed)
+            row.update({f"{name}_other": ratio(A[:, n], A[:, d]), f"{name}_ref": ratio(B[:, n], B[:, d]),
+                        f"{name}_diff": diff, f"{name}_diff_se": se, f"{name}_within_1se": bool(diff >= -se)})
+        rows.append(row)
+    return rows
+
+
+def paired_markdown(labelled: list[tuple[str, list[dict[str, Any]]]]) -> str:
+    """One line per (``"A − B"`` label, setting) of ``paired_rows(B_logs, A_logs)``."""
+    head = ("| A − B | setting | clusters | GSR % A (B) | GSR A − B ± paired SE (pp) | "
+            "DR A − B ± paired SE (pp) | A not below B by > 1 SE |\n|---|---|---|---|---|---|---|\n")
+    lines = []
+    for label, rows in labelled:
+        for r in rows:
+            dr = (f"{100 * r['dr_diff']:+.1f} ± {100 * r['dr_diff_se']:.1f}" if "dr_diff" in r else "–")
+            ok = r["gsr_within_1se"] and r.get("dr_within_1se", True)
+            lines.append(f"| {label} | {r['setting']} | {r['clusters']} | {100 * r['gsr_other']:.1f} "
+                         f"({100 * r['gsr_ref']:.1f}) | {100 * r['gsr_diff']:+.1f} ± {100 * r['gsr_diff_se']:.1f} | "
+                         f"{dr} | {'yes' if ok else 'no'} |")
+    return head + "\n".join(lines)

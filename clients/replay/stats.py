@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-__all__ = ["ratio", "cluster_bootstrap_se", "exact_cluster_bootstrap_se", "N_RESAMPLES"]
+__all__ = ["ratio", "cluster_bootstrap_se", "exact_cluster_bootstrap_se", "paired_difference", "N_RESAMPLES"]
 
 N_RESAMPLES = 20_000
 
@@ -61,3 +61,32 @@ def exact_cluster_bootstrap_se(num, den) -> float:
             vals.append(num[list(idx)].sum() / d)
     v = np.asarray(vals)
     return float(math.sqrt(np.mean((v - v.mean()) ** 2)))
+
+
+def paired_difference(num_a, den_a, num_b, den_b, n_resamples: int = N_RESAMPLES,
+                      seed: int | None = 0) -> tuple[float, float]:
+    """``GSR_a - GSR_b`` and its paired cluster-bootstrap SE: the same K clusters (objects or
+    scenes, in the same order) were played by both evaluators, so one resample draws cluster
+    indices once and recomputes both ratios on them -- the scene-to-scene variation both share
+    cancels, which an SE from two independent bootstraps would count twice. Resamples where either
+    denominator is 0 are dropped."""
+    arrs = [np.asarray(x, dtype=np.float64) for x in (num_a, den_a, num_b, den_b)]
+    if len({a.shape for a in arrs}) != 1 or arrs[0].ndim != 1:
+        raise ValueError(f"num_a, den_a, num_b, den_b: expected four (K,) arrays for the same clusters, "
+                         f"got {[a.shape for a in arrs]}")
+    if n_resamples < 2:
+        raise ValueError(f"n_resamples: expected >= 2, got {n_resamples}")
+    na, da, nb, db = arrs
+    diff = ratio(na, da) - ratio(nb, db)
+    k = len(na)
+    if k < 2:
+        return diff, float("nan")
+    rng = np.random.default_rng(seed)
+    out = []
+    for start in range(0, n_resamples, 2000):
+        idx = rng.integers(0, k, size=(min(2000, n_resamples - start), k))
+        sa, sb = da[idx].sum(1), db[idx].sum(1)
+        ok = (sa > 0) & (sb > 0)
+        out.append(na[idx].sum(1)[ok] / sa[ok] - nb[idx].sum(1)[ok] / sb[ok])
+    r = np.concatenate(out)
+    return diff, (float(np.std(r, ddof=1)) if len(r) > 1 else float("nan"))

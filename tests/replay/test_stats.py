@@ -38,3 +38,24 @@ def test_degenerate_cases():
     assert np.isfinite(cluster_bootstrap_se([0, 1], [0, 2], 2000))
     with pytest.raises(ValueError, match="num, den"):
         cluster_bootstrap_se([1, 2], [1, 2, 3])
+
+
+def test_paired_difference_by_hand_and_smaller_than_unpaired():
+    from clients.replay.stats import paired_difference
+
+    # two clusters: a = (1/1, 0/1), b = (1/1, 1/1). The 4 equally likely resamples give
+    # differences 0, -1, -0.5, -0.5: mean -0.5, population SD sqrt(0.125)
+    d, se = paired_difference([1, 0], [1, 1], [1, 1], [1, 1])
+    assert d == -0.5 and se == pytest.approx(0.125 ** 0.5, abs=0.01)
+    d, se = paired_difference([3, 1, 2], [4, 4, 4], [3, 1, 2], [4, 4, 4])
+    assert d == 0 and se == 0  # same outcomes: no difference in any resample
+    # b = a + one success on every cluster, clusters very unequal: pairing removes the shared spread
+    rng = np.random.default_rng(0)
+    den = rng.integers(4, 6, size=30).astype(float)
+    num_a = np.where(np.arange(30) < 15, 0, den - 1)
+    num_b = num_a + 1
+    d, se = paired_difference(num_b, den, num_a, den)
+    unpaired = np.hypot(cluster_bootstrap_se(num_a, den), cluster_bootstrap_se(num_b, den))
+    assert d == pytest.approx(30 / den.sum()) and se < 0.2 * unpaired
+    with pytest.raises(ValueError, match="same clusters"):
+        paired_difference([1, 0], [1, 1], [1], [1])

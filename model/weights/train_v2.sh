@@ -1,0 +1,64 @@
+#!/usr/bin/env bash
+# Evaluator v2 (issue 13): every model on data v2 with the same budget rules, checkpoints chosen by
+# the cell, then Table III (v2 val and v1 val) and the robustness map. Every step resumes: rerun
+# the same command after an interruption (trainers continue from last.pt, selection and replay
+# reuse the episode logs they already have).
+#
+#   model/weights/train_v2.sh [STEP...]      STEP: freeze train select table map   (default: all)
+#
+# Budget rules (issue 13; MODEL_CARD.md "Evaluator v2"): BUDGET grasp samples (10x the 135,855 of
+# the v1 runs) unless validation loss plateaus first (PATIENCE validations without gain, one every
+# VAL_EVERY grasps); one torch thread per run, two runs side by side on the 2-core machine.
+# Early fusion (c) re-encodes every grasp: its budget is what fits the same ~8 h of one core
+# (BUDGET_C, from its measured training rate), not BUDGET.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+TRAIN=${TRAIN:-data/v2/train} VAL=${VAL:-data/v2/val} VAL_V1=${VAL_V1:-data/val} RUNS=${RUNS:-runs/v2}
+NPTS=${NPTS:-512}            # EquiGQNet / (c) / light / late fusion crop size: runs/i13 points table
+BUDGET=${BUDGET:-1358550} BUDGET_C=${BUDGET_C:-400000}
+VAL_EVERY=${VAL_EVERY:-100000} PATIENCE=${PATIENCE:-4}
+PY=${PY:-.venv/bin/python} EQ=${EQ:-.venv/bin/equigq}
+MODELS=(equigqnet pointnetgpd_published pointnetgpd_light graspgen early_fusion_c)
+STEPS=("$@"); [ ${#STEPS[@]} -eq 0 ] && STEPS=(freeze train select table map)
+want() { local s; for s in "${STEPS[@]}"; do [ "$s" = "$1" ] && return 0; done; return 1; }
+mkdir -p "$RUNS"
+
+freeze() {  # freeze SRC DST: manifest first, then the shards it lists (a growing folder stays consistent)
+  mkdir -p "$2"
+  [ -f "$2/manifest.json" ] && return 0
+  cp "$1/manifest.json" "$2/manifest.json"
+  $PY -c "import json,sys; print('\n'.join(e['file'] for e in json.load(open(sys.argv[1]))['shards'].values()))" \
+    "$2/manifest.json" | while read -r f; do cp "$1/$f" "$2/$f"; done
+  $EQ data verify "$2"
+}
+
+train() {  # train MODEL BUDGET [extra args]
+  local m=$1 b=$2; shift 2
+  local npts=(--n-points "$NPTS")
+  [ "$m" = pointnetgpd_published ] && npts=()  # its config's 2,048 crop points (model/config.py)
+  nice -n 10 $EQ train --config "$m" --data "$RUNS/data/train" --val "$VAL" "${npts[@]}" \
+    --budget-grasps "$b" --val-every-grasps "$VAL_EVERY" --patience "$PATIENCE" \
+    --threads 1 --seed 0 --no-progress --out "$RUNS/$m" "$@" >> "$RUNS/$m.log" 2>&1
+}
+
+want freeze && freeze "$TRAIN" "$RUNS/data/train"
+if want train; then
+  # two lanes, one core each: the two slowest models first, each lane ends with a fast one
+  ( train equigqnet "$BUDGET"; train pointnetgpd_light "$BUDGET"; train graspgen "$BUDGET" ) &
+  ( train pointnetgpd_published "$BUDGET"; train early_fusion_c "$BUDGET_C" ) &
+  wait
+fi
+if want select; then
+  for m in "${MODELS[@]}"; do
+    nice -n 10 $EQ replay select "$RUNS/$m" --out "$RUNS/$m/selection" | tee "$RUNS/$m.select.txt"
+  done
+fi
+if want table; then
+  W=(); for m in "${MODELS[@]}"; do W+=(-w "$RUNS/$m/selected.pt"); done
+  nice -n 10 $EQ eval --data "$VAL" --json "$RUNS/table3_v2.json" "${W[@]}" | tee "$RUNS/table3_v2.txt"
+  nice -n 10 $EQ eval --data "$VAL_V1" --json "$RUNS/table3_v1.json" "${W[@]}" | tee "$RUNS/table3_v1.txt"
+fi
+if want map; then
+  nice -n 10 $EQ eval map -w "$RUNS/equigqnet/selected.pt" -w "$RUNS/pointnetgpd_published/selected.pt" \
+    -w "$RUNS/pointnetgpd_light/selected.pt" --out "$RUNS/robustness_map.png" | tee "$RUNS/robustness_map.txt"
+fi
