@@ -111,7 +111,8 @@ async def encode_observation(req: ObservationFields, store: Store, worker: Infer
 
     ``key`` (the client's Idempotency-Key): a retry of an /encode that the server already did
     answers with that live session instead of a second one; a retry arriving while the first is
-    still running waits for it. (An orphan from a retry without a key lives until its TTL.)"""
+    still running waits for it: in this process on its future, across replicas on the store's
+    lease (``Store.claim``). (An orphan from a retry without a key lives until its TTL.)"""
     if key is not None:
         done = store.by_idempotency_key(key)
         if done is not None:
@@ -123,7 +124,13 @@ async def encode_observation(req: ObservationFields, store: Store, worker: Infer
         fut = asyncio.get_running_loop().create_future()
         store.encoding[key] = fut
         try:
-            s, stats, phases = await _encode(req, store, worker, settings, token, key)
+            async with store.claim(key, wait_s=settings.queue_timeout_s + settings.job_time_budget_s):
+                # another replica may have finished this key while we waited for the lease
+                done = store.by_idempotency_key(key)
+                if done is not None:
+                    s, stats, phases = done, None, {}
+                else:
+                    s, stats, phases = await _encode(req, store, worker, settings, token, key)
         except BaseException as e:
             fut.set_exception(e)
             fut.exception()  # retrieved: no "never retrieved" warning when nobody else waited

@@ -606,6 +606,10 @@ class ReadyResponse(_Schema):
     ready: bool
     detail: str
     random_init: bool | None = None
+    code: str | None = Field(None, description="why not ready: not_ready (loading, draining) or store_unavailable "
+                                               "(the shared session store does not answer)")
+    store: str | None = Field(None, description="where sessions live: 'memory' (this process) or the Redis URL, "
+                                                "password masked")
 
 
 class InfoResponse(_Schema):

@@ -223,6 +223,8 @@ def run(app: Any, settings: Settings, *, host: str, port: int, access_log: bool 
     """``uvicorn.run`` with the service's connection limits (``equigq serve``)."""
     import uvicorn
 
+    # loop="asyncio": uvicorn's "auto" would switch to uvloop wherever it happens to be installed
+    # (the 'scale' extra's Ray pulls it in); every figure and deadline here was measured on asyncio
     uvicorn.run(app, host=host, port=port, log_level=settings.log_level, access_log=access_log,
-                http=protocol_for(settings), timeout_keep_alive=settings.keepalive_timeout_s,
+                http=protocol_for(settings), loop="asyncio", timeout_keep_alive=settings.keepalive_timeout_s,
                 timeout_graceful_shutdown=max(1, round(settings.shutdown_grace_s)))

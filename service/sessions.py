@@ -12,12 +12,13 @@ lock is there so that a future caller on another thread cannot corrupt the order
 """
 from __future__ import annotations
 
+import contextlib
 import secrets
 import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, AsyncIterator, Callable
 
 import numpy as np
 
@@ -155,6 +156,12 @@ class SessionStore:
             return self.get(sid)
         except SessionNotFound:
             return None
+
+    @contextlib.asynccontextmanager
+    async def claim(self, key: str, wait_s: float) -> AsyncIterator[None]:
+        """Nothing to hold: in one process ``encoding`` (the running encodes' futures) already
+        makes a repeat of the key wait. The Redis store holds a lease here, across replicas."""
+        yield
 
     def update(self, s: Session) -> None:
         """``s`` was changed in place (its latest plan): nothing to write back in this process."""

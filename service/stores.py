@@ -31,14 +31,16 @@ The calls are synchronous, on the event loop, like the in-memory store's: a loca
 """
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import logging
 import time
-from typing import Any, Callable, Protocol, runtime_checkable
+from typing import Any, AsyncContextManager, AsyncIterator, Callable, Protocol, runtime_checkable
 
 import msgpack
 import numpy as np
 
-from service.errors import PayloadTooLarge, SessionNotFound, StoreUnavailable
+from service.errors import Overloaded, PayloadTooLarge, SessionNotFound, StoreUnavailable
 from service.sessions import LastPlan, Session, SessionStore
 
 __all__ = ["Store", "RedisSessionStore", "make_store", "dumps", "loads", "FORMAT_VERSION"]
@@ -67,6 +69,7 @@ class Store(Protocol):
     def add(self, s: Session) -> list[str]: ...
     def get(self, session_id: str, touch: bool = True) -> Session: ...
     def by_idempotency_key(self, key: str) -> Session | None: ...
+    def claim(self, key: str, wait_s: float) -> AsyncContextManager[None]: ...
     def update(self, s: Session) -> None: ...
     def delete(self, session_id: str) -> None: ...
     def sweep(self) -> int: ...
@@ -182,6 +185,9 @@ return redis.call('HINCRBY', KEYS[1], 'v', 1)
 class RedisSessionStore:
     """Sessions in Redis, shared by every replica; a local LRU of decoded sessions in front."""
 
+    LEASE_S = 10.0  # Idempotency-Key lease (renewed every third of it while an encode runs)
+    LEASE_POLL_S = 0.05
+
     def __init__(self, url: str, budget_bytes: int, ttl_s: float, cache_bytes: int, timeout_s: float = 0.5,
                  retry_after_s: float = 1.0, on_free: Callable[[], None] | None = None,
                  prefix: str = "equigq") -> None:
@@ -219,6 +225,9 @@ class RedisSessionStore:
 
     def _kkey(self, key: str) -> str:
         return f"{self._prefix}:k:{key}"
+
+    def _lkey(self, key: str) -> str:
+        return f"{self._prefix}:l:{key}"
 
     def _call(self, fn: Callable[[], Any]) -> Any:
         try:
@@ -365,6 +374,46 @@ class RedisSessionStore:
             return self.get(sid.decode())
         except SessionNotFound:
             return None
+
+    @contextlib.asynccontextmanager
+    async def claim(self, key: str, wait_s: float) -> AsyncIterator[None]:
+        """Hold the Idempotency-Key's lease ``equigq:l:<key>`` while this replica encodes it.
+
+        A repeat of the key on another replica waits here (polling, the event loop stays free)
+        until the first encode has stored its session or given up, then finds it by its key.
+        The lease is short and renewed while held, so a replica that dies mid-encode blocks the
+        key for at most ``LEASE_S``, not for the encode's whole time budget. Waiting longer than
+        ``wait_s`` (the longest an encode may take) -> 503, which the SDK retries."""
+        import redis.exceptions
+
+        lock = self._r.lock(self._lkey(key), timeout=self.LEASE_S, blocking=False, thread_local=False)
+        deadline = time.monotonic() + wait_s
+        while not self._call(lock.acquire):
+            if time.monotonic() > deadline:
+                raise Overloaded(f"Idempotency-Key: an /encode with this key is still running on another replica "
+                                 f"after {wait_s:g} s; retry shortly", retry_after_s=self._retry_after_s)
+            await asyncio.sleep(self.LEASE_POLL_S)
+        renew = asyncio.create_task(self._renew(lock))
+        try:
+            yield
+        finally:
+            renew.cancel()
+            try:
+                lock.release()
+            except (redis.exceptions.LockError, *self._errors):
+                pass  # lease lost (expired, Redis restarted): it frees itself within LEASE_S
+
+    async def _renew(self, lock: Any) -> None:
+        import redis.exceptions
+
+        while True:
+            await asyncio.sleep(self.LEASE_S / 3)
+            try:
+                await asyncio.to_thread(lock.reacquire)
+            except redis.exceptions.LockNotOwnedError:
+                return
+            except self._errors as e:
+                log.warning("could not renew the Idempotency-Key lease: %s", e)
 
     def update(self, s: Session) -> None:
         """Store the session's latest plan for every replica (the viewer draws it)."""

@@ -2,6 +2,7 @@
 Health and readiness stay open when auth is on: orchestrators probe them without keys."""
 from __future__ import annotations
 
+import asyncio
 from importlib import metadata
 
 from fastapi import APIRouter, Response
@@ -9,7 +10,8 @@ from fastapi.responses import JSONResponse
 
 from clients import wire
 from planners import hand
-from service.deps import ApiKey, EvaluatorDep, MetricsDep, SettingsDep, WorkerDep
+from service.deps import ApiKey, EvaluatorDep, MetricsDep, SettingsDep, StoreDep, WorkerDep
+from service.errors import StoreUnavailable
 from service.routers._responses import errors
 from service.schemas import HealthResponse, InfoResponse, ReadyResponse
 
@@ -55,16 +57,27 @@ async def health() -> HealthResponse:
 
 
 @router.get("/ready", operation_id="ready", response_model=ReadyResponse, responses={503: {"model": ReadyResponse}})
-async def ready(worker: WorkerDep) -> JSONResponse:
-    """Readiness: weights loaded and warmed up, and not draining; 503 otherwise."""
+async def ready(worker: WorkerDep, store: StoreDep) -> JSONResponse:
+    """Readiness: weights loaded and warmed up, not draining, and the session store answers; 503 otherwise."""
+    ping = getattr(store, "ping", None)
+    where = store._safe_url() if ping is not None else "memory"
     ev = worker.evaluator
     if not worker.ready or ev is None:
         detail = "draining" if ev is not None else "loading model"
-        return JSONResponse(ReadyResponse(ready=False, detail=detail).model_dump(), status_code=503)
+        return JSONResponse(ReadyResponse(ready=False, detail=detail, code="not_ready", store=where).model_dump(),
+                            status_code=503)
+    if ping is not None:
+        try:  # in a thread: a stuck Redis must not hold the event loop for the probe's sake
+            await asyncio.to_thread(ping)
+        except StoreUnavailable as e:
+            # out of rotation: every session call would answer 503 until the store is back
+            return JSONResponse(ReadyResponse(ready=False, detail=e.detail, code=e.code, store=where).model_dump(),
+                                status_code=503, headers=e.headers)
     detail = f"serving {ev.name} weights {ev.weights_id}"
     if ev.is_random_init:
         detail += f" -- {RANDOM_INIT_WARNING}"
-    return JSONResponse(ReadyResponse(ready=True, detail=detail, random_init=ev.is_random_init).model_dump())
+    return JSONResponse(ReadyResponse(ready=True, detail=detail, random_init=ev.is_random_init,
+                                      store=where).model_dump())
 
 
 @router.get("/info", operation_id="info", response_model=InfoResponse, dependencies=[ApiKey], responses=errors(401, 503))

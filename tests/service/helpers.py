@@ -125,3 +125,40 @@ def uvicorn_server(tmp: Path, env: dict[str, str] | None = None, startup_s: floa
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+class RedisProc:
+    """One redis-server without persistence, so that a restart really loses every session."""
+
+    def __init__(self) -> None:
+        self.port = free_port()
+        self.url = f"redis://127.0.0.1:{self.port}/0"
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        import redis
+
+        self.proc = subprocess.Popen(["redis-server", "--port", str(self.port), "--bind", "127.0.0.1",
+                                      "--save", "", "--appendonly", "no"],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        r = self.client()
+        for _ in range(200):
+            try:
+                r.ping()
+                return
+            except redis.exceptions.ConnectionError:
+                time.sleep(0.02)
+        raise RuntimeError("redis-server did not start")
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+
+    def client(self):
+        import redis
+
+        return redis.Redis.from_url(self.url)
+
+    def session_keys(self) -> set[bytes]:
+        return set(self.client().scan_iter("equigq:s:*"))

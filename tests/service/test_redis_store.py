@@ -14,41 +14,11 @@ from fastapi.testclient import TestClient
 from clients import GraspClient
 from service.main import create_app
 from tests.service.conftest import small_settings
-from tests.service.helpers import blob, free_port, top_down_poses
+from tests.service.helpers import RedisProc, blob, top_down_poses
 
 redis = pytest.importorskip("redis", reason="the Redis store needs the 'redis' package: pip install '.[scale]'")
 if shutil.which("redis-server") is None:
     pytest.skip("redis-server not installed (make os-deps installs Debian's redis-server)", allow_module_level=True)
-
-
-class RedisProc:
-    """One redis-server without persistence, so that a restart really loses every session."""
-
-    def __init__(self) -> None:
-        self.port = free_port()
-        self.url = f"redis://127.0.0.1:{self.port}/0"
-        self.proc: subprocess.Popen | None = None
-
-    def start(self) -> None:
-        self.proc = subprocess.Popen(["redis-server", "--port", str(self.port), "--bind", "127.0.0.1",
-                                      "--save", "", "--appendonly", "no"],
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        r = redis.Redis.from_url(self.url)
-        for _ in range(200):
-            try:
-                r.ping()
-                return
-            except redis.exceptions.ConnectionError:
-                time.sleep(0.02)
-        raise RuntimeError("redis-server did not start")
-
-    def kill(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(10)
-
-    def client(self):
-        return redis.Redis.from_url(self.url)
 
 
 @pytest.fixture(scope="module")
@@ -241,3 +211,22 @@ def test_stuck_redis_times_out_as_503(rds, tiny_weights):
         assert r.status_code == 503 and r.json()["code"] == "store_unavailable" and "retry-after" in r.headers
         assert took < 1.5  # the timeout, once retried; not a hung request
         assert a.get(f"/sessions/{sid}").status_code == 200  # Redis answers again: same session
+
+
+def test_ready_reports_the_store(tiny_weights, client):
+    assert client.get("/ready").json()["store"] == "memory"  # the default in-memory store: nothing to probe
+    rp = RedisProc()
+    rp.start()
+    try:
+        with TestClient(create_app(small_settings(tiny_weights, session_store=rp.url, retry_after_s=2.0))) as a:
+            r = a.get("/ready")
+            assert r.status_code == 200 and r.json()["store"] == f"redis://127.0.0.1:{rp.port}/0"
+            rp.kill()
+            r = a.get("/ready")  # out of rotation: every session call would be a 503 now
+            assert r.status_code == 503, r.text
+            assert r.json()["code"] == "store_unavailable" and r.json()["ready"] is False
+            assert r.headers["retry-after"] == "2"
+            rp.start()
+            assert a.get("/ready").status_code == 200
+    finally:
+        rp.kill()
