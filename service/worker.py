@@ -224,6 +224,11 @@ class InferenceWorker:
         return not self._thread.is_alive()
 
     @property
+    def alive(self) -> bool:
+        """The inference thread runs (started and not ended by a stop or a crash)."""
+        return self._thread is not None and self._thread.is_alive()
+
+    @property
     def depth(self) -> int:
         """Jobs submitted and not yet finished (queued + running)."""
         return self._pending
