@@ -22,6 +22,9 @@ FROM ${BASE_IMAGE} AS build
 ARG WHEELS=docker/wheels
 ARG TORCH_INDEX_URL=
 ARG PIP_INDEX_URL=https://pypi.org/simple
+# optional extras of pyproject.toml to add, comma-separated: "store" (redis, for
+# EQUIGQ_SESSION_STORE=redis://...; docker/compose.yaml sets it), "scale" (+ Ray Serve)
+ARG EXTRAS=
 ENV DEBIAN_FRONTEND=noninteractive PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_INDEX_URL=${PIP_INDEX_URL}
 RUN apt-get update \
@@ -46,10 +49,10 @@ RUN set -eu; \
     /opt/venv/bin/python -c "import torch, sys; sys.exit(torch.version.cuda is not None)"
 # Dependencies before sources: editing the code then rebuilds only the last, small layer.
 # Every dependency pyproject.toml names except pybullet (~280 MB, used only by sim/, which the
-# service never imports), pinned by the lock file.
+# service never imports), plus those of the EXTRAS, pinned by the lock file.
 COPY pyproject.toml /src/
 RUN set -eu; cd /src; \
-    /opt/venv/bin/python -c "import tomllib; print('\n'.join(d for d in tomllib.load(open('pyproject.toml','rb'))['project']['dependencies'] if not d.startswith('pybullet')))" > /tmp/requirements.txt; \
+    EXTRAS="${EXTRAS}" /opt/venv/bin/python -c "import os, tomllib; p = tomllib.load(open('pyproject.toml','rb'))['project']; ds = p['dependencies'] + [d for e in os.environ['EXTRAS'].split(',') if e for d in p['optional-dependencies'][e]]; print('\n'.join(d for d in ds if not d.startswith('pybullet')))" > /tmp/requirements.txt; \
     /opt/venv/bin/pip install --find-links /wheels -c docker/requirements.lock -r /tmp/requirements.txt; \
     rm -rf /opt/venv/lib/python3.11/site-packages/torch/include
 COPY README.md /src/
