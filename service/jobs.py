@@ -11,7 +11,7 @@ from typing import Any, AsyncIterator
 import numpy as np
 from fastapi import Request
 
-from service.errors import InvalidInput, NoCrops
+from service.errors import InvalidInput, NoCrops, SessionNotFound
 from service.memory import held_bytes
 from service.schemas import CropPublic, PlanRequest, Timings, ObservationFields
 from service.sessions import Session
@@ -20,7 +20,7 @@ from service.settings import Settings
 from service.worker import CancelToken, InferenceWorker, JobStats
 
 __all__ = ["encode_observation", "check_crop", "crops_public", "timings", "warmup", "plan_on_worker", "target_crop", "pre_grasp_pose",
-           "score_admissibility", "client_watch", "idempotency_key"]
+           "score_admissibility", "client_watch", "idempotency_key", "session_for_model"]
 
 _IDEM_KEY = re.compile(r"^[A-Za-z0-9._:-]{8,128}$")
 
@@ -102,6 +102,19 @@ def _encode_on_worker(ev: Any, req: ObservationFields, max_crops: int) -> tuple[
     nbytes = held_bytes(enc, scene, instances)
     return cc, scene, enc, instances, nbytes, {
         "crops_ms": 1e3 * (t1 - t0), "scene_ms": 1e3 * (t2 - t1), "encode_ms": 1e3 * (time.perf_counter() - t2)}
+
+
+def session_for_model(store: Store, session_id: str, worker: InferenceWorker) -> Session:
+    """The session, when the weights this replica serves made it. Replicas sharing one Redis may
+    serve different checkpoints for a while (a rolling update): another model's encoder features
+    would be scored silently wrong here, so such a session is answered as absent (404; the SDK
+    encodes again, on this replica's weights)."""
+    s = store.get(session_id)
+    ev = worker.evaluator
+    if ev is not None and s.weights_id != ev.weights_id:
+        raise SessionNotFound(f"session_id: session {session_id!r} was encoded with weights {s.weights_id}, this "
+                              f"replica serves {ev.weights_id}; encode the observation again", field="session_id")
+    return s
 
 
 async def encode_observation(req: ObservationFields, store: Store, worker: InferenceWorker,

@@ -10,7 +10,7 @@ from fastapi import APIRouter, Request, Response
 from service.deps import ApiKey, SettingsDep, StoreDep, WorkerDep
 from service.errors import InvalidInput
 from service.jobs import (check_crop, client_watch, crops_public, encode_observation, idempotency_key, plan_on_worker,
-                          pre_grasp_pose, score_admissibility, target_crop, timings)
+                          pre_grasp_pose, score_admissibility, session_for_model, target_crop, timings)
 from service.routers._responses import errors
 from service.sessions import LastPlan
 from service.schemas import GraspPublic, PlanRequest, PlanResponse, ScoreRequest, ScoreResponse
@@ -27,7 +27,7 @@ async def score(request: Request, settings: SettingsDep, store: StoreDep, worker
     t0 = time.perf_counter()
     req = await parse_body(request, ScoreRequest, settings)
     parse_ms = 1e3 * (time.perf_counter() - t0)
-    s = store.get(req.session_id)
+    s = session_for_model(store, req.session_id, worker)
     check_crop(req.crop, s.n_crops)
     async with client_watch(request) as token:
         out, stats = await worker.score(s.encoded, req.rotations, req.translations, req.crop, token=token)
@@ -58,7 +58,7 @@ async def _plan(request: Request, req: PlanRequest, settings, store, worker, tok
                 parse_ms: float) -> Response:
     extra: dict[str, float] = {}
     if req.session_id is not None:
-        s = store.get(req.session_id)
+        s = session_for_model(store, req.session_id, worker)
     else:
         s, enc_stats, phases = await encode_observation(req, store, worker, settings, token,
                                                         key=idempotency_key(request))

@@ -230,3 +230,18 @@ def test_ready_reports_the_store(tiny_weights, client):
             assert a.get("/ready").status_code == 200
     finally:
         rp.kill()
+
+
+def test_replica_with_other_weights_treats_the_session_as_absent(replicas, rds):
+    """Mid-rollout, replicas on one Redis serve different checkpoints: another model's features
+    must not be scored here. 404 (the SDK re-encodes), not silently wrong numbers."""
+    a, _ = replicas
+    sid = _encode(a, seed=11)
+    other = small_settings(None, session_store=rds.url, random_init=True)  # the full-size model, seeded init
+    with TestClient(create_app(other)) as c:
+        poses = top_down_poses(np.random.default_rng(1), 8)
+        for r in (_score(c, sid, poses), c.post("/plan", json={"session_id": sid, "method": "rank"})):
+            assert r.status_code == 404 and r.json()["code"] == "session_not_found", r.text
+            assert "encoded with weights" in r.json()["detail"] and r.json()["field"] == "session_id"
+        assert c.get(f"/sessions/{sid}").status_code == 200  # reading it is harmless: no model involved
+    assert _score(a, sid, poses).status_code == 200  # still there for the replicas of its own weights
