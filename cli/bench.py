@@ -68,8 +68,28 @@ def service(
     poses: int = typer.Option(1536, min=1),
     points: int = typer.Option(20_000, min=1),
     repeats: int = typer.Option(10, min=1),
+    replicas: Optional[str] = typer.Option(
+        None, help="comma-separated replica counts, e.g. 1,2: the scale benchmark instead (robots against N "
+                   "replicas sharing one Redis; bench/scale.py)"),
+    robots: int = typer.Option(8, min=1, help="--replicas: closed-loop robot threads"),
+    duration: float = typer.Option(60.0, min=1, help="--replicas: measured seconds per replica count"),
+    scores: int = typer.Option(3, min=1, help="--replicas: /score calls per pick"),
+    batching: bool = typer.Option(True, "--batching/--no-batching",
+                                  help="--replicas: also /score-only load with micro-batching on and off"),
+    weights: Optional[str] = typer.Option(None, help="checkpoint (default: the shipped weights)"),
+    out: Optional[str] = typer.Option(None, help="write the full result as JSON"),
 ) -> None:
-    """/score over HTTP (JSON and binary) vs in-process; /encode of large clouds."""
+    """/score over HTTP (JSON and binary) vs in-process; /encode of large clouds. With --replicas:
+    throughput and p95 per endpoint against 1..N replicas, micro-batching on/off, Redis cost per /score."""
+    if replicas:
+        from bench.scale import main as scale
+
+        counts = _ints(replicas)
+        if not counts or min(counts) < 1:
+            raise typer.BadParameter("replica counts must be positive integers, e.g. 1,2", param_hint="--replicas")
+        scale(replicas=counts, robots=robots, duration_s=duration, scores=scores, weights=weights,
+              poses=64 if poses == 1536 else poses, batching=batching, out=out)
+        return
     from bench.service import main
 
-    main(poses=poses, points=points, repeats=repeats)
+    main(poses=poses, points=points, repeats=repeats, weights=weights, out=out)
