@@ -38,7 +38,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from bench.service import _free_port, _pct, _start_server
-from tests.service.helpers import box_on_table, top_down_poses  # the test suite's scene, as the soak runs use
+from tests.service.helpers import RedisProc, box_on_table, top_down_poses  # the test suite's scene, as the soak runs use
 
 __all__ = ["main"]
 
@@ -58,24 +58,12 @@ def _poses(rng: np.random.Generator, m: int) -> np.ndarray:
 def _redis() -> Iterator[tuple[str, int]]:
     if shutil.which("redis-server") is None:
         raise RuntimeError("redis-server not found: apt-get install redis-server (make os-deps)")
-    import redis
-
-    port = _free_port()
-    proc = subprocess.Popen(["redis-server", "--port", str(port), "--bind", "127.0.0.1", "--save", "",
-                             "--appendonly", "no"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    url = f"redis://127.0.0.1:{port}/0"
+    r = RedisProc()
+    r.start()
     try:
-        r = redis.Redis.from_url(url)
-        for _ in range(200):
-            try:
-                r.ping()
-                break
-            except redis.exceptions.ConnectionError:
-                time.sleep(0.02)
-        yield url, proc.pid
+        yield r.url, r.proc.pid
     finally:
-        proc.kill()
-        proc.wait(10)
+        r.kill()
 
 
 @contextlib.contextmanager

@@ -92,6 +92,22 @@ class Server:
             self.proc.send_signal(signal.SIGTERM)
 
 
+def wait_ready(url: str, proc: subprocess.Popen, deadline: float, output, every_s: float = 0.2) -> None:
+    """Until ``url``/ready answers 200; RuntimeError with the process's ``output()`` when it exits
+    or ``deadline`` (monotonic) passes."""
+    while True:
+        if proc.poll() is not None:
+            raise RuntimeError(f"server exited with {proc.returncode}:\n{output()}")
+        try:
+            if httpx.get(url + "/ready", timeout=1.0).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"{url}/ready not 200 in time:\n{output()}")
+        time.sleep(every_s)
+
+
 @contextlib.contextmanager
 def uvicorn_server(tmp: Path, env: dict[str, str] | None = None, startup_s: float = 120.0,
                    port: int | None = None) -> Iterator[Server]:
@@ -105,18 +121,7 @@ def uvicorn_server(tmp: Path, env: dict[str, str] | None = None, startup_s: floa
                                 stderr=subprocess.STDOUT)
     server = Server(proc, f"http://127.0.0.1:{port}", log)
     try:
-        deadline = time.monotonic() + startup_s
-        while True:
-            if proc.poll() is not None:
-                raise RuntimeError(f"server exited with {proc.returncode}:\n{server.output()}")
-            try:
-                if httpx.get(server.url + "/ready", timeout=1.0).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"server not ready after {startup_s} s:\n{server.output()}")
-            time.sleep(0.2)
+        wait_ready(server.url, proc, time.monotonic() + startup_s, server.output)
         yield server
     finally:
         server.terminate()

@@ -1,7 +1,7 @@
 """The Ray Serve deployment (service/serve_app.py) started with the documented command,
 ``serve run deploy/serve.yaml`` (a copy with a free port, the test's Redis and the shrunk
-checkpoint), two replicas on this machine, exercised through the SDK. ~35 s: a local Ray
-cluster and two replicas start (marked slow; `make test` runs it)."""
+checkpoint), two replicas on this machine, exercised through the SDK. ~35 s on a quiet machine:
+a local Ray and two replicas start (marked slow; `make test` runs it)."""
 from __future__ import annotations
 
 import os
@@ -22,7 +22,8 @@ from fastapi.testclient import TestClient
 from clients import GraspClient
 from service.main import create_app
 from tests.service.conftest import small_settings
-from tests.service.helpers import NO_SCENE_TESTS, ROOT, RedisProc, blob, box_on_table, free_port, top_down_poses
+from tests.service.helpers import (NO_SCENE_TESTS, ROOT, RedisProc, blob, box_on_table, free_port, top_down_poses,
+                                  wait_ready)
 
 pytest.importorskip("ray.serve", reason="the Serve deployment needs the 'scale' extra: pip install '.[scale]'")
 yaml = pytest.importorskip("yaml")
@@ -30,7 +31,12 @@ if shutil.which("redis-server") is None:
     pytest.skip("redis-server not installed (make os-deps installs Debian's redis-server)", allow_module_level=True)
 
 pytestmark = pytest.mark.slow
-SERVE = Path(sys.executable).with_name("serve")
+# `serve run CONFIG` itself (ray.serve.scripts), on a local Ray started first without the dashboard
+# (a dozen processes `serve run` would start and the test does not need) and with a small object
+# store; `serve run` then uses that Ray instead of starting its own, and stops it on SIGINT.
+_SERVE_RUN = ("import sys, ray; ray.init(namespace='serve', include_dashboard=False, num_cpus=2, "
+              "object_store_memory=100 * 2**20); from ray.serve.scripts import cli; "
+              "sys.argv = ['serve', 'run', sys.argv[1]]; cli()")
 
 
 @pytest.fixture(scope="module")
@@ -52,27 +58,22 @@ def serve_app(tmp_path_factory, tiny_weights):
     config.write_text(yaml.safe_dump(cfg))
     log = tmp / "serve-run.log"
     env = {k: v for k, v in os.environ.items() if not k.startswith(("EQUIGQ_", "RAY_"))}
-    # RAY_DEDUP_LOGS=0: Ray holds back a line that another worker also logged, and the check below reads them
-    env.update(PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0", RAY_DEDUP_LOGS="0")
+    # RAY_DEDUP_LOGS=0: Ray holds back a line that another worker also logged, and the check below reads them.
+    # The proxy's readiness check allows 5 s by default; on this shared 2-core machine the proxy took
+    # longer, was declared dead three times over and `serve run` failed (seen in a full-suite run).
+    env.update(PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0", RAY_DEDUP_LOGS="0",
+               RAY_SERVE_PROXY_READY_CHECK_TIMEOUT_S="60", RAY_SERVE_PROXY_HEALTH_CHECK_TIMEOUT_S="30")
     with open(log, "wb") as fh:
-        proc = subprocess.Popen([str(SERVE), "run", str(config)], cwd=ROOT, env=env, stdout=fh,
+        proc = subprocess.Popen([sys.executable, "-c", _SERVE_RUN, str(config)], cwd=ROOT, env=env, stdout=fh,
                                 stderr=subprocess.STDOUT, start_new_session=True)
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 180
+        deadline = time.monotonic() + 300
         while not _running_replicas(log, 2):
             if proc.poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError(f"serve run did not start 2 replicas:\n{log.read_text(errors='replace')[-4000:]}")
             time.sleep(0.5)
-        while True:
-            try:
-                if httpx.get(url + "/ready", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"/ready never 200:\n{log.read_text(errors='replace')[-4000:]}")
-            time.sleep(0.5)
+        wait_ready(url, proc, deadline, lambda: log.read_text(errors="replace")[-4000:])
         yield url, rds, log
     finally:
         if proc.poll() is None:
