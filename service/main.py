@@ -124,10 +124,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if ping is not None:
             try:  # a Redis that is down now may be up by the first request: serve, answering 503 meanwhile
                 ping()
-                log.info("session store: %s", store._safe_url())
+                log.info("session store: %s", store.where())
             except EquiGQError:
                 log.warning("session store %s unreachable at start-up: session calls answer 503 store_unavailable "
-                            "until it is back", store._safe_url())
+                            "until it is back", store.where())
         worker.start()
         await worker.wait_loaded()
         ev = worker.evaluator

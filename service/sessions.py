@@ -157,6 +157,9 @@ class SessionStore:
         except SessionNotFound:
             return None
 
+    def where(self) -> str:
+        return "memory"
+
     @contextlib.asynccontextmanager
     async def claim(self, key: str, wait_s: float) -> AsyncIterator[None]:
         """Nothing to hold: in one process ``encoding`` (the running encodes' futures) already

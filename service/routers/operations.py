@@ -59,8 +59,8 @@ async def health() -> HealthResponse:
 @router.get("/ready", operation_id="ready", response_model=ReadyResponse, responses={503: {"model": ReadyResponse}})
 async def ready(worker: WorkerDep, store: StoreDep) -> JSONResponse:
     """Readiness: weights loaded and warmed up, not draining, and the session store answers; 503 otherwise."""
-    ping = getattr(store, "ping", None)
-    where = store._safe_url() if ping is not None else "memory"
+    ping = getattr(store, "ping", None)  # only a store in another process has something to probe
+    where = store.where()
     ev = worker.evaluator
     if not worker.ready or ev is None:
         detail = "draining" if ev is not None else "loading model"

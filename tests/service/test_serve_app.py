@@ -54,6 +54,7 @@ def serve_app(tmp_path_factory, tiny_weights):
     dep = app["deployments"][0]
     assert dep["num_replicas"] == 2
     dep["ray_actor_options"]["num_cpus"] = 0.5  # both fit on this 2-core machine beside the Serve actors
+    dep["graceful_shutdown_timeout_s"] = 5  # nothing is in flight at teardown; a loaded machine took 60 s with 35
     config = tmp / "serve.yaml"
     config.write_text(yaml.safe_dump(cfg))
     log = tmp / "serve-run.log"
