@@ -11,7 +11,7 @@ from typing import Any, AsyncIterator
 import numpy as np
 from fastapi import Request
 
-from service.errors import InvalidInput, NoCrops
+from service.errors import InvalidInput, NoCrops, SessionNotFound
 from service.memory import held_bytes
 from service.schemas import CropPublic, PlanRequest, Timings, ObservationFields
 from service.sessions import Session
@@ -20,7 +20,7 @@ from service.settings import Settings
 from service.worker import CancelToken, InferenceWorker, JobStats
 
 __all__ = ["encode_observation", "check_crop", "crops_public", "timings", "warmup", "plan_on_worker", "target_crop", "pre_grasp_pose",
-           "score_admissibility", "client_watch", "idempotency_key"]
+           "score_admissibility", "client_watch", "idempotency_key", "session_for_model"]
 
 _IDEM_KEY = re.compile(r"^[A-Za-z0-9._:-]{8,128}$")
 
@@ -104,6 +104,19 @@ def _encode_on_worker(ev: Any, req: ObservationFields, max_crops: int) -> tuple[
         "crops_ms": 1e3 * (t1 - t0), "scene_ms": 1e3 * (t2 - t1), "encode_ms": 1e3 * (time.perf_counter() - t2)}
 
 
+def session_for_model(store: Store, session_id: str, worker: InferenceWorker) -> Session:
+    """The session, when the weights this replica serves made it. Replicas sharing one Redis may
+    serve different checkpoints for a while (a rolling update): another model's encoder features
+    would be scored silently wrong here, so such a session is answered as absent (404; the SDK
+    encodes again, on this replica's weights)."""
+    s = store.get(session_id)
+    ev = worker.evaluator
+    if ev is not None and s.weights_id != ev.weights_id:
+        raise SessionNotFound(f"session_id: session {session_id!r} was encoded with weights {s.weights_id}, this "
+                              f"replica serves {ev.weights_id}; encode the observation again", field="session_id")
+    return s
+
+
 async def encode_observation(req: ObservationFields, store: Store, worker: InferenceWorker,
                              settings: Settings, token: CancelToken | None = None,
                              key: str | None = None) -> tuple[Session, JobStats | None, dict[str, float]]:
@@ -111,7 +124,8 @@ async def encode_observation(req: ObservationFields, store: Store, worker: Infer
 
     ``key`` (the client's Idempotency-Key): a retry of an /encode that the server already did
     answers with that live session instead of a second one; a retry arriving while the first is
-    still running waits for it. (An orphan from a retry without a key lives until its TTL.)"""
+    still running waits for it: in this process on its future, across replicas on the store's
+    lease (``Store.claim``). (An orphan from a retry without a key lives until its TTL.)"""
     if key is not None:
         done = store.by_idempotency_key(key)
         if done is not None:
@@ -123,7 +137,13 @@ async def encode_observation(req: ObservationFields, store: Store, worker: Infer
         fut = asyncio.get_running_loop().create_future()
         store.encoding[key] = fut
         try:
-            s, stats, phases = await _encode(req, store, worker, settings, token, key)
+            async with store.claim(key, wait_s=settings.queue_timeout_s + settings.job_time_budget_s):
+                # another replica may have finished this key while we waited for the lease
+                done = store.by_idempotency_key(key)
+                if done is not None:
+                    s, stats, phases = done, None, {}
+                else:
+                    s, stats, phases = await _encode(req, store, worker, settings, token, key)
         except BaseException as e:
             fut.set_exception(e)
             fut.exception()  # retrieved: no "never retrieved" warning when nobody else waited

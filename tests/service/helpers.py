@@ -92,6 +92,22 @@ class Server:
             self.proc.send_signal(signal.SIGTERM)
 
 
+def wait_ready(url: str, proc: subprocess.Popen, deadline: float, output, every_s: float = 0.2) -> None:
+    """Until ``url``/ready answers 200; RuntimeError with the process's ``output()`` when it exits
+    or ``deadline`` (monotonic) passes."""
+    while True:
+        if proc.poll() is not None:
+            raise RuntimeError(f"server exited with {proc.returncode}:\n{output()}")
+        try:
+            if httpx.get(url + "/ready", timeout=1.0).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"{url}/ready not 200 in time:\n{output()}")
+        time.sleep(every_s)
+
+
 @contextlib.contextmanager
 def uvicorn_server(tmp: Path, env: dict[str, str] | None = None, startup_s: float = 120.0,
                    port: int | None = None) -> Iterator[Server]:
@@ -105,18 +121,7 @@ def uvicorn_server(tmp: Path, env: dict[str, str] | None = None, startup_s: floa
                                 stderr=subprocess.STDOUT)
     server = Server(proc, f"http://127.0.0.1:{port}", log)
     try:
-        deadline = time.monotonic() + startup_s
-        while True:
-            if proc.poll() is not None:
-                raise RuntimeError(f"server exited with {proc.returncode}:\n{server.output()}")
-            try:
-                if httpx.get(server.url + "/ready", timeout=1.0).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"server not ready after {startup_s} s:\n{server.output()}")
-            time.sleep(0.2)
+        wait_ready(server.url, proc, time.monotonic() + startup_s, server.output)
         yield server
     finally:
         server.terminate()
@@ -125,3 +130,40 @@ def uvicorn_server(tmp: Path, env: dict[str, str] | None = None, startup_s: floa
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+class RedisProc:
+    """One redis-server without persistence, so that a restart really loses every session."""
+
+    def __init__(self) -> None:
+        self.port = free_port()
+        self.url = f"redis://127.0.0.1:{self.port}/0"
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        import redis
+
+        self.proc = subprocess.Popen(["redis-server", "--port", str(self.port), "--bind", "127.0.0.1",
+                                      "--save", "", "--appendonly", "no"],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        r = self.client()
+        for _ in range(200):
+            try:
+                r.ping()
+                return
+            except redis.exceptions.ConnectionError:
+                time.sleep(0.02)
+        raise RuntimeError("redis-server did not start")
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+
+    def client(self):
+        import redis
+
+        return redis.Redis.from_url(self.url)
+
+    def session_keys(self) -> set[bytes]:
+        return set(self.client().scan_iter("equigq:s:*"))
