@@ -14,7 +14,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 TRAIN=${TRAIN:-data/v2/train} VAL=${VAL:-data/v2/val} VAL_V1=${VAL_V1:-data/val} RUNS=${RUNS:-runs/v2}
-NPTS=${NPTS:-512}            # EquiGQNet / (c) / light / late fusion crop size: runs/i13 points table
+NPTS=${NPTS:-512}            # EquiGQNet / (c) / light / late fusion crop size: MODEL_CARD.md "Points per crop"
 BUDGET=${BUDGET:-1358550} BUDGET_C=${BUDGET_C:-400000}
 VAL_EVERY=${VAL_EVERY:-100000} PATIENCE=${PATIENCE:-4}
 PY=${PY:-.venv/bin/python} EQ=${EQ:-.venv/bin/equigq}
