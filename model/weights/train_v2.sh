@@ -9,13 +9,15 @@
 # Budget rules (issue 13; MODEL_CARD.md "Evaluator v2"): BUDGET grasp samples (10x the 135,855 of
 # the v1 runs) unless validation loss plateaus first (PATIENCE validations without gain, one every
 # VAL_EVERY grasps); one torch thread per run, two runs side by side on the 2-core machine.
-# Early fusion (c) re-encodes every grasp: its budget is what fits the same ~8 h of one core
-# (BUDGET_C, from its measured training rate), not BUDGET.
+# Two models cannot reach BUDGET inside the ~8 h of one core the issue allows, so they get what
+# fits 8 h at their measured training rates (1 thread, 512 points, this CPU; MODEL_CARD.md):
+# early fusion (c) 16.7 grasps/s -> BUDGET_C, published PointNetGPD 29 grasps/s -> BUDGET_PUB
+# (EquiGQNet 106 grasps/s: 3.6 h for BUDGET; light PointNetGPD ~540, late fusion ~1,800).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 TRAIN=${TRAIN:-data/v2/train} VAL=${VAL:-data/v2/val} VAL_V1=${VAL_V1:-data/val} RUNS=${RUNS:-runs/v2}
 NPTS=${NPTS:-512}            # EquiGQNet / (c) / light / late fusion crop size: MODEL_CARD.md "Points per crop"
-BUDGET=${BUDGET:-1358550} BUDGET_C=${BUDGET_C:-400000}
+BUDGET=${BUDGET:-1358550} BUDGET_C=${BUDGET_C:-460000} BUDGET_PUB=${BUDGET_PUB:-800000}
 VAL_EVERY=${VAL_EVERY:-100000} PATIENCE=${PATIENCE:-4}
 PY=${PY:-.venv/bin/python} EQ=${EQ:-.venv/bin/equigq}
 MODELS=(equigqnet pointnetgpd_published pointnetgpd_light graspgen early_fusion_c)
@@ -43,9 +45,9 @@ train() {  # train MODEL BUDGET [extra args]
 
 want freeze && freeze "$TRAIN" "$RUNS/data/train"
 if want train; then
-  # two lanes, one core each: the two slowest models first, each lane ends with a fast one
-  ( train equigqnet "$BUDGET"; train pointnetgpd_light "$BUDGET"; train graspgen "$BUDGET" ) &
-  ( train pointnetgpd_published "$BUDGET"; train early_fusion_c "$BUDGET_C" ) &
+  # two lanes, one core each (~12 h and ~8 h): EquiGQNet first, so that selection can start on it
+  ( train equigqnet "$BUDGET"; train early_fusion_c "$BUDGET_C"; train pointnetgpd_light "$BUDGET" ) &
+  ( train pointnetgpd_published "$BUDGET_PUB"; train graspgen "$BUDGET" ) &
   wait
 fi
 if want select; then
