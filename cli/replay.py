@@ -307,9 +307,9 @@ def select(
     run: Path = typer.Argument(..., help="training run folder (candidates/step-*.pt, metrics.jsonl)"),
     candidate: list[Path] = typer.Option([], help="repeatable: checkpoints to compare instead of the run's candidates"),
     every: int = typer.Option(1, min=1, help="play every k-th candidate (and always the last)"),
-    n_objects: int = typer.Option(10, min=0, help="isolated: validation objects"),
+    n_objects: int = typer.Option(20, min=0, help="isolated: validation objects"),
     poses: int = typer.Option(2, min=1, help="isolated: poses per object"),
-    scenes: int = typer.Option(4, min=0, help="cluttered: scenes of 5 objects"),
+    scenes: int = typer.Option(8, min=0, help="cluttered: scenes of 5 objects"),
     objects: str = typer.Option("mixed", help="object set (its val split is used; never test)"),
     split: str = typer.Option("val", help="val | train (test is refused)"),
     seed: int = typer.Option(0, help="suite seed"),
@@ -354,5 +354,6 @@ def select(
     res = select_checkpoint(cands, suite, out, play, run=run, copy_to=(run / "selected.pt") if copy else None)
     for r in res["candidates"]:
         auroc = f"{100 * r['val_auroc']:.1f}" if r.get("val_auroc") is not None else "-"
-        typer.echo(f"  {Path(r['checkpoint']).name:<22} cell {100 * r['score']:5.1f} %  val AUROC {auroc}")
+        counts = ", ".join(f"{k} {v['successes']}/{v['attempts']}" for k, v in r["by_setting"].items())
+        typer.echo(f"  {Path(r['checkpoint']).name:<22} cell {100 * r['score']:5.1f} % ({counts})  val AUROC {auroc}")
     typer.echo(f"selected {res['selected']} (cell score {100 * res['selected_score']:.1f} %); {out / 'selection.json'}")

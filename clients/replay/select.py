@@ -29,13 +29,14 @@ log = logging.getLogger("equigq.replay")
 
 @dataclass(frozen=True)
 class SelectionSuite:
-    """The seeded validation suite every candidate plays. Defaults: 10 objects x 2 poses isolated
-    + 4 cluttered scenes of 5 objects from the mixed set's val split (about 2 min per candidate
-    on one core)."""
+    """The seeded validation suite every candidate plays. Defaults: 20 objects x 2 poses isolated
+    + 8 cluttered scenes of 5 objects from the mixed set's val split (about 4 min per candidate
+    on one core). Smaller suites cannot tell checkpoints apart: with 10 x 2 + 4, three early
+    EquiGQNet v2 checkpoints scored 12, 14 and 13 of 20 isolated (MODEL_CARD.md)."""
 
-    n_objects: int = 10
+    n_objects: int = 20
     poses: int = 2
-    scenes: int = 4
+    scenes: int = 8
     objects_per_scene: int = 5
     object_set: str = "mixed"
     split: str = "val"
