@@ -12,7 +12,7 @@ OS_LIBS := libusb-1.0-0 libgl1 libegl1 libx11-6 libudev1 libgomp1 chromium redis
 HOST    ?= 0.0.0.0
 PORT    ?= 8000
 
-.PHONY: run test os-deps venv bench clean fuzz soak
+.PHONY: run test os-deps venv bench clean fuzz soak train-v2
 
 os-deps:
 	@missing=""; for p in $(OS_LIBS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
@@ -68,6 +68,11 @@ soak: $(REL_STAMP)
 
 bench: $(STAMP)
 	$(BIN)/equigq bench model
+
+# evaluator v2 (issue 13): freeze data v2, train the five models, select by the cell, Table III,
+# map, cell suites; ~20 core-hours on this CPU, resumable (rerun it); one step: STEPS="select table"
+train-v2: $(STAMP)
+	model/weights/train_v2.sh $(STEPS)
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -4,7 +4,7 @@
 # the same command after an interruption (trainers continue from last.pt, selection and replay
 # reuse the episode logs they already have).
 #
-#   model/weights/train_v2.sh [STEP...]      STEP: freeze train select table map   (default: all)
+#   model/weights/train_v2.sh [STEP...]      STEP: freeze train select table map cell   (default: all)
 #
 # Budget rules (issue 13; MODEL_CARD.md "Evaluator v2"): BUDGET grasp samples (10x the 135,855 of
 # the v1 runs) unless validation loss plateaus first (PATIENCE validations without gain, one every
@@ -21,7 +21,9 @@ BUDGET=${BUDGET:-1358550} BUDGET_C=${BUDGET_C:-460000} BUDGET_PUB=${BUDGET_PUB:-
 VAL_EVERY=${VAL_EVERY:-100000} PATIENCE=${PATIENCE:-4}
 PY=${PY:-.venv/bin/python} EQ=${EQ:-.venv/bin/equigq}
 MODELS=(equigqnet pointnetgpd_published pointnetgpd_light graspgen early_fusion_c)
-STEPS=("$@"); [ ${#STEPS[@]} -eq 0 ] && STEPS=(freeze train select table map)
+declare -A LABEL=([equigqnet]=equigqnet [pointnetgpd_published]=pointnetgpd_published
+                  [pointnetgpd_light]=pointnetgpd_light [graspgen]=late_fusion [early_fusion_c]=early_fusion_c)
+STEPS=("$@"); [ ${#STEPS[@]} -eq 0 ] && STEPS=(freeze train select table map cell)
 want() { local s; for s in "${STEPS[@]}"; do [ "$s" = "$1" ] && return 0; done; return 1; }
 mkdir -p "$RUNS"
 
@@ -63,4 +65,19 @@ fi
 if want map; then
   nice -n 10 $EQ eval map -w "$RUNS/equigqnet/selected.pt" -w "$RUNS/pointnetgpd_published/selected.pt" \
     -w "$RUNS/pointnetgpd_light/selected.pt" --out "$RUNS/robustness_map.png" | tee "$RUNS/robustness_map.txt"
+fi
+if want cell; then
+  # The issue's cell: paper CEM budget, admissibility on (the defaults), 100 isolated trials + 20
+  # cluttered scenes on the test split of the project's objects, and again on held-out household
+  # meshes; then every model against EquiGQNet on the same scenes (paired cluster bootstrap).
+  SUITE=(--setting both --n-objects 20 --poses 5 --scenes 20 --split test --torch-threads 1 --server-nice 10)
+  for objs in pybullet household; do
+    for m in "${MODELS[@]}"; do
+      $EQ replay run "${SUITE[@]}" --objects "$objs" --evaluator "${LABEL[$m]}" --weights "$RUNS/$m/selected.pt" \
+        --out "$RUNS/cell/$objs/$m" >> "$RUNS/cell-$objs-$m.log" 2>&1
+    done
+    P=(); for m in "${MODELS[@]}"; do [ "$m" = equigqnet ] || P+=("$m=$RUNS/cell/$objs/$m"); done
+    $EQ replay paired "equigqnet=$RUNS/cell/$objs/equigqnet" "${P[@]}" --json "$RUNS/cell/$objs/paired.json" \
+      | tee "$RUNS/cell/$objs/paired.md"
+  done
 fi
