@@ -160,19 +160,26 @@ def report(out: Path = typer.Argument(Path("runs/replay"), help="folder of logs 
     _report(out)
 
 
+def _labelled_logs(item: str) -> tuple[str, list]:
+    """``LABEL=FOLDER`` -> (label, the logs below the folder)."""
+    from clients.replay.report import load_logs
+
+    if "=" not in item:
+        raise typer.BadParameter(f"expected LABEL=FOLDER, got {item!r}", param_hint="RUNS")
+    label, folder = item.split("=", 1)
+    if not Path(folder).is_dir():
+        raise typer.BadParameter(f"{folder} is not a folder", param_hint="RUNS")
+    return label, load_logs([Path(folder)])
+
+
 @app.command("compare")
 def compare(runs: list[str] = typer.Argument(..., help="LABEL=FOLDER pairs, one per run (e.g. one planner change each)")) -> None:
     """One table line per run folder: isolated and cluttered GSR, DR, outcome breakdown, planning time."""
-    from clients.replay.report import compare_markdown, load_logs, summarise
+    from clients.replay.report import compare_markdown, summarise
 
     labelled = []
     for item in runs:
-        if "=" not in item:
-            raise typer.BadParameter(f"expected LABEL=FOLDER, got {item!r}", param_hint="RUNS")
-        label, folder = item.split("=", 1)
-        if not Path(folder).is_dir():
-            raise typer.BadParameter(f"{folder} is not a folder", param_hint="RUNS")
-        logs = load_logs([Path(folder)])
+        label, logs = _labelled_logs(item)
         by_setting: dict[str, list] = {}
         for lg in logs:
             by_setting.setdefault(lg["kind"], []).append(lg)
@@ -188,19 +195,11 @@ def paired(ref: str = typer.Argument(..., help="LABEL=FOLDER of the reference ev
     with the paired cluster-bootstrap SE, and whether the reference is within one SE of it."""
     import json
 
-    from clients.replay.report import load_logs, paired_markdown, paired_rows
+    from clients.replay.report import paired_markdown, paired_rows
 
-    def parse(item: str):
-        if "=" not in item:
-            raise typer.BadParameter(f"expected LABEL=FOLDER, got {item!r}")
-        label, folder = item.split("=", 1)
-        if not Path(folder).is_dir():
-            raise typer.BadParameter(f"{folder} is not a folder")
-        return label, load_logs([Path(folder)])
-
-    ref_label, ref_logs = parse(ref)
+    ref_label, ref_logs = _labelled_logs(ref)
     # rows are "reference minus other": the issue asks whether the reference is below another
-    labelled = [(lab, paired_rows(logs, ref_logs)) for lab, logs in map(parse, others)]
+    labelled = [(lab, paired_rows(logs, ref_logs)) for lab, logs in map(_labelled_logs, others)]
     typer.echo(paired_markdown([(f"{ref_label} − {lab}", rows) for lab, rows in labelled]))
     if json_out is not None:
         json_out.write_text(json.dumps({lab: rows for lab, rows in labelled}, indent=1) + "\n")
