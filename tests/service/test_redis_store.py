@@ -98,15 +98,16 @@ def test_delete_on_a_is_seen_by_b(replicas):
 
 
 def test_ttl_expiry_refreshed_by_either_replica(rds, tiny_weights):
-    s = small_settings(tiny_weights, session_store=rds.url, session_ttl_s=1.0)
+    # a 2 s TTL leaves 1 s of slack at each step for a loaded CI machine
+    s = small_settings(tiny_weights, session_store=rds.url, session_ttl_s=2.0)
     with TestClient(create_app(s)) as a, TestClient(create_app(s)) as b:
         sid = _encode(a)
-        time.sleep(0.6)
+        time.sleep(1.0)
         assert b.get(f"/sessions/{sid}").status_code == 200  # refreshes the shared TTL
-        time.sleep(0.6)  # 1.2 s after the encode, 0.6 s after b's touch
+        time.sleep(1.2)  # 2.2 s after the encode, 1.2 s after b's touch
         r = a.get(f"/sessions/{sid}")
-        assert r.status_code == 200 and 0.3 < r.json()["expires_in_s"] <= 1.0
-        time.sleep(1.2)
+        assert r.status_code == 200 and 1.0 < r.json()["expires_in_s"] <= 2.0, r.json()["expires_in_s"]  # a GET refreshes it
+        time.sleep(2.2)
         for c in (a, b):  # a has it cached: the cache must not outlive the Redis key
             r = c.get(f"/sessions/{sid}")
             assert r.status_code == 404 and r.json()["code"] == "session_not_found"

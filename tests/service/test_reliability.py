@@ -213,6 +213,13 @@ def _raw_plan(url: str, session_id: str) -> socket.socket:
     return s
 
 
+def _await_depth(c: GraspClient, depth: int, limit_s: float = 30.0) -> None:
+    t_end = time.perf_counter() + limit_s
+    while _metric(c.metrics(), "equigq_queue_depth") < depth:
+        assert time.perf_counter() < t_end, f"the worker never held {depth} jobs"
+        time.sleep(0.02)
+
+
 def test_jobs_of_clients_that_left_are_skipped_or_stopped(server):
     with GraspClient(server.url) as c:
         sess = c.encode(blob(np.random.default_rng(0)), centers=[[0, 0, 0]])
@@ -220,10 +227,12 @@ def test_jobs_of_clients_that_left_are_skipped_or_stopped(server):
         t = time.perf_counter()
         c.plan(sess, cem={**LONG_CEM, "iterations": 10}, admissibility=NO_SCENE_TESTS, top_k=1)
         per_iter = (time.perf_counter() - t) / 10
+        # wait on the worker's own queue gauge, not on fixed sleeps: a loaded CI machine may take
+        # longer than any sleep to parse a request and hand its job to the worker
         running = _raw_plan(server.url, sess.session_id)
-        time.sleep(0.3)
+        _await_depth(c, 1)
         queued = _raw_plan(server.url, sess.session_id)
-        time.sleep(0.2)
+        _await_depth(c, 2)
         queued.close()  # left while waiting: never started
         running.close()  # left while running: stopped at its next iteration
         t0 = time.perf_counter()
