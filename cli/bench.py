@@ -6,6 +6,8 @@ from typing import Optional
 
 import typer
 
+from bench.plan import DEFAULT_CONFIGS, DEFAULT_SLOW
+
 app = typer.Typer(no_args_is_help=True)
 
 
@@ -36,16 +38,66 @@ def model(
     main(sizes=_ints(sizes), precisions=precs, repeats=repeats, reencode_max_poses=reencode_max_poses, out=out)
 
 
+def _pairs(items: list[str], hint: str, what: str) -> dict[str, str]:
+    """``NAME=VALUE`` options (repeatable) -> dict; a malformed or repeated one names the option."""
+    out: dict[str, str] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip() or not value.strip():
+            raise typer.BadParameter(f"expected {what}, got {item!r}", param_hint=hint)
+        if name.strip() in out:
+            raise typer.BadParameter(f"{name.strip()!r} given twice", param_hint=hint)
+        out[name.strip()] = value.strip()
+    return out
+
+
 @app.command("plan")
 def plan(
+    configs: str = typer.Option(",".join(DEFAULT_CONFIGS), help="comma-separated models; equigqnet is the reference of every ratio"),
     n_q: str = typer.Option("1,2,5,10", help="numbers of crops N_q"),
     n_g: str = typer.Option("64,128,256,512,1024,2048", help="grasps per crop N_g"),
+    precision: str = typer.Option("fp32", help="fp32 or bf16, the same for every model"),
+    threads: Optional[int] = typer.Option(None, min=1, help="torch intra-op threads (default: torch's)"),
+    repeats: int = typer.Option(1, min=1, help="timed runs per point (p50/p95 over them)"),
+    weights: list[str] = typer.Option([], help="NAME=PATH: bench this checkpoint for model NAME (repeatable); "
+                                               "others: shipped weights, else a seeded random init"),
+    cell: list[str] = typer.Option([], help="LABEL=REPLAY_DIR: per-attempt planning time of the replay "
+                                            "episode logs below REPLAY_DIR, next to the bench (repeatable)"),
+    iterations: int = typer.Option(10, min=0, help="CEM iterations (paper 10)"),
+    samples: int = typer.Option(128, min=1, help="CEM samples per iteration (paper 128)"),
+    seeds_per_crop: int = typer.Option(256, min=1, help="CEM seeds per crop (paper 256)"),
+    slow: str = typer.Option(",".join(DEFAULT_SLOW), help="comma-separated models timed on a reduced budget and extrapolated per evaluation"),
+    slow_budget: str = typer.Option("16,1,16,32", help="reduced budget: seeds,iterations,samples,max N_g"),
     out: str = typer.Option("bench/out/plan_latency", help="output prefix for .md/.json/.png"),
 ) -> None:
-    """Planning latency vs N_q and N_g: EquiGQNet vs early fusion (c) vs late fusion."""
+    """Planning latency vs N_q and N_g of every evaluator the service serves (EquiGQNet, early
+    fusion (c), PointNetGPD published and light, late fusion), with EquiGQNet's speed-up over each."""
     from bench.plan import main
 
-    main(n_q=_ints(n_q), n_g=_ints(n_g), out=out)
+    if precision not in ("fp32", "bf16"):
+        raise typer.BadParameter(f"expected fp32 or bf16, got {precision!r}", param_hint="--precision")
+    budget = _ints(slow_budget)
+    if len(budget) != 4 or min(budget) < 0 or budget[0] < 1 or budget[2] < 1 or budget[3] < 1:
+        raise typer.BadParameter(f"expected seeds,iterations,samples,max_ng (iterations may be 0), got {slow_budget!r}",
+                                 param_hint="--slow-budget")
+    kw = dict(configs=tuple(c.strip() for c in configs.split(",") if c.strip()), n_q=_ints(n_q), n_g=_ints(n_g),
+              precision=precision, threads=threads, repeats=repeats, iterations=iterations, samples=samples,
+              seeds_per_crop=seeds_per_crop, slow=tuple(c.strip() for c in slow.split(",") if c.strip()),
+              slow_seeds=budget[0], slow_iterations=budget[1], slow_samples=budget[2], slow_ng=budget[3],
+              weights=_pairs(weights, "--weights", "NAME=PATH"), cells=_pairs(cell, "--cell", "LABEL=REPLAY_DIR"),
+              out=out)
+    try:
+        main(**kw)
+    except ValueError as e:
+        # main's errors start with the argument's name ("weights: ..."): report it as the option
+        hint = _PLAN_ARGS.get(str(e).split(":", 1)[0])
+        if hint is None:  # not about an argument: a real failure, keep its traceback
+            raise
+        raise typer.BadParameter(str(e), param_hint=hint) from None
+
+
+_PLAN_ARGS = {"precision": "--precision", "configs": "--configs", "config": "--configs", "weights": "--weights",
+              "cells": "--cell", "n_q": "--n-q", "n_g": "--n-g", "repeats": "--repeats", "threads": "--threads"}
 
 
 @app.command("admissibility")
