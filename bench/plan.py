@@ -181,7 +181,8 @@ def _check_weights(weights: Mapping[str, Any] | None, configs: Sequence[str]) ->
         try:
             name = get_config(key).name
         except ValueError:
-            raise ValueError(f"weights: unknown model {key!r} (give NAME=PATH with NAME one of {list(configs)})") from None
+            raise ValueError(f"weights: unknown model {key!r} (give NAME=PATH with NAME one of "
+                             f"{list(configs)})") from None
         if name not in configs:
             raise ValueError(f"weights: model {key!r} is not among the benched configs {list(configs)}")
         if name in out:

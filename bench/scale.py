@@ -255,7 +255,8 @@ def main(*, replicas: tuple[int, ...] = (1, 2), robots: int = 8, duration_s: flo
     import torch
 
     say = (lambda *a: None) if quiet else print
-    env = {"EQUIGQ_TORCH_THREADS": "1", "EQUIGQ_LOG_LEVEL": "warning"}
+    # fp32 as reported ("dtype"): under auto each replica would time bf16 itself and might choose otherwise
+    env = {"EQUIGQ_TORCH_THREADS": "1", "EQUIGQ_LOG_LEVEL": "warning", "EQUIGQ_PRECISION": "fp32"}
     if weights:
         env["EQUIGQ_WEIGHTS"] = str(weights)
     machine = {"machine": platform.machine(), "cpu_count": os.cpu_count(), "python": platform.python_version(),

@@ -119,7 +119,10 @@ def main(*, poses: int = 1536, points: int = 20_000, repeats: int = 5, warmup: i
     R, t = T[:, :3, :3].astype(np.float32), T[:, :3, 3].astype(np.float32)
 
     port = port or _free_port()
-    env = {"EQUIGQ_MODEL_NAME": config, "EQUIGQ_SEED": str(seed), "EQUIGQ_LOG_LEVEL": "warning"}
+    # fp32 like the in-process evaluator it is compared with (and the "dtype" reported), not
+    # EQUIGQ_PRECISION=auto's pick of the moment
+    env = {"EQUIGQ_MODEL_NAME": config, "EQUIGQ_SEED": str(seed), "EQUIGQ_LOG_LEVEL": "warning",
+           "EQUIGQ_PRECISION": "fp32"}
     if weights:
         env["EQUIGQ_WEIGHTS"] = str(weights)
     if torch_threads:

@@ -53,7 +53,8 @@ def _pairs(items: list[str], hint: str, what: str) -> dict[str, str]:
 
 @app.command("plan")
 def plan(
-    configs: str = typer.Option(",".join(DEFAULT_CONFIGS), help="comma-separated models; equigqnet is the reference of every ratio"),
+    configs: str = typer.Option(",".join(DEFAULT_CONFIGS),
+                                help="comma-separated models; equigqnet is the reference of every ratio"),
     n_q: str = typer.Option("1,2,5,10", help="numbers of crops N_q"),
     n_g: str = typer.Option("64,128,256,512,1024,2048", help="grasps per crop N_g"),
     precision: str = typer.Option("fp32", help="fp32 or bf16, the same for every model"),
@@ -66,7 +67,8 @@ def plan(
     iterations: int = typer.Option(10, min=0, help="CEM iterations (paper 10)"),
     samples: int = typer.Option(128, min=1, help="CEM samples per iteration (paper 128)"),
     seeds_per_crop: int = typer.Option(256, min=1, help="CEM seeds per crop (paper 256)"),
-    slow: str = typer.Option(",".join(DEFAULT_SLOW), help="comma-separated models timed on a reduced budget and extrapolated per evaluation"),
+    slow: str = typer.Option(",".join(DEFAULT_SLOW),
+                             help="comma-separated models timed on a reduced budget and extrapolated per evaluation"),
     slow_budget: str = typer.Option("16,1,16,32", help="reduced budget: seeds,iterations,samples,max N_g"),
     out: str = typer.Option("bench/out/plan_latency", help="output prefix for .md/.json/.png"),
 ) -> None:

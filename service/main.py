@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+from types import SimpleNamespace
 from typing import Any, AsyncIterator
 
 from fastapi import FastAPI
@@ -19,6 +20,7 @@ from service.errors import EquiGQError, install_handlers
 from service.jobs import warmup
 from service.memory import Trimmer
 from service.metrics import Metrics, MetricsMiddleware, RequestIdMiddleware
+from service.precision import choose_precision
 from service.routers import api_router
 from service.server import CancelledAs503Middleware
 from service.viewer import ViewTokens
@@ -93,24 +95,30 @@ _BINARY_RESPONSE = ("sent for Accept: application/msgpack: the same fields, arra
                     "{dtype, shape, data}")
 
 
-def _load(settings: Settings):
-    """Runs on the inference thread (torch stays there, parameter count included)."""
+def _load(settings: Settings, precision: SimpleNamespace):
+    """Runs on the inference thread (torch stays there, parameter count included), and so does the
+    precision probe: its timings are those of the thread and thread count that will serve."""
     from model import GraspEvaluator
 
     ev = GraspEvaluator.load(settings.weights, config=None if settings.weights else settings.model_name,
                              seed=settings.seed, random_init=settings.random_init)
     log.info("loaded %s (weights %s, %d parameters, device %s)", ev.name, ev.weights_id, ev.n_parameters, ev.device)
+    ev, decision = choose_precision(settings.precision, ev)
+    precision.decision = decision
+    log.info("%s", decision.summary())
     return ev
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     """A ready-to-serve app; ``settings`` default to the environment (``get_settings()``)."""
     settings = settings or get_settings()
+    # filled on the worker thread by the loader, read by /ready and /info
+    precision = SimpleNamespace(decision=None)
     metrics = Metrics()
     trimmer = Trimmer(int(settings.trim_slack_mb * 2**20))
     store = make_store(settings, on_free=trimmer.freed)
     worker = InferenceWorker(
-        lambda: _load(settings), queue_size=settings.queue_size, max_batch_poses=settings.max_batch_poses,
+        lambda: _load(settings, precision), queue_size=settings.queue_size, max_batch_poses=settings.max_batch_poses,
         batch_window_ms=settings.batch_window_ms, queue_timeout_s=settings.queue_timeout_s,
         retry_after_s=settings.retry_after_s, warmup=warmup if settings.warmup else None,
         torch_threads=settings.torch_threads, observer=metrics, job_budget_s=settings.job_time_budget_s,
@@ -149,6 +157,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                   lifespan=lifespan)
     app.state.settings, app.state.store, app.state.worker, app.state.metrics = settings, store, worker, metrics
     app.state.trimmer = trimmer
+    app.state.precision = precision
     app.state.view_tokens = ViewTokens(settings.view_token_ttl_s)
     install_handlers(app)
     app.include_router(api_router)

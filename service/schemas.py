@@ -18,7 +18,7 @@ from model.pose import as_points, check_translations, poses_to_rt, quat_to_matri
 __all__ = [
     "EncodeRequest", "EncodeResponse", "CropPublic", "SessionPublic", "ScoreRequest", "ScoreResponse",
     "CEMParamsPublic", "AdmissibilityPublic", "PlanRequest", "PlanResponse", "GraspPublic", "InfoResponse", "HealthResponse",
-    "ReadyResponse", "ErrorResponse", "Timings", "ViewTokenResponse",
+    "ReadyResponse", "PrecisionInfo", "ErrorResponse", "Timings", "ViewTokenResponse",
 ]
 
 
@@ -602,10 +602,34 @@ class HealthResponse(_Schema):
     status: Literal["ok"] = "ok"
 
 
+class PrecisionInfo(_Schema):
+    """How the worker's scoring precision was chosen at start-up (``EQUIGQ_PRECISION``; service/precision.py)."""
+
+    setting: Literal["auto", "fp32", "bf16"]
+    precision: Literal["fp32", "bf16"] = Field(..., description="what /score and /plan run in (encoding is always fp32)")
+    reason: str
+    native_bf16: bool | None = Field(None, description="the CPU does bf16 in hardware; null: not probed (forced)")
+    probe: str = Field(..., description="how native bf16 support was found out")
+    fp32_ms: float | None = Field(None, description="auto: median time of the probe batch in fp32 on the worker")
+    bf16_ms: float | None = None
+    speedup: float | None = Field(None, description="fp32_ms / bf16_ms")
+    probe_poses: int | None = None
+    agreement_checked: bool = Field(..., description="max |fp32 - bf16| below was measured on the fixed seeded "
+                                                     "probe batch (auto and bf16)")
+    max_abs_dq: float | None = None
+    max_abs_dc: float | None = None
+    max_abs_dscore: float | None = None
+    validation_checked: bool = Field(False, description="validation metrics and cell GSR compared at this precision: "
+                                                        "never at start-up (done offline)")
+    min_speedup: float
+    max_abs_delta: float
+
+
 class ReadyResponse(_Schema):
     ready: bool
     detail: str
     random_init: bool | None = None
+    precision: PrecisionInfo | None = Field(None, description="when ready: the scoring precision and why")
     code: str | None = Field(None, description="why not ready: not_ready (loading, draining) or store_unavailable "
                                                "(the shared session store does not answer)")
     store: str | None = Field(None, description="where sessions live: 'memory' (this process) or the Redis URL, "
@@ -625,6 +649,7 @@ class InfoResponse(_Schema):
     limits: dict[str, Any]
     transports: dict[str, str]
     auth: bool
+    precision: PrecisionInfo | None = None
 
 
 class ErrorResponse(_Schema):

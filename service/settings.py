@@ -30,6 +30,9 @@ class Settings(BaseSettings):
                               "the planner-only baseline (its scores are noise)")
     torch_threads: int | None = Field(None, ge=1, le=256, description="intra-op threads of the inference worker; None = torch default")
     warmup: bool = Field(True, description="run one encode + score before reporting ready (first-call latency)")
+    precision: Literal["auto", "fp32", "bf16"] = Field(
+        "auto", description="scoring precision: fp32 / bf16 as given; auto = bf16 only on a CPU with native bf16 "
+        "where a start-up probe finds it >= 1.2x faster and its scores within 0.05 of fp32's (service/precision.py)")
 
     # --- sessions ----------------------------------------------------------------------------
     session_ttl_s: float = Field(600.0, gt=0, description="idle time after which a session expires")
@@ -122,6 +125,11 @@ class Settings(BaseSettings):
         if importlib.util.find_spec("redis") is None:
             raise ValueError("session_store: a Redis store needs the 'redis' package: pip install '.[scale]'")
         return v
+
+    @field_validator("precision", mode="before")
+    @classmethod
+    def _precision_case(cls, v: Any) -> Any:
+        return v.strip().lower() if isinstance(v, str) else v  # EQUIGQ_PRECISION=BF16 means bf16
 
     @field_validator("weights")
     @classmethod

@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 from importlib import metadata
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 
 from clients import wire
@@ -13,7 +13,7 @@ from planners import hand
 from service.deps import ApiKey, EvaluatorDep, MetricsDep, SettingsDep, StoreDep, WorkerDep
 from service.errors import StoreUnavailable
 from service.routers._responses import errors
-from service.schemas import HealthResponse, InfoResponse, ReadyResponse
+from service.schemas import HealthResponse, InfoResponse, PrecisionInfo, ReadyResponse
 
 router = APIRouter(tags=["operations"])
 
@@ -43,6 +43,11 @@ GRIPPER = {
 RANDOM_INIT_WARNING = "random-init model: scores are meaningless until trained weights are served"
 
 
+def _precision(request: Request) -> PrecisionInfo | None:
+    decision = request.app.state.precision.decision
+    return None if decision is None else PrecisionInfo(**decision.public())
+
+
 def _version() -> str:
     try:
         return metadata.version("equigq")
@@ -57,7 +62,7 @@ async def health() -> HealthResponse:
 
 
 @router.get("/ready", operation_id="ready", response_model=ReadyResponse, responses={503: {"model": ReadyResponse}})
-async def ready(worker: WorkerDep, store: StoreDep) -> JSONResponse:
+async def ready(request: Request, worker: WorkerDep, store: StoreDep) -> JSONResponse:
     """Readiness: weights loaded and warmed up, not draining, and the session store answers; 503 otherwise."""
     ping = getattr(store, "ping", None)  # only a store in another process has something to probe
     where = store.where()
@@ -77,11 +82,11 @@ async def ready(worker: WorkerDep, store: StoreDep) -> JSONResponse:
     if ev.is_random_init:
         detail += f" -- {RANDOM_INIT_WARNING}"
     return JSONResponse(ReadyResponse(ready=True, detail=detail, random_init=ev.is_random_init,
-                                      store=where).model_dump())
+                                      store=where, precision=_precision(request)).model_dump())
 
 
 @router.get("/info", operation_id="info", response_model=InfoResponse, dependencies=[ApiKey], responses=errors(401, 503))
-async def info(ev: EvaluatorDep, settings: SettingsDep) -> InfoResponse:
+async def info(request: Request, ev: EvaluatorDep, settings: SettingsDep) -> InfoResponse:
     """Model name, version, weights, configuration, gripper, limits and transports."""
     return InfoResponse(
         name=ev.name, version=_version(), weights_id=ev.weights_id, random_init=ev.is_random_init,
@@ -95,6 +100,7 @@ async def info(ev: EvaluatorDep, settings: SettingsDep) -> InfoResponse:
         },
         transports={"json": wire.JSON, "binary": wire.MSGPACK},
         auth=settings.auth_enabled,
+        precision=_precision(request),
     )
 
 

@@ -39,7 +39,8 @@ def cell_log(episode: int, times: list[tuple[float, float]], n_crops: int, evalu
     from clients.replay.episode import FORMAT
 
     atts = [{"index": k, "outcome": "success",
-             "encode": {"response": {"crops": [{"index": i} for i in range(n_crops)], "timings": {"total_ms": 1e3 * e * 0.9}}},
+             "encode": {"response": {"crops": [{"index": i} for i in range(n_crops)],
+                                     "timings": {"total_ms": 1e3 * e * 0.9}}},
              "plan": {"response": {"timings": {"total_ms": 1e3 * p * 0.9}}},
              "time": {"encode_s": e, "plan_s": p, "sim_s": 1.0}} for k, (e, p) in enumerate(times)]
     return {"format": FORMAT, "episode": f"cluttered-{episode}", "cluster": f"cluttered-{episode}", "kind": "cluttered",

@@ -18,8 +18,11 @@ def tiny_weights(tmp_path_factory) -> Path:
 
 
 def small_settings(weights: Path | None, **kw) -> Settings:
-    """Test limits small enough to hit, and the shrunk checkpoint (None: the default model)."""
-    base = dict(weights=weights, warmup=False, max_body_mb=4.0, max_points=20_000, max_crops=4, session_ttl_s=600)
+    """Test limits small enough to hit, and the shrunk checkpoint (None: the default model). fp32:
+    ``auto`` decides by timing on this CPU, and tests that compare scores need one precision
+    (test_precision.py tests ``auto``)."""
+    base = dict(weights=weights, warmup=False, max_body_mb=4.0, max_points=20_000, max_crops=4, session_ttl_s=600,
+                precision="fp32")
     return Settings(**{**base, **kw})
 
 

@@ -114,7 +114,8 @@ def uvicorn_server(tmp: Path, env: dict[str, str] | None = None, startup_s: floa
     port = port or free_port()
     log = tmp / f"server-{port}.log"
     full_env = {k: v for k, v in os.environ.items() if not k.startswith("EQUIGQ_")}
-    full_env.update({"EQUIGQ_LOG_LEVEL": "info", **(env or {})})
+    # fp32 unless a test asks: EQUIGQ_PRECISION=auto decides by timing, so scores would depend on the load
+    full_env.update({"EQUIGQ_LOG_LEVEL": "info", "EQUIGQ_PRECISION": "fp32", **(env or {})})
     with open(log, "wb") as fh:
         proc = subprocess.Popen([sys.executable, "-c", "from cli import app; app()", "serve", "--host", "127.0.0.1",
                                  "--port", str(port), "--no-access-log"], cwd=ROOT, env=full_env, stdout=fh,

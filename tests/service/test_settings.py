@@ -21,6 +21,7 @@ def test_env_parsing(monkeypatch):
 @pytest.mark.parametrize("env, value", [
     ("EQUIGQ_SESSION_TTL_S", "0"), ("EQUIGQ_QUEUE_SIZE", "0"), ("EQUIGQ_MAX_POSES", "9999"),
     ("EQUIGQ_API_KEYS", "short"), ("EQUIGQ_WEIGHTS", "/no/such/file.pt"), ("EQUIGQ_LOG_LEVEL", "loud"),
+    ("EQUIGQ_PRECISION", "fp16"),
 ])
 def test_bad_values_fail_fast(monkeypatch, env, value):
     monkeypatch.setenv(env, value)
