@@ -13,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["native_bf16", "with_precision", "probe_batch", "time_precisions", "bf16_agreement"]
+__all__ = ["native_bf16", "with_precision", "probe_batch", "time_precisions", "bf16_agreement", "recorded_check",
+           "CHECKS"]
 
 #: poses of the probe batch: one CEM iteration's samples for shared-encoding models. Re-encoding
 #: models run a full network pass per pose (up to 12 ms each on a CPU): a quarter of that keeps
@@ -23,6 +24,9 @@ SHARED_POSES = 128
 REENCODE_POSES = 32
 #: where the kernel lists the CPU's features
 CPUINFO = Path("/proc/cpuinfo")
+#: per weights id, the offline comparison of bf16 against fp32 on validation and in the cell:
+#: {weights_id: {"bf16": "ok" | "worse", "val": {...}, "cell": {...}, "command": ..., "date": ...}}
+CHECKS = Path(__file__).resolve().parent / "weights" / "precision_checks.json"
 
 
 def _cpuinfo_flags() -> set[str]:
@@ -132,3 +136,20 @@ def bf16_agreement(ev, *, batch=None, seed: int = 0) -> dict:
     return {"max_abs_dq": float(np.max(np.abs(a.quality - b.quality))),
             "max_abs_dc": float(np.max(np.abs(a.collision - b.collision))),
             "max_abs_dscore": float(np.max(np.abs(a.score - b.score))), "poses": len(R), "seed": seed}
+
+
+def recorded_check(weights_id: str, path: Path | None = None) -> dict | None:
+    """The recorded bf16-vs-fp32 comparison (validation metrics and cell GSR) of these weights, or
+    None when there is none. The probe batch above only screens for a checkpoint that bf16 breaks
+    outright; whether bf16 keeps the grasps that succeed is only known from such a record."""
+    import json
+
+    path = CHECKS if path is None else Path(path)
+    try:
+        table = json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: not a readable JSON table of precision checks ({e})") from e
+    entry = table.get(str(weights_id)) if isinstance(table, dict) else None
+    return entry if isinstance(entry, dict) else None

@@ -8,11 +8,13 @@
    calls after a warm-up of each, ``model.precision.time_precisions``) -- a small model need not
    gain anything;
 3. the bf16 scores of the probe batch stay within :data:`MAX_ABS_DELTA` of fp32's (quality and
-   collision): a screen against a checkpoint that bf16 breaks outright.
+   collision): a screen against a checkpoint that bf16 breaks outright;
+4. the weights have a recorded offline comparison (``model/weights/precision_checks.json``,
+   ``model.precision.recorded_check``) saying their validation metrics and cell GSR in bf16 are
+   unchanged within noise (``"bf16": "ok"``). Without one, ``auto`` serves fp32 and says so: a
+   start-up probe cannot tell whether bf16 keeps the grasps that succeed.
 
 On an accelerator ``auto`` serves fp32 (the probe describes the CPU); ``bf16`` forces it there.
-The validation metrics and the cell's GSR in bf16 are NOT checked here; the decision says so
-(``validation_checked: false``) until the maintainers have compared them offline.
 """
 from __future__ import annotations
 
@@ -46,7 +48,7 @@ class PrecisionDecision:
     max_abs_dq: float | None = None
     max_abs_dc: float | None = None
     max_abs_dscore: float | None = None
-    #: validation metrics and cell GSR compared at this precision: never done at start-up
+    #: a recorded offline comparison of validation metrics and cell GSR exists for these weights
     validation_checked: bool = False
     min_speedup: float = MIN_SPEEDUP
     max_abs_delta: float = MAX_ABS_DELTA
@@ -63,7 +65,8 @@ class PrecisionDecision:
                          f"max |dc| {self.max_abs_dc:.4f}")
         else:
             parts.append("fp32 vs bf16 agreement not measured")
-        parts.append("validation metrics / cell GSR in bf16 not checked")
+        if not self.validation_checked:
+            parts.append("validation metrics / cell GSR in bf16 not checked")
         return "; ".join(parts)
 
 
@@ -104,6 +107,12 @@ def choose_precision(setting: str, ev: Any) -> tuple[Any, PrecisionDecision]:
     native, how = mp.native_bf16()
     if not native:
         return fp, PrecisionDecision("auto", "fp32", "no native bf16 on this CPU", False, how)
+    record = mp.recorded_check(ev.weights_id)
+    if record is None or record.get("bf16") != "ok":
+        why = ("no recorded bf16 check (validation + cell) for weights " + str(ev.weights_id) if record is None
+               else f"the recorded bf16 check of weights {ev.weights_id} says {record.get('bf16')!r}")
+        return fp, PrecisionDecision("auto", "fp32", f"{why} in {mp.CHECKS.name}; set EQUIGQ_PRECISION=bf16 to "
+                                     "force it", True, how, validation_checked=record is not None)
     batch = mp.probe_batch(bf)
     tm = mp.time_precisions(bf, repeats=REPEATS, batch=batch)
     ag = mp.bf16_agreement(bf, batch=batch)
@@ -112,4 +121,4 @@ def choose_precision(setting: str, ev: Any) -> tuple[Any, PrecisionDecision]:
     return (bf if precision == "bf16" else fp), PrecisionDecision(
         "auto", precision, reason, True, how, fp32_ms=tm["fp32_ms"], bf16_ms=tm["bf16_ms"], speedup=speedup,
         probe_poses=tm["poses"], agreement_checked=True, max_abs_dq=ag["max_abs_dq"], max_abs_dc=ag["max_abs_dc"],
-        max_abs_dscore=ag["max_abs_dscore"])
+        max_abs_dscore=ag["max_abs_dscore"], validation_checked=True)

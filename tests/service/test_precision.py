@@ -3,6 +3,8 @@ support, a measured speed-up and scores that stay put, the decision is logged an
 and /info, and a real bf16 server scores like the fp32 one."""
 from __future__ import annotations
 
+import json
+
 import subprocess
 import sys
 
@@ -86,12 +88,16 @@ def test_auto_falls_back_to_fp32_without_native_bf16(tiny_weights, monkeypatch):
     assert p["fp32_ms"] is None and p["bf16_ms"] is None and p["agreement_checked"] is False
 
 
-def test_auto_decides_on_what_it_measured(tiny_weights, monkeypatch):
+def test_auto_decides_on_what_it_measured(tiny_weights, monkeypatch, tmp_path):
     """Native bf16 reported present: the probe runs on the real (shrunk) model and the choice
     follows from the numbers it reports, whichever way they fall on this machine today."""
     monkeypatch.setattr(mp, "native_bf16", lambda: (True, "test: avx512_bf16"))
     ev = GraspEvaluator.load(tiny_weights)
+    checks = tmp_path / "precision_checks.json"
+    checks.write_text(json.dumps({ev.weights_id: {"bf16": "ok", "command": "test"}}))
+    monkeypatch.setattr(mp, "CHECKS", checks)
     served, d = choose_precision("auto", ev)
+    assert d.validation_checked
     assert d.native_bf16 is True and d.fp32_ms > 0 and d.bf16_ms > 0 and d.probe_poses == mp.SHARED_POSES
     assert d.speedup == pytest.approx(d.fp32_ms / d.bf16_ms)
     assert d.agreement_checked and d.max_abs_dq >= 0 and d.max_abs_dc >= 0
@@ -168,3 +174,21 @@ def test_bf16_server_scores_like_the_fp32_server(tmp_path):
     assert not np.array_equal(s32.quality, s16.quality)  # really two precisions
     # the ranking the planner acts on survives: bf16's best pose is among fp32's top 5
     assert int(np.argmax(s16.score)) in np.argsort(-s32.score)[:5]
+
+
+def test_auto_serves_fp32_without_a_recorded_validation_and_cell_check(tiny_weights, monkeypatch, tmp_path):
+    """Native bf16 and a fast probe are not enough: whether bf16 keeps the grasps that succeed is
+    only known from the recorded offline comparison of those weights."""
+    monkeypatch.setattr(mp, "native_bf16", lambda: (True, "test: avx512_bf16"))
+    ev = GraspEvaluator.load(tiny_weights)
+    checks = tmp_path / "precision_checks.json"
+    monkeypatch.setattr(mp, "CHECKS", checks)  # no file at all
+    served, d = choose_precision("auto", ev)
+    assert served.precision == d.precision == "fp32" and not d.validation_checked
+    assert ev.weights_id in d.reason and "precision_checks.json" in d.reason and d.fp32_ms is None
+    checks.write_text(json.dumps({ev.weights_id: {"bf16": "worse", "cell": {"fp32": 0.8, "bf16": 0.7}}}))
+    served, d = choose_precision("auto", ev)
+    assert d.precision == "fp32" and d.validation_checked and "'worse'" in d.reason
+    checks.write_text("{not json")
+    with pytest.raises(ValueError, match="precision_checks.json"):
+        choose_precision("auto", ev)
