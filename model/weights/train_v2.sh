@@ -45,17 +45,21 @@ train() {  # train MODEL BUDGET [extra args]
     --threads 1 --seed 0 --no-progress --out "$RUNS/$m" "$@" >> "$RUNS/$m.log" 2>&1
 }
 
+select_one() {  # select MODEL: the cell picks among its candidates (logs reused, so cheap to rerun)
+  nice -n 10 $EQ replay select "$RUNS/$1" --out "$RUNS/$1/selection" | tee "$RUNS/$1.select.txt"
+}
+
 want freeze && freeze "$TRAIN" "$RUNS/data/train"
 if want train; then
-  # two lanes, one core each (~12 h and ~8 h): EquiGQNet first, so that selection can start on it
-  ( train equigqnet "$BUDGET"; train early_fusion_c "$BUDGET_C"; train pointnetgpd_light "$BUDGET" ) &
+  # two lanes, one core each (~12 h and ~8 h): EquiGQNet first, and its selection right after it
+  # in the same lane, so that the product's model is known before the ablations finish
+  ( train equigqnet "$BUDGET"; select_one equigqnet || true; train early_fusion_c "$BUDGET_C"
+    train pointnetgpd_light "$BUDGET" ) &
   ( train pointnetgpd_published "$BUDGET_PUB"; train graspgen "$BUDGET" ) &
   wait
 fi
 if want select; then
-  for m in "${MODELS[@]}"; do
-    nice -n 10 $EQ replay select "$RUNS/$m" --out "$RUNS/$m/selection" | tee "$RUNS/$m.select.txt"
-  done
+  for m in "${MODELS[@]}"; do select_one "$m"; done
 fi
 if want table; then
   W=(); for m in "${MODELS[@]}"; do W+=(-w "$RUNS/$m/selected.pt"); done
