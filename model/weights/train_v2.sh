@@ -53,8 +53,9 @@ want freeze && freeze "$TRAIN" "$RUNS/data/train"
 if want train; then
   # two lanes, one core each (~12 h and ~8 h): EquiGQNet first, and its selection right after it
   # in the same lane, so that the product's model is known before the ablations finish
-  ( train equigqnet "$BUDGET"; select_one equigqnet || true; train early_fusion_c "$BUDGET_C"
-    train pointnetgpd_light "$BUDGET" ) &
+  # (then the light PointNetGPD, ~45 min, before the 8 h ablation: the cheap baseline it must beat)
+  ( train equigqnet "$BUDGET"; select_one equigqnet || true; train pointnetgpd_light "$BUDGET"
+    train early_fusion_c "$BUDGET_C" ) &
   ( train pointnetgpd_published "$BUDGET_PUB"; train graspgen "$BUDGET" ) &
   wait
 fi
