@@ -236,6 +236,40 @@ def resend(log: Path = typer.Argument(..., help="one log file"),
             typer.echo("  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in r.items()))
 
 
+@app.command("label")
+def label(logs: list[Path] = typer.Argument(..., help="log files or folders"),
+          protocol: str = typer.Option("fast", help="sim.trial.PROTOCOLS: the labelling the training data used "
+                                                    "(data v2 train: fast)"),
+          trials: int = typer.Option(25, min=1, help="perturbed trials per grasp (paper 25)"),
+          seed: int = typer.Option(0, help="seed of the trials' perturbations"),
+          kind: Optional[str] = typer.Option(None, help="only isolated or cluttered episodes"),
+          json_out: Optional[Path] = typer.Option(None, "--json", help="also write every attempt's row here")) -> None:
+    """Label every executed pick with the dataset's protocol in the exact scene of its attempt
+    (clients/replay/label.py): does a failure in the cell have a label the network should have
+    known, or do the cell and the training labels disagree?"""
+    import json
+
+    from clients.replay.label import label_attempts, label_markdown, label_summary
+    from clients.replay.report import load_logs
+    from sim.trial import PROTOCOLS
+
+    if protocol not in PROTOCOLS:
+        raise typer.BadParameter(f"expected one of {sorted(PROTOCOLS)}, got {protocol!r}", param_hint="--protocol")
+    if kind not in (None, "isolated", "cluttered"):
+        raise typer.BadParameter(f"expected isolated or cluttered, got {kind!r}", param_hint="--kind")
+    rows = []
+    for lg in load_logs(logs):
+        if kind is None or lg["config"]["kind"] == kind:
+            new = label_attempts(lg, protocol=protocol, n_trials=trials, seed=seed)
+            for r in new:
+                typer.echo(f"{r['episode']} #{r['attempt']}: cell {r['outcome']}, label q {r['label_q']:.2f}"
+                           f"{' (collision)' if r['label_collision'] else ''}, network q {r['net_q']:.2f}")
+            rows += new
+    typer.echo(label_markdown(label_summary(rows)))
+    if json_out is not None:
+        json_out.write_text(json.dumps(rows, indent=1) + "\n")
+
+
 @app.command("figure")
 def figure(log: Path = typer.Argument(...), attempt: int = typer.Option(0),
            out: Path = typer.Option(Path("episode.png"))) -> None:

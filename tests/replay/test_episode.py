@@ -176,3 +176,31 @@ def test_replay_cli_run_against_url(server, tmp_path):
     # A second run finds both logs and runs nothing again (resume).
     res2 = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res2.returncode == 0 and "0/1 ok" not in res2.stdout and "1/1 ok" not in res2.stdout
+
+
+def test_label_the_cells_picks_with_the_dataset_protocol(episode, tmp_path):
+    """Each executed pick labelled in its own rebuilt scene (the cloud digest is checked on the
+    way): one row per executed attempt in order, the label's target the object at the TCP, a
+    cell collision never labelled robust, seeded (the CLI in another process writes the same
+    labels), bad arguments named."""
+    from clients.replay.label import label_attempts, label_summary
+
+    log, path = episode
+    rows = label_attempts(load_log(path), protocol="fast", n_trials=5)
+    executed = [a for a in log["attempts"] if a["grasp"] is not None]
+    assert [r["outcome"] for r in rows] == [a["outcome"] for a in executed] and rows
+    for r in rows:
+        assert 0.0 <= r["label_q"] <= 1.0 and r["target_gap_m"] < 0.05 and r["net_q"] is not None
+        if r["outcome"] == "collision":
+            assert r["label_q"] < 0.5
+    summary = label_summary(rows)
+    assert sum(s["attempts"] for s in summary) == len(rows)
+    out = tmp_path / "labels.json"
+    res = subprocess.run([sys.executable, "-c", "from cli import app; app()", "replay", "label", str(path),
+                          "--trials", "5", "--json", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert [r["label_q"] for r in json.loads(out.read_text())] == [r["label_q"] for r in rows]
+    with pytest.raises(ValueError, match="protocol"):
+        label_attempts(log, protocol="slow")
+    with pytest.raises(ValueError, match="n_trials"):
+        label_attempts(log, n_trials=0)

@@ -1,0 +1,102 @@
+"""Label the cell's own picks with the dataset's protocol, in the exact scene of each attempt.
+
+When a pick fails in the cell there are two different stories: the grasp was a bad one and the
+labels the network trained on say so (the network is wrong), or the labels would have called it
+good (the cell and the data disagree, and more training cannot help). This tells them apart. For
+every executed attempt of a log the scene is rebuilt and the logged grasps before it replayed
+(the cloud digest checks that it is the same scene), then ``sim.trial.label_grasp`` labels the
+attempt's grasp as the generator labels training grasps: ``n_trials`` trials with the paper's pose,
+density and friction perturbations, the target being the object nearest the TCP.
+
+A fresh scene per attempt, not one scene restored with ``World.save_state``: after a restore the
+next settle differs slightly, and the following attempts would no longer see the logged cloud.
+"""
+from __future__ import annotations
+
+from typing import Any, Iterable
+
+import numpy as np
+
+__all__ = ["label_attempts", "label_summary", "label_markdown"]
+
+
+def _nearest_body(scene, t: np.ndarray) -> tuple[int, float]:
+    """(index, distance in m) of the body whose AABB is nearest the point t."""
+    gaps = []
+    for b in scene.bodies:
+        lo, hi = b.aabb()
+        gaps.append(float(np.linalg.norm(np.maximum(np.maximum(np.asarray(lo) - t, t - np.asarray(hi)), 0.0))))
+    i = int(np.argmin(gaps))
+    return i, gaps[i]
+
+
+def label_attempts(log: dict[str, Any], *, protocol: str = "fast", n_trials: int = 25, seed: int = 0,
+                   object_set=None) -> list[dict[str, Any]]:
+    """One row per executed attempt: the cell's outcome, the network's q and c of the pick (from
+    the logged plan response), and the dataset label of the same grasp in the same scene:
+    ``label_q`` = successes / trials (0 for a colliding grasp), ``label_collision``.
+
+    protocol: ``sim.trial.PROTOCOLS`` key (data v2 train was labelled with ``fast``); n_trials:
+    the paper's 25; seed: the perturbations' generator seed (the same for every attempt)."""
+    from clients.replay.episode import ReplayMismatch, _Cell, _spec, cloud_digest
+    from model.pose import Pose
+    from sim.trial import PROTOCOLS, label_grasp
+
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol: expected one of {sorted(PROTOCOLS)}, got {protocol!r}")
+    if isinstance(n_trials, bool) or not isinstance(n_trials, (int, np.integer)) or n_trials < 1:
+        raise ValueError(f"n_trials: expected an integer >= 1, got {n_trials!r}")
+    rows = []
+    attempts = log["attempts"]
+    for k, att in enumerate(attempts):
+        if att["grasp"] is None:
+            continue
+        cell = _Cell(_spec(log), object_set)
+        try:
+            for prev in attempts[:k]:
+                cell.observe()
+                if prev["grasp"] is not None:
+                    cell.execute(np.asarray(prev["grasp"], np.float64))
+            points, labels = cell.observe()
+            if cloud_digest(points, labels) != att["cloud_sha256"]:
+                raise ReplayMismatch(f"{log['episode']} attempt {att['index']}: re-rendered cloud differs from the log")
+            T = Pose.from_matrix(np.asarray(att["grasp"], np.float64))
+            target, gap = _nearest_body(cell.scene, T.t)
+            state = cell.scene.world.save_state()
+            lab = label_grasp(cell.scene, cell.gripper, T, target, np.random.default_rng(seed), state, n_trials,
+                              protocol=PROTOCOLS[protocol])
+        finally:
+            cell.close()
+        picked = (att["plan"]["response"].get("grasps") or [{}])[0]
+        rows.append({"episode": log["episode"], "kind": log["config"]["kind"], "attempt": int(att["index"]),
+                     "outcome": att["outcome"], "net_q": picked.get("quality"), "net_c": picked.get("collision"),
+                     "label_q": 0.0 if lab.collision else lab.successes / max(lab.trials, 1),
+                     "label_collision": bool(lab.collision), "trials": int(lab.trials), "target": target,
+                     "target_gap_m": gap, "protocol": protocol})
+    return rows
+
+
+def label_summary(rows: Iterable[dict[str, Any]], threshold: float = 0.5) -> list[dict[str, Any]]:
+    """Per cell outcome: attempts, mean label q, how many the labels call robust (q >= threshold),
+    label collisions, and the network's mean q on them."""
+    rows = list(rows)
+    out = []
+    for outcome in sorted({r["outcome"] for r in rows}):
+        sel = [r for r in rows if r["outcome"] == outcome]
+        q = np.array([r["label_q"] for r in sel])
+        nq = np.array([r["net_q"] for r in sel if r["net_q"] is not None], dtype=np.float64)
+        out.append({"outcome": outcome, "attempts": len(sel), "label_q_mean": float(q.mean()),
+                    "label_robust": int((q >= threshold).sum()),
+                    "label_collision": int(sum(r["label_collision"] for r in sel)),
+                    "net_q_mean": float(nq.mean()) if len(nq) else None})
+    return out
+
+
+def label_markdown(summary: list[dict[str, Any]], threshold: float = 0.5) -> str:
+    lines = [f"| cell outcome | attempts | dataset label q (mean) | label q >= {threshold:g} | label: collision | network q (mean) |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for s in summary:
+        nq = "–" if s["net_q_mean"] is None else f"{s['net_q_mean']:.2f}"
+        lines.append(f"| {s['outcome']} | {s['attempts']} | {s['label_q_mean']:.2f} | {s['label_robust']} | "
+                     f"{s['label_collision']} | {nq} |")
+    return "\n".join(lines)
