@@ -346,6 +346,9 @@ def select(
     objects: str = typer.Option("mixed", help="object set (its val split is used; never test)"),
     split: str = typer.Option("val", help="val | train (test is refused)"),
     seed: int = typer.Option(0, help="suite seed"),
+    finalists: int = typer.Option(3, min=0, help="the best N of the first round also play a second suite "
+                                                  "(--final-seed); the best mean of both wins (0: one round)"),
+    final_seed: int = typer.Option(1, help="seed of the finalists' suite (must differ from --seed)"),
     out: Optional[Path] = typer.Option(None, help="logs and selection.json; default RUN/selection"),
     copy: bool = typer.Option(True, help="copy the winner to RUN/selected.pt"),
     torch_threads: int = typer.Option(1, help="EQUIGQ_TORCH_THREADS of each candidate's server"),
@@ -363,9 +366,14 @@ def select(
     try:
         suite = SelectionSuite(n_objects=n_objects, poses=poses, scenes=scenes, object_set=objects, split=split,
                                seed=seed)
+        final_suite = SelectionSuite(n_objects=n_objects, poses=poses, scenes=scenes, object_set=objects,
+                                     split=split, seed=final_seed) if finalists else None
         cands = list(candidate) or candidate_checkpoints(run)
     except ValueError as e:
         raise typer.BadParameter(str(e)) from e
+    if finalists and final_seed == seed:
+        raise typer.BadParameter(f"must differ from --seed ({seed}): the finalists would replay the same episodes",
+                                 param_hint="--final-seed")
     if not candidate and every > 1:
         cands = cands[::-1][::every][::-1]  # keeps the last one
     out = out or run / "selection"
@@ -384,9 +392,13 @@ def select(
         return logs
 
     typer.echo(f"selection: {len(cands)} candidates x {len(suite.episodes())} episodes ({objects}/{split}, seed {seed})")
-    res = select_checkpoint(cands, suite, out, play, run=run, copy_to=(run / "selected.pt") if copy else None)
+    res = select_checkpoint(cands, suite, out, play, run=run, copy_to=(run / "selected.pt") if copy else None,
+                            finalists=finalists, final_suite=final_suite)
     for r in res["candidates"]:
         auroc = f"{100 * r['val_auroc']:.1f}" if r.get("val_auroc") is not None else "-"
         counts = ", ".join(f"{k} {v['successes']}/{v['attempts']}" for k, v in r["by_setting"].items())
-        typer.echo(f"  {Path(r['checkpoint']).name:<22} cell {100 * r['score']:5.1f} % ({counts})  val AUROC {auroc}")
-    typer.echo(f"selected {res['selected']} (cell score {100 * res['selected_score']:.1f} %); {out / 'selection.json'}")
+        fin = (f"  final {100 * r['final_score']:5.1f} %, mean {100 * r['combined_score']:5.1f} %"
+               if "final_score" in r else "")
+        typer.echo(f"  {Path(r['checkpoint']).name:<22} cell {100 * r['score']:5.1f} % ({counts})  val AUROC {auroc}{fin}")
+    typer.echo(f"selected {res['selected']} ({res['selected_by'].replace('_', ' ')} {100 * res['selected_score']:.1f} %); "
+               f"{out / 'selection.json'}")

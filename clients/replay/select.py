@@ -96,10 +96,23 @@ def _val_metrics(run: Path) -> dict[int, dict]:
 
 def select_checkpoint(candidates: list[Path], suite: SelectionSuite, out: Path,
                       play: Callable[[Path, list[EpisodeSpec], Path], list[dict]],
-                      run: Path | None = None, copy_to: Path | None = None) -> dict:
+                      run: Path | None = None, copy_to: Path | None = None, finalists: int = 0,
+                      final_suite: SelectionSuite | None = None) -> dict:
     """Play ``suite`` with every candidate (``play(checkpoint, episodes, folder) -> logs``; logs
     already in ``folder`` are reused, so an interrupted selection resumes), pick the best and
-    write ``out/selection.json``; ``copy_to`` receives a copy of the winner."""
+    write ``out/selection.json``; ``copy_to`` receives a copy of the winner.
+
+    finalists > 0: the best ``finalists`` of that round also play ``final_suite`` (other seeded
+    episodes, in ``out/final-seed<seed>/``), and the best mean of their two scores wins. The
+    maximum of many noisy scores favours the luckiest candidate: one round's SE is ~6 pp, and
+    checkpoints of one run differ by about that much (MODEL_CARD.md "First cell reads")."""
+    if isinstance(finalists, bool) or not isinstance(finalists, int) or finalists < 0:
+        raise ValueError(f"finalists: expected an integer >= 0, got {finalists!r}")
+    if finalists and final_suite is None:
+        raise ValueError("final_suite: needed when finalists > 0")
+    if finalists and final_suite.seed == suite.seed:
+        raise ValueError(f"final_suite: its seed must differ from the first round's ({suite.seed}), or it replays "
+                         "the same episodes")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     episodes = suite.episodes()
@@ -114,9 +127,22 @@ def select_checkpoint(candidates: list[Path], suite: SelectionSuite, out: Path,
                      val_loss=val[step].get("val_loss"))
         rows.append(r)
         log.info("selection: %s scores %.3f (%s)", ck, r["score"], r["by_setting"])
-    best = max(range(len(rows)), key=lambda i: (rows[i]["score"], i))
-    result = {"suite": suite.__dict__, "candidates": rows, "selected": rows[best]["checkpoint"],
-              "selected_score": rows[best]["score"]}
+    # ties go to the later checkpoint (more training at the same cell score)
+    ranked = sorted(range(len(rows)), key=lambda i: (rows[i]["score"], i), reverse=True)
+    best, key = ranked[0], "score"
+    result: dict = {"suite": suite.__dict__, "candidates": rows}
+    if finalists:
+        final_eps = final_suite.episodes()
+        folder = out / f"final-seed{final_suite.seed}"
+        for i in ranked[:finalists]:
+            logs = play(Path(rows[i]["checkpoint"]), final_eps, folder / Path(rows[i]["checkpoint"]).stem)
+            fin = cell_score(logs)
+            rows[i].update(final_score=fin["score"], final_by_setting=fin["by_setting"],
+                           combined_score=(rows[i]["score"] + fin["score"]) / 2)
+        best = max(ranked[:finalists], key=lambda i: (rows[i]["combined_score"], i))
+        key = "combined_score"
+        result["final_suite"] = final_suite.__dict__
+    result.update(selected=rows[best]["checkpoint"], selected_score=rows[best][key], selected_by=key)
     if copy_to is not None:
         shutil.copyfile(rows[best]["checkpoint"], copy_to)
         result["copied_to"] = str(copy_to)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -41,6 +42,8 @@ def test_cell_suite_picks_the_better_of_two_known_checkpoints(tmp_path):
     assert scores[str(SHIPPED)] > scores[str(bad)]
     assert (run / "selected.pt").read_bytes() == SHIPPED.read_bytes()
     assert all(c["episodes"] == 2 for c in res["candidates"])
+    # both are finalists (default 3): each played the second, seed-1 suite too
+    assert res["selected_by"] == "combined_score" and all("final_score" in c for c in res["candidates"])
     # resumed: the logs are reused, no server is started, the answer is the same
     r2 = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r2.returncode == 0 and json.loads((tmp_path / "sel" / "selection.json").read_text())["candidates"] == \
@@ -66,3 +69,38 @@ def test_cell_score_counts_a_refusal_as_a_failure():
     s = cell_score(logs)
     assert s["by_setting"]["isolated"] == {"successes": 1, "attempts": 2, "gsr": 0.5}
     assert s["score"] == pytest.approx((0.5 + 0.75) / 2)
+
+
+def _logs(successes: list[int], attempts: int = 2) -> list[dict]:
+    return [{"kind": "isolated", "successes": s, "n_attempts": attempts} for s in successes]
+
+
+def test_finalists_play_a_second_suite_and_the_best_mean_wins(tmp_path):
+    """A lucky first round does not decide alone: candidate b leads round one by one success, but
+    over both suites c is better; the non-finalist a never plays the second suite."""
+    from clients.replay.select import select_checkpoint
+
+    first = {"a": [0, 0, 1, 0], "b": [2, 2, 2, 1], "c": [2, 2, 1, 1]}
+    second = {"b": [1, 0, 1, 0], "c": [2, 2, 2, 1]}
+    played = []
+
+    def play(ck, episodes, folder):
+        rnd = "final" if "final-seed" in str(folder) else "first"
+        played.append((ck.stem, rnd, len(episodes)))
+        return _logs((second if rnd == "final" else first)[ck.stem])
+
+    suite, final = SelectionSuite(n_objects=2, poses=2, scenes=0), SelectionSuite(n_objects=2, poses=2, scenes=0, seed=1)
+    cands = [tmp_path / f"{n}.pt" for n in "abc"]
+    res = select_checkpoint(cands, suite, tmp_path / "sel", play, finalists=2, final_suite=final)
+    assert res["selected"] == str(cands[2]) and res["selected_by"] == "combined_score"
+    rows = {Path(r["checkpoint"]).stem: r for r in res["candidates"]}
+    assert rows["b"]["score"] == 7 / 8 > rows["c"]["score"] == 6 / 8
+    assert rows["c"]["combined_score"] == (6 / 8 + 7 / 8) / 2 and rows["b"]["combined_score"] == (7 / 8 + 2 / 8) / 2
+    assert "final_score" not in rows["a"] and ("a", "final", 4) not in played
+    assert json.loads((tmp_path / "sel" / "selection.json").read_text())["selected"] == str(cands[2])
+    # one round only: the first round's best
+    assert select_checkpoint(cands, suite, tmp_path / "one", play)["selected"] == str(cands[1])
+    with pytest.raises(ValueError, match="final_suite"):
+        select_checkpoint(cands, suite, tmp_path / "x", play, finalists=2, final_suite=suite)
+    with pytest.raises(ValueError, match="finalists"):
+        select_checkpoint(cands, suite, tmp_path / "x", play, finalists=-1, final_suite=final)
