@@ -1,4 +1,4 @@
-"""`equigq data` sub-commands: generate (resumable), stats, verify. Heavy imports stay inside."""
+"""`equigq data` sub-commands: generate and onpolicy (resumable), stats, verify. Heavy imports stay inside."""
 from __future__ import annotations
 
 import json
@@ -44,6 +44,92 @@ def generate(
         gen(cfg, out, workers=workers or None)
     except ValueError as e:
         raise typer.BadParameter(str(e)) from e
+    typer.echo(format_stats(stats(out)))
+
+
+#: OnPolicyConfig field -> the `equigq data onpolicy` option that sets it (to name it in a refusal)
+_ONPOLICY_OPTIONS = {"weights_id": "--weights", "split": "--split", "seed": "--seed", "object_set": "--object-set",
+                     "n_objects": "--min-objects / --max-objects", "n_trials": "--trials", "early_stop": "--early-stop",
+                     "label": "--label", "picks_per_object": "--picks-per-object", "scene_seeds": "--scene-seeds",
+                     "cem": "--cem-iterations / --cem-samples / --cem-seeds / --cem-elite-frac / --seed-noise-deg",
+                     "max_approach_deg": "--max-approach-deg", "sampler": "--sampler", "pool": "--pool",
+                     "distinct_m": "--distinct-mm", "distinct_deg": "--distinct-deg", "precision": "--precision",
+                     "n_scenes": "--scenes", "workers": "--workers", "threads": "--threads", "weights": "--weights",
+                     "iterations": "--cem-iterations", "samples": "--cem-samples", "seeds_per_crop": "--cem-seeds",
+                     "elite_frac": "--cem-elite-frac", "seed_noise_deg": "--seed-noise-deg"}
+
+
+@app.command("onpolicy")
+def onpolicy(
+    weights: Annotated[Path, typer.Option(help="checkpoint (.pt) of the network whose own picks are labelled")],
+    out: Annotated[Path, typer.Option(help="dataset folder of the picks (one scene per shard); resumes when it exists")],
+    split: Annotated[str, typer.Option(help="object split of the scenes: train, val or test")] = "train",
+    scenes: Annotated[int, typer.Option(help="total scenes wanted in the folder")] = 10,
+    seed: Annotated[int, typer.Option(help="base seed; scene i uses a seed derived from (seed, split, i)")] = 0,
+    scene_seeds: Annotated[str, typer.Option(help="'onpolicy': scenes the generator never makes (default); "
+                                                  "'generate': the generator's scene i of the same --seed/--split")] = "onpolicy",
+    object_set: Annotated[str, typer.Option(help="'pybullet', 'household', 'mixed' (the v2 data) or a folder of "
+                                                  "objects")] = "mixed",
+    picks_per_object: Annotated[int, typer.Option(help="best distinct planner picks labelled per object")] = 4,
+    trials: Annotated[int, typer.Option(help="physics trials per collision-free grasp (paper: 25)")] = 25,
+    early_stop: Annotated[int, typer.Option(help="stop after k unanimous trials (0 = full protocol)")] = 5,
+    label: Annotated[str, typer.Option(help="label protocol: 'full' or 'fast' (data/v2/train's)")] = "fast",
+    min_objects: Annotated[int, typer.Option(help="fewest objects per scene (paper: 1)")] = 1,
+    max_objects: Annotated[int, typer.Option(help="most objects per scene (paper: 12)")] = 12,
+    cem_iterations: Annotated[int, typer.Option(help="CEM rounds after the seeds (paper: 10)")] = 10,
+    cem_samples: Annotated[int, typer.Option(help="CEM candidates per crop per round (paper: 128)")] = 128,
+    cem_seeds: Annotated[int, typer.Option(help="antipodal seeds per crop (paper: 256)")] = 256,
+    cem_elite_frac: Annotated[float, typer.Option(help="elite fraction refitting the Gaussian (paper: 0.25)")] = 0.25,
+    seed_noise_deg: Annotated[float, typer.Option(help="per-axis std of the seeds' rotation noise (deg)")] = 15.0,
+    max_approach_deg: Annotated[float, typer.Option(help="approach-angle limit from straight down (deg)")] = 45.0,
+    sampler: Annotated[str, typer.Option(help="seed sampler: image_antipodal (the cell's) or normal_pairs")] = "image_antipodal",
+    pool: Annotated[int, typer.Option(help="best admissible candidates per object the distinct picks come from "
+                                           "(0: every candidate CEM scored)")] = 0,
+    distinct_mm: Annotated[float, typer.Option(help="picks closer than this (mm) ...")] = 5.0,
+    distinct_deg: Annotated[float, typer.Option(help="... and turned less than this (deg) are one grasp")] = 10.0,
+    precision: Annotated[str, typer.Option(help="network precision: fp32 or bf16")] = "fp32",
+    workers: Annotated[int, typer.Option(help="worker processes (1: this process)")] = 1,
+    threads: Annotated[int, typer.Option(help="torch threads per worker")] = 1,
+) -> None:
+    """Label the planner's own top picks with a given network (on-policy hard examples, sim/onpolicy.py);
+    rerun the same command to resume. Shards in the dataset format, sampler code 9 (planner_pick),
+    with the network's q and c of every pick."""
+    import logging
+
+    from planners.cem import CEMParams
+    from sim.dataset import format_stats, stats
+    from sim.onpolicy import OnPolicyConfig, generate_onpolicy
+
+    logging.basicConfig(level=logging.WARNING)
+    if not weights.is_file():
+        raise typer.BadParameter(f"{weights}: no such checkpoint file", param_hint="--weights")
+    try:
+        from model.evaluator import GraspEvaluator
+
+        weights_id = GraspEvaluator.from_checkpoint(weights, device="cpu").weights_id
+    except Exception as e:  # not a checkpoint torch can read, or not one of our networks
+        raise typer.BadParameter(f"{weights}: not a loadable checkpoint ({type(e).__name__}: {e})",
+                                 param_hint="--weights") from e
+
+    def bad(e: ValueError) -> typer.BadParameter:
+        fields = getattr(e, "fields", None) or [str(e).split(":", 1)[0]]
+        hints = [_ONPOLICY_OPTIONS[f] for f in fields if f in _ONPOLICY_OPTIONS]
+        return typer.BadParameter(str(e), param_hint=", ".join(hints) or None)
+
+    try:
+        if distinct_mm < 0:
+            raise ValueError(f"distinct_m: expected >= 0, got {distinct_mm} mm")
+        cfg = OnPolicyConfig(weights=str(weights), weights_id=weights_id, split=split, n_scenes=scenes, seed=seed,
+                             object_set=object_set, n_objects=(min_objects, max_objects), n_trials=trials,
+                             early_stop=early_stop, label=label, picks_per_object=picks_per_object,
+                             scene_seeds=scene_seeds,
+                             cem=CEMParams(iterations=cem_iterations, samples=cem_samples, elite_frac=cem_elite_frac,
+                                           seeds_per_crop=cem_seeds, seed_noise_deg=seed_noise_deg),
+                             max_approach_deg=max_approach_deg, sampler=sampler, pool=pool or None,
+                             distinct_m=distinct_mm / 1000.0, distinct_deg=distinct_deg, precision=precision)
+        generate_onpolicy(cfg, out, workers=workers, threads=threads)
+    except ValueError as e:  # ConfigMismatch included: it names the settings that differ
+        raise bad(e) from e
     typer.echo(format_stats(stats(out)))
 
 

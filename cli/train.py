@@ -9,7 +9,9 @@ import typer
 
 def train(
     config: str = typer.Option("equigqnet", help="model config or alias (model/config.py)"),
-    data: Path = typer.Option(..., help="training dataset folder (equigq data generate)"),
+    data: list[Path] = typer.Option(..., help="training dataset folder (equigq data generate / onpolicy); repeat "
+                                    "to train on several folders concatenated (e.g. --data data/v2/train --data "
+                                    "data/v2/onpolicy), each verified"),
     out: Path = typer.Option(..., help="run folder: last.pt (resumable), final.pt, log.jsonl, metrics.jsonl"),
     val: Path | None = typer.Option(None, help="validation dataset folder, evaluated at every epoch end"),
     epochs: float = typer.Option(5.0, help="passes over the data (paper 5); fractions allowed"),
@@ -41,9 +43,13 @@ def train(
     from sim.trainset import GraspTrainSet
 
     cfg = get_config(config, **({"n_points": n_points} if n_points else {}))
-    src = GraspTrainSet(data, cfg.n_points, cfg.crop_radius, grasps_per_crop=grasps_per_crop,
-                        crops_per_batch=crops_per_batch, augment=True, seed=seed, max_grasps=max_grasps,
-                        progress=progress)
+    try:
+        # one folder is passed as itself, not as a list of one: the run is the same as before
+        src = GraspTrainSet(data[0] if len(data) == 1 else data, cfg.n_points, cfg.crop_radius,
+                            grasps_per_crop=grasps_per_crop, crops_per_batch=crops_per_batch, augment=True, seed=seed,
+                            max_grasps=max_grasps, progress=progress)
+    except ValueError as e:  # ShardCorrupt, a missing manifest, mixed splits, a folder given twice
+        raise typer.BadParameter(str(e), param_hint="--data") from e
     if budget_grasps is not None:
         if budget_grasps < 1:
             raise typer.BadParameter(f"expected >= 1, got {budget_grasps}", param_hint="--budget-grasps")
@@ -59,6 +65,7 @@ def train(
         vsrc = GraspTrainSet(val, cfg.n_points, cfg.crop_radius, grasps_per_crop=128, crops_per_batch=4,
                              augment=False, seed=seed, progress=progress)
     typer.echo(f"model {cfg.name} ({cfg.description}); train {src.n_grasps} grasps / {len(src.objects)} objects"
+               + (f" from {len(data)} folders" if len(data) > 1 else "")
                + (f", val {vsrc.n_grasps} grasps" if vsrc else "") + f"; out {out}")
     trainer = Trainer(cfg, tc, src, out, val_src=vsrc, device=device, progress=progress)
     n_par = sum(p.numel() for p in trainer.net.parameters())

@@ -16,7 +16,13 @@ enough to re-render the cloud) and per grasp:
     trials      (N,) uint8    trials run (0 for a colliding grasp)
     collision   (N,) uint8    1 when the open hand at the grasp intersects the scene
     sampler     (N,) uint8    ``sim.grasps.Sampler`` code (0-2 the paper's samplers, 3-8 data v2's
-                              near-miss and CEM-shaped kinds)
+                              near-miss and CEM-shaped kinds, 9 a planner's own pick)
+
+and, only in folders of the network's own picks (``sim.onpolicy``, ``equigq data onpolicy``), the
+optional columns (``EXTRA_ARRAYS``; readers that do not know them ignore them):
+
+    net_q       (N,) float32  the proposing network's robustness q of the grasp, in [0, 1]
+    net_c       (N,) float32  its collision probability c, in [0, 1]
 
 robustness = successes / trials (0 when trials == 0). Scene ``i`` of a split is generated from
 seed ``scene_seed(base_seed, split, i)`` and shard ``k`` always holds the same scenes, so a run
@@ -44,13 +50,16 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["GenerationConfig", "ShardCorrupt", "generate", "load_dataset", "verify", "stats", "format_stats",
-           "scene_seed", "code_version", "generate_shard", "write_shard", "render_scene", "scene_grasps"]
+__all__ = ["GenerationConfig", "ShardCorrupt", "ConfigMismatch", "generate", "load_dataset", "verify", "stats",
+           "format_stats", "scene_seed", "code_version", "generate_shard", "write_shard", "render_scene",
+           "scene_grasps", "resume_folder", "run_shards", "EXTRA_ARRAYS", "files_sha256"]
 
 log = logging.getLogger(__name__)
 FORMAT = "equigq-grasps/1"
 _ARRAYS = {"scene": np.int32, "instance": np.int16, "position": np.float32, "quaternion": np.float32,
            "successes": np.uint8, "trials": np.uint8, "collision": np.uint8, "sampler": np.uint8}
+#: optional per-grasp columns: a shard has all of them or none
+EXTRA_ARRAYS = {"net_q": np.float32, "net_c": np.float32}
 
 
 class ShardCorrupt(ValueError):
@@ -133,10 +142,6 @@ def code_version() -> dict:
     """Git commit (when available) + a hash of the ``LABEL_CODE`` sources, read once per process: a
     worker reports the code it imported, not files edited while it runs."""
     root = Path(__file__).resolve().parent.parent
-    h = hashlib.sha256()
-    for name in LABEL_CODE:
-        h.update(name.encode())
-        h.update((root / name).read_bytes())
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
                                 timeout=5).stdout.strip() or None
@@ -144,7 +149,17 @@ def code_version() -> dict:
         commit = None
     import pybullet
 
-    return {"git_commit": commit, "label_code_sha256": h.hexdigest()[:16], "pybullet_api": pybullet.getAPIVersion()}
+    return {"git_commit": commit, "label_code_sha256": files_sha256(LABEL_CODE), "pybullet_api": pybullet.getAPIVersion()}
+
+
+def files_sha256(files: tuple[str, ...]) -> str:
+    """16 hex digits of a hash over the named sources (paths from the repository root), names included."""
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.sha256()
+    for name in files:
+        h.update(name.encode())
+        h.update((root / name).read_bytes())
+    return h.hexdigest()[:16]
 
 
 def _sha256(path: Path) -> str:
@@ -243,11 +258,18 @@ def _sensor_of(camera_dict: dict) -> dict:
     return CameraSpec.from_dict(camera_dict).sensor_dict()
 
 
-def write_shard(out: str | os.PathLike, shard: int, specs: list[str], arrays: dict, meta: dict) -> dict:
-    """Write ``shard_{shard:05d}.npz`` atomically (temp file + rename); returns its manifest entry."""
+def write_shard(out: str | os.PathLike, shard: int, specs: list[str], arrays: dict, meta: dict,
+                extra: dict | None = None) -> dict:
+    """Write ``shard_{shard:05d}.npz`` atomically (temp file + rename); returns its manifest entry.
+    ``extra``: every ``EXTRA_ARRAYS`` column, or None."""
     arrays = {k: np.asarray(arrays[k], dtype=dt) for k, dt in _ARRAYS.items()}
+    cols = {}
+    if extra is not None:
+        if set(extra) != set(EXTRA_ARRAYS):
+            raise ValueError(f"extra: expected the columns {sorted(EXTRA_ARRAYS)}, got {sorted(extra)}")
+        cols = {k: np.asarray(extra[k], dtype=dt) for k, dt in EXTRA_ARRAYS.items()}
     buf = io.BytesIO()
-    np.savez_compressed(buf, specs=np.array(specs, dtype=str), meta=np.array(json.dumps(meta)), **arrays)
+    np.savez_compressed(buf, specs=np.array(specs, dtype=str), meta=np.array(json.dumps(meta)), **arrays, **cols)
     path = Path(out) / f"shard_{shard:05d}.npz"
     tmp = path.with_suffix(f".{os.getpid()}.tmp")
     tmp.write_bytes(buf.getvalue())
@@ -288,6 +310,16 @@ def _read_shard(path: Path, entry: dict | None = None) -> dict:
         raise ShardCorrupt(f"{path.name}: label values out of range")
     if np.any((d["collision"] == 1) & (d["trials"] > 0)):
         raise ShardCorrupt(f"{path.name}: colliding grasps must have 0 trials")
+    present = [k for k in EXTRA_ARRAYS if k in d]
+    if present and len(present) != len(EXTRA_ARRAYS):
+        raise ShardCorrupt(f"{path.name}: has {present} but not all of {sorted(EXTRA_ARRAYS)}")
+    for k in present:
+        v = d[k]
+        if v.dtype != EXTRA_ARRAYS[k] or len(v) != n:
+            raise ShardCorrupt(f"{path.name}: array {k!r} has dtype {v.dtype} / length {len(v)}, "
+                               f"expected {np.dtype(EXTRA_ARRAYS[k])} / {n}")
+        if n and not (np.all(np.isfinite(v)) and v.min() >= 0 and v.max() <= 1):
+            raise ShardCorrupt(f"{path.name}: {k} outside [0, 1]")
     q = d["quaternion"].astype(np.float64)
     if n and (not np.all(np.isfinite(d["position"])) or np.abs(np.linalg.norm(q, axis=1) - 1).max() > 1e-3):
         raise ShardCorrupt(f"{path.name}: non-finite positions or non-unit quaternions")
@@ -297,7 +329,7 @@ def _read_shard(path: Path, entry: dict | None = None) -> dict:
     return d
 
 
-_MAX_SAMPLER = 8  # max(sim.grasps.Sampler), without importing pybullet to read a shard (a test checks)
+_MAX_SAMPLER = 9  # max(sim.grasps.Sampler), without importing pybullet to read a shard (a test checks)
 
 
 def _read_manifest(out: Path) -> dict | None:
@@ -338,21 +370,30 @@ def verify(out: str | os.PathLike) -> list[str]:
 
 def load_dataset(out: str | os.PathLike, check: bool = True) -> dict:
     """All shards of a folder concatenated: the ``_ARRAYS`` columns plus ``specs`` (dict scene index ->
-    SceneSpec JSON) and ``robustness`` (N,) float32. Raises ``ShardCorrupt`` on any bad shard."""
+    SceneSpec JSON) and ``robustness`` (N,) float32, and the ``EXTRA_ARRAYS`` columns when every
+    shard has them. Raises ``ShardCorrupt`` on any bad shard."""
     out = Path(out)
     man = _read_manifest(out)
     if man is None:
         raise ValueError(f"out: {out} has no manifest.json")
     cols: dict[str, list] = {k: [] for k in _ARRAYS}
+    extra: dict[str, list] = {k: [] for k in EXTRA_ARRAYS}
     specs: dict[int, str] = {}
     for e in man["shards"].values():
         d = _read_shard(out / e["file"], e if check else None)
         for k in _ARRAYS:
             cols[k].append(d[k])
+        for k in EXTRA_ARRAYS:
+            if k in d:
+                extra[k].append(d[k])
         for j, s in enumerate(d["specs"]):
             specs[d["meta"]["first_scene"] + j] = str(s)
     data = {k: (np.concatenate(v) if v else np.zeros((0,) + ((3,) if k == "position" else (4,) if k == "quaternion"
                                                           else ()), dtype=_ARRAYS[k])) for k, v in cols.items()}
+    n_shards = len(cols["scene"])
+    for k, v in extra.items():
+        if n_shards and len(v) == n_shards:
+            data[k] = np.concatenate(v)
     data["specs"] = specs
     tr = data["trials"].astype(np.float32)
     data["robustness"] = np.where(tr > 0, data["successes"] / np.maximum(tr, 1), 0.0).astype(np.float32)
@@ -381,27 +422,37 @@ def scene_grasps(data: dict, scene: int) -> dict:
 
 
 # -- generation ---------------------------------------------------------------------------------------
-def generate(cfg: GenerationConfig, out: str | os.PathLike, workers: int | None = None, progress: bool = True) -> dict:
-    """Generate (or resume) ``cfg.n_scenes`` scenes into ``out`` with a process pool; returns the manifest."""
-    import multiprocessing as mp
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+class ConfigMismatch(ValueError):
+    """A folder made with another config than the one asked to extend it; ``fields`` names the
+    settings that differ (so that a CLI can name its options)."""
 
-    from tqdm import tqdm
+    def __init__(self, message: str, fields: list[str]) -> None:
+        super().__init__(message)
+        self.fields = fields
 
-    from sim.grasps import mix_record
 
+def resume_folder(out: str | os.PathLike, identity: dict, n_scenes: int, scenes_per_shard: int, header: dict,
+                  normalize=_identity_of, code: dict | None = None) -> tuple[dict, dict, list[int]]:
+    """The resumable part of every shard-writing command: create or reopen ``out``, refuse a changed
+    config (``ConfigMismatch``), keep the folder's camera, adopt shards written but not yet in the
+    manifest, and list the shards still to make. ``identity``: the config as stored (everything that
+    must match except ``n_scenes``); ``header``: manifest fields written on every run (mix, planner,
+    ...); ``normalize``: reads a stored config as ``identity`` would be written today; ``code``: the
+    code version a new manifest records (default ``code_version()``).
+    Returns (manifest, camera sensor dict, shard indices to make)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     for stale in out.glob("*.tmp"):  # a killed worker's half-written shard
         stale.unlink()
-    man = _read_manifest(out) or {"format": FORMAT, "config": cfg.identity(), "code": code_version(), "shards": {}}
-    if _identity_of(man["config"]) != cfg.identity():
-        diff = sorted(k for k in cfg.identity() if _identity_of(man["config"]).get(k) != cfg.identity()[k])
-        raise ValueError(f"cfg: {out} was generated with {man['config']}, not {cfg.identity()} (differs in "
-                         f"{', '.join(diff)}); use another folder")
-    man["config"] = cfg.identity()
-    man["mix"] = mix_record(cfg.mix)
-    man["n_scenes_requested"] = max(cfg.n_scenes, man.get("n_scenes_requested", 0))
+    man = _read_manifest(out) or {"format": FORMAT, "config": identity, "code": code or code_version(), "shards": {}}
+    stored = normalize(man["config"])
+    if stored != identity:
+        diff = sorted(k for k in set(identity) | set(stored) if stored.get(k) != identity.get(k))
+        raise ConfigMismatch(f"cfg: {out} was generated with {man['config']}, not {identity} (differs in "
+                             f"{', '.join(diff)}); use another folder", diff)
+    man["config"] = identity
+    man.update(header)
+    man["n_scenes_requested"] = max(n_scenes, man.get("n_scenes_requested", 0))
     # A folder is seen by one camera: a resumed folder keeps the one its scenes were rendered
     # with, even when the code's default has changed since (re-render with SceneSpec.with_sensor).
     camera = _folder_camera(out, man) or _sensor(None).sensor_dict()
@@ -409,47 +460,90 @@ def generate(cfg: GenerationConfig, out: str | os.PathLike, workers: int | None 
         log.warning("%s: resuming with the folder's camera %s, not the default %s", out, camera,
                     _sensor(None).sensor_dict())
     man["camera"] = camera
-    n_shards = -(-cfg.n_scenes // cfg.scenes_per_shard)
+    n_shards = -(-n_scenes // scenes_per_shard)
     todo = []
     for k in range(n_shards):
         name = f"shard_{k:05d}"
         p = out / f"{name}.npz"
-        want = min(cfg.scenes_per_shard, cfg.n_scenes - k * cfg.scenes_per_shard)
+        want = min(scenes_per_shard, n_scenes - k * scenes_per_shard)
         if name in man["shards"] and man["shards"][name]["n_scenes"] == want and p.exists():
             continue
         if name not in man["shards"] and p.exists():
             # Written but the run died before the manifest update: adopt it when it is sound.
             try:
                 d = _read_shard(p)
-                if _identity_of(d["meta"]["config"]) == cfg.identity() and d["meta"]["n_scenes"] == want:
+                if normalize(d["meta"]["config"]) == identity and d["meta"]["n_scenes"] == want:
                     man["shards"][name] = _entry(p, d, d["meta"])
                     continue
             except ShardCorrupt as e:
                 log.warning("regenerating %s: %s", p.name, e)
         todo.append(k)
     _write_manifest(out, man)
-    workers = workers or os.cpu_count() or 1
+    return man, camera, todo
+
+
+def run_shards(out: str | os.PathLike, man: dict, todo: list[int], n_scenes: int, task, *, workers: int = 1,
+               inline: bool = False, progress: bool = True, postfix=None, desc: str | None = None) -> dict:
+    """Make the shards ``todo`` of ``resume_folder``: ``task(k)`` -> ``(function, args)``, the
+    function returning the shard's manifest entry (``write_shard``); the manifest is rewritten after
+    every shard. A process pool of ``workers`` (spawned, as torch and pybullet want), or this process
+    when ``inline``. ``postfix(man, new_grasps, seconds)`` -> dict shown on the progress bar next to
+    tqdm's own rate and ETA."""
+    from tqdm import tqdm
+
+    out = Path(out)
     done_scenes = sum(e["n_scenes"] for e in man["shards"].values())
-    bar = tqdm(total=cfg.n_scenes, initial=done_scenes, unit="scene", disable=not progress, smoothing=0.05)
-    t0, new_grasps = time.time(), 0
-    if todo:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-            pending = {pool.submit(generate_shard, cfg, k, str(out), camera) for k in todo[:workers * 2]}
-            queue = todo[workers * 2:]
-            while pending:
-                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for f in finished:
-                    e = f.result()
-                    man["shards"][e["file"][:-4]] = e
-                    _write_manifest(out, man)
-                    new_grasps += e["n_grasps"]
-                    bar.update(e["n_scenes"])
-                    gps = new_grasps / max(time.time() - t0, 1e-9)
-                    bar.set_postfix(grasps=man["totals"]["n_grasps"], gps=f"{gps:.1f}")
-                    if queue:
-                        pending.add(pool.submit(generate_shard, cfg, queue.pop(0), str(out), camera))
-    bar.close()
+    bar = tqdm(total=n_scenes, initial=done_scenes, unit="scene", disable=not progress, smoothing=0.05, desc=desc)
+    t0, new = time.time(), [0]
+
+    def finished(e: dict) -> None:
+        man["shards"][e["file"][:-4]] = e
+        _write_manifest(out, man)
+        new[0] += e["n_grasps"]
+        bar.update(e["n_scenes"])
+        if postfix is not None:
+            bar.set_postfix(**postfix(man, new[0], max(time.time() - t0, 1e-9)))
+
+    try:
+        if todo and inline:
+            for k in todo:
+                fn, args = task(k)
+                finished(fn(*args))
+        elif todo:
+            import multiprocessing as mp
+            from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+                def submit(k: int):
+                    fn, args = task(k)
+                    return pool.submit(fn, *args)
+
+                pending = {submit(k) for k in todo[:workers * 2]}
+                queue = todo[workers * 2:]
+                while pending:
+                    done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    for f in done:
+                        finished(f.result())
+                        if queue:
+                            pending.add(submit(queue.pop(0)))
+    finally:
+        bar.close()
     return man
+
+
+def generate(cfg: GenerationConfig, out: str | os.PathLike, workers: int | None = None, progress: bool = True) -> dict:
+    """Generate (or resume) ``cfg.n_scenes`` scenes into ``out`` with a process pool; returns the manifest."""
+    from sim.grasps import mix_record
+
+    man, camera, todo = resume_folder(out, cfg.identity(), cfg.n_scenes, cfg.scenes_per_shard,
+                                      {"mix": mix_record(cfg.mix)})
+    workers = workers or os.cpu_count() or 1
+
+    def postfix(man, new_grasps, seconds):
+        return {"grasps": man["totals"]["n_grasps"], "gps": f"{new_grasps / seconds:.1f}"}
+
+    return run_shards(out, man, todo, cfg.n_scenes, lambda k: (generate_shard, (cfg, k, str(out), camera)),
+                      workers=workers, progress=progress, postfix=postfix)
 
 
 # -- statistics ---------------------------------------------------------------------------------------
@@ -490,6 +584,23 @@ def stats(out: str | os.PathLike) -> dict:
         per_set[g] = {"n": int(m.sum()), "n_unique_objects": len({grasp_objs[j] for j in np.flatnonzero(m)}),
                       "positive_rate": float((r[m] >= 0.5).mean()), "collision_rate": float(col[m].mean()),
                       "positive_rate_collision_free": float((r[free] >= 0.5).mean()) if free.any() else None}
+    net = None
+    if "net_q" in d and n:
+        # A folder of the network's own picks: how often its confidence is contradicted by the
+        # labels (a false positive: q >= 0.5 where the physics gives robustness < 0.5).
+        confident = d["net_q"] >= 0.5
+        fp = confident & (r < 0.5)
+        net = {"n": n, "mean_net_q": float(d["net_q"].mean()), "mean_net_c": float(d["net_c"].mean()),
+               "mean_label_robustness": float(r.mean()), "n_net_q_ge_0.5": int(confident.sum()),
+               "false_positive_rate": float(fp.mean()),
+               "false_positive_rate_of_confident": float(fp.sum() / confident.sum()) if confident.any() else None,
+               "label_collision_rate_of_confident": float(col[confident].mean()) if confident.any() else None}
+        # An on-policy shard stores each object's picks best first: the first row of an object is
+        # the pick the planner would execute on it.
+        _, first = np.unique(np.c_[d["scene"], d["instance"]], axis=0, return_index=True)
+        fc, fr = confident[first], r[first]
+        net["best_per_object"] = {"n": int(len(first)), "positive_rate": float((fr >= 0.5).mean()),
+                                  "false_positive_rate_of_confident": float((fr[fc] < 0.5).mean()) if fc.any() else None}
     return {
         "folder": str(out), "split": man["config"]["split"], "n_scenes": len(d["specs"]),
         "n_object_instances": len(objs), "n_unique_objects": len(set(objs)), "n_grasps": n,
@@ -505,6 +616,7 @@ def stats(out: str | os.PathLike) -> dict:
         "cpu_seconds": man["totals"]["cpu_seconds"], "label": _identity_of(man["config"])["label"],
         "config": man["config"], "code": man["code"], "camera": _folder_camera(Path(out), man),
         "label_agreement": man.get("label_agreement") or _agreement_near(Path(out)),
+        "network_vs_label": net,
     }
 
 
@@ -538,6 +650,17 @@ def format_stats(s: dict) -> str:
         lines.append(f"  object set {k:<13} n={v['n']:<7} objects {v['n_unique_objects']:<4} positive "
                      f"{pct(v['positive_rate'])}, collision {pct(v['collision_rate'])}, positive when "
                      f"collision-free {pct(v['positive_rate_collision_free'])}")
+    net = s.get("network_vs_label")
+    if net:
+        lines.append(f"  network vs label ({net['n']} picks): mean q {net['mean_net_q']:.3f}, mean c "
+                     f"{net['mean_net_c']:.3f}, mean label robustness {net['mean_label_robustness']:.3f}; "
+                     f"q >= 0.5 on {net['n_net_q_ge_0.5']}, false positives (q >= 0.5, label < 0.5) "
+                     f"{pct(net['false_positive_rate'])} of all, {pct(net['false_positive_rate_of_confident'])} "
+                     f"of q >= 0.5 (label collision {pct(net['label_collision_rate_of_confident'])})")
+        best = net.get("best_per_object")
+        if best:
+            lines.append(f"    best pick per object ({best['n']}): positive {pct(best['positive_rate'])}, false "
+                         f"positives {pct(best['false_positive_rate_of_confident'])} of q >= 0.5")
     lines.append("  robustness histogram (all grasps):")
     e, c = s["robustness_histogram"]["edges"], s["robustness_histogram"]["counts"]
     top = max(c) if c and max(c) else 1

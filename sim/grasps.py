@@ -59,6 +59,7 @@ class Sampler(IntEnum):
     NEAR_TABLE = 6  # collision-free antipodal, moved vertically to (mostly into) the table
     NEAR_ROTATED = 7  # collision-free antipodal turned just out of the friction cone, backed off
     CEM_GAUSSIAN = 8  # drawn from CEM's first-iteration Gaussian around the planner's seeds
+    PLANNER_PICK = 9  # a planner's own top pick with a given network (sim.onpolicy: on-policy hard examples)
 
 
 @dataclass(frozen=True)

@@ -85,6 +85,29 @@ def scene_cloud(spec_json: str, cache_dir: str | os.PathLike | None = DEFAULT_CA
     return pts, lab
 
 
+def _concatenate(parts: list[dict], dirs: list[Path]) -> dict:
+    """``load_dataset`` results of several folders as one: the grasp columns concatenated, scene
+    indices of each folder shifted past the previous folders' largest. One folder: itself."""
+    offsets, off = [], 0
+    for d in parts:
+        offsets.append(off)
+        keys = list(d["specs"]) + d["scene"].tolist()
+        off += (max(keys) + 1) if keys else 0
+    if len(parts) == 1:
+        return {**parts[0], "manifests": [parts[0]["manifest"]], "scene_offsets": offsets}
+    splits = {str(p): d["manifest"]["config"]["split"] for p, d in zip(dirs, parts)}
+    if len(set(splits.values())) > 1:
+        raise ValueError(f"data_dir: folders of different object splits {splits}; train on one split")
+    cols = ("scene", "instance", "position", "quaternion", "successes", "trials", "collision", "sampler", "robustness")
+    out = {k: np.concatenate([d[k] for d in parts]) for k in cols}
+    out["scene"] = np.concatenate([d["scene"].astype(np.int64) + o for d, o in zip(parts, offsets)]).astype(np.int32)
+    out["specs"] = {s + o: js for d, o in zip(parts, offsets) for s, js in d["specs"].items()}
+    out["manifest"] = parts[0]["manifest"]
+    out["manifests"] = [d["manifest"] for d in parts]
+    out["scene_offsets"] = offsets
+    return out
+
+
 @dataclass
 class _Object:
     scene: int
@@ -94,7 +117,13 @@ class _Object:
 
 
 class GraspTrainSet:
-    """A dataset folder as a ``model.train.BatchSource``.
+    """A dataset folder, or several concatenated, as a ``model.train.BatchSource``.
+
+    ``data_dir``: one folder, or a list of folders (e.g. ``data/v2/train`` and an on-policy folder
+    of ``equigq data onpolicy``), each verified on load; their grasps are concatenated in the given
+    order and scene indices of later folders are shifted past the earlier ones' (so two folders'
+    scene 0 stay two scenes). A one-folder list reads exactly as that folder alone. Folders of
+    different object splits are refused (that would train on another split's objects).
 
     ``augment=True`` (training): perturbed crop centres, Gaussian translation, shuffled groups.
     ``augment=False`` (validation): centroid crops, one group per object (up to
@@ -104,7 +133,7 @@ class GraspTrainSet:
     stored pose (None: each spec's own camera).
     """
 
-    def __init__(self, data_dir: str | os.PathLike, n_points: int = 1024, crop_radius: float = 0.1, *,
+    def __init__(self, data_dir: str | os.PathLike | list[str | os.PathLike], n_points: int = 1024, crop_radius: float = 0.1, *,
                  grasps_per_crop: int = 32, crops_per_batch: int = 8, augment: bool = True, seed: int = 0,
                  center_noise: float = 0.02, translation_sigma: float = 0.005, max_grasps: int | None = None,
                  cache_dir: str | os.PathLike | None = DEFAULT_CACHE, progress: bool = False, sensor=None) -> None:
@@ -112,14 +141,22 @@ class GraspTrainSet:
 
         if grasps_per_crop < 1 or crops_per_batch < 1:
             raise ValueError("grasps_per_crop and crops_per_batch must be >= 1")
-        self.data_dir = Path(data_dir)
+        dirs = [data_dir] if isinstance(data_dir, (str, os.PathLike)) else list(data_dir)
+        if not dirs:
+            raise ValueError("data_dir: expected at least one dataset folder, got none")
+        self.data_dirs = [Path(p) for p in dirs]
+        if len({p.resolve() for p in self.data_dirs}) != len(self.data_dirs):
+            raise ValueError(f"data_dir: a folder is given twice in {[str(p) for p in self.data_dirs]}")
+        self.data_dir = self.data_dirs[0]
         self.n_points, self.crop_radius = n_points, crop_radius
         self.grasps_per_crop, self.crops_per_batch = grasps_per_crop, crops_per_batch
         self.augment, self.seed = augment, seed
         self.sensor = sensor
         self.center_noise, self.translation_sigma = center_noise, translation_sigma
-        d = load_dataset(self.data_dir)
+        d = _concatenate([load_dataset(p) for p in self.data_dirs], self.data_dirs)
         self.manifest = d["manifest"]
+        self.manifests = d["manifests"]
+        self.scene_offsets = d["scene_offsets"]
         self.R = quat_to_matrix(d["quaternion"].astype(np.float64)).astype(np.float32) if len(d["scene"]) else \
             np.zeros((0, 3, 3), np.float32)
         self.t = d["position"].astype(np.float32)
@@ -226,7 +263,15 @@ class GraspTrainSet:
 
     def describe(self) -> dict:
         tot = self.manifest.get("totals", {})
-        return {"folder": str(self.data_dir), "split": self.manifest["config"]["split"],
+        many = {}
+        if len(self.data_dirs) > 1:
+            many = {"folders": [{"folder": str(p), "generation": m["config"], "code": m.get("code"),
+                                 "n_grasps_in_folder": int(m.get("totals", {}).get("n_grasps", 0)),
+                                 "scene_offset": off}
+                                for p, m, off in zip(self.data_dirs, self.manifests, self.scene_offsets)]}
+            tot = {"n_grasps": sum(f["n_grasps_in_folder"] for f in many["folders"])}
+        return {"folder": str(self.data_dir) if len(self.data_dirs) == 1 else [str(p) for p in self.data_dirs],
+                **many, "split": self.manifest["config"]["split"],
                 "generation": self.manifest["config"], "code": self.manifest.get("code"),
                 "n_scenes": len(self.clouds), "n_objects": len(self.objects), "n_grasps": self.n_grasps,
                 "n_grasps_in_folder": int(tot.get("n_grasps", len(self.q))), "dropped_occluded": int(self.dropped),

@@ -350,7 +350,8 @@ def test_stats_report_every_sampler_code(tmp_path):
     text = format_stats(s)
     for k in Sampler:
         assert k.name.lower() in text
-    assert "mix v2" in text and "share 11.1 % / 5 %" in text  # near_sideways: 1 of 9, the mix's 5 %
+    assert "mix v2" in text and "share 10.0 % / 5 %" in text  # near_sideways: 1 of 10, the mix's 5 %
+    assert "planner_pick    n=1       share 10.0 % / -" in text  # a code no mix draws
     # a code beyond the known ones is corrupt
     arrays["sampler"] = [0] * (n - 1) + [_MAX_SAMPLER + 1]
     write_shard(tmp_path, 0, [spec], arrays, meta)

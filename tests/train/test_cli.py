@@ -70,3 +70,43 @@ def test_panel_labels_are_distinct():
     assert _panel_labels(["a", "b"], ["111111aa", "222222bb"]) == ["a", "b"]
     assert _panel_labels(["a", "a", "b"], ["111111aa", "222222bb", "333333cc"]) == ["a 111111", "a 222222", "b"]
     assert _panel_labels(["a", "a"], ["111111aa", "111111aa"]) == ["a 111111 #1", "a 111111 #2"]
+
+
+def test_train_on_two_folders_sees_both_and_records_both(toy_data, cache_dir, tmp_path, monkeypatch):
+    from model.train import TrainConfig, Trainer
+    from model.config import get_config
+    from sim.trainset import GraspTrainSet
+    from tests.train.conftest import make_toy_dataset
+
+    monkeypatch.setenv("EQUIGQ_CACHE", str(cache_dir))
+    other = tmp_path / "other"
+    other.mkdir()
+    make_toy_dataset(other, cache_dir, seeds=(13,))
+    common = ["--config", "graspgen", "--epochs", "0.2", "--n-points", "64", "--threads", "1", "--no-progress",
+              "--precision", "fp32"]
+    r = CliRunner().invoke(app, ["train", "--data", str(toy_data), "--data", str(other), "--out", str(tmp_path / "two"),
+                                 *common])
+    assert r.exit_code == 0, r.output
+    n_a = len(GraspTrainSet(toy_data, 64, cache_dir=cache_dir).q)
+    n_b = len(GraspTrainSet(other, 64, cache_dir=cache_dir).q)
+    meta = torch.load(tmp_path / "two" / "final.pt", weights_only=True)["meta"]
+    assert meta["data"]["n_grasps"] == n_a + n_b and f"train {n_a + n_b} grasps" in r.output
+    assert meta["data"]["folder"] == [str(toy_data), str(other)]
+    assert [f["folder"] for f in meta["data"]["folders"]] == [str(toy_data), str(other)]
+    # one --data is the run it always was: the same weights, bit for bit, as the trainer on that folder
+    r = CliRunner().invoke(app, ["train", "--data", str(toy_data), "--out", str(tmp_path / "one"), *common])
+    assert r.exit_code == 0, r.output
+    src = GraspTrainSet(toy_data, 64, 0.1, grasps_per_crop=32, crops_per_batch=8, augment=True, seed=0,
+                        cache_dir=cache_dir)
+    tr = Trainer(get_config("graspgen", n_points=64), TrainConfig(epochs=0.2, precision="fp32", seed=0, threads=1,
+                                                                   lr_decay_every=0.2 / 25), src,
+                 tmp_path / "direct", progress=False)
+    tr.fit(resume=False)
+    cli_sd = torch.load(tmp_path / "one" / "final.pt", weights_only=True)["state_dict"]
+    direct_sd = torch.load(tmp_path / "direct" / "final.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(cli_sd[k], direct_sd[k]) for k in direct_sd)
+    meta1 = torch.load(tmp_path / "one" / "final.pt", weights_only=True)["meta"]
+    assert meta1["data"]["folder"] == str(toy_data) and "folders" not in meta1["data"]
+    bad = CliRunner().invoke(app, ["train", "--data", str(toy_data), "--data", str(tmp_path / "missing"), "--out",
+                                   str(tmp_path / "bad"), *common])
+    assert bad.exit_code == 2 and "--data" in bad.output

@@ -78,3 +78,42 @@ def test_stored_scenes_can_be_seen_with_another_camera(toy_data, cache_dir):
     other = _src(toy_data, cache_dir, sensor=low)
     assert other.describe()["sensor"] == low.sensor_dict()
     np.testing.assert_array_equal(other.clouds[s][0], pts)
+
+
+def test_a_one_folder_list_reads_exactly_as_the_folder(toy_data, cache_dir):
+    one = _src(toy_data, cache_dir, seed=3)
+    listed = GraspTrainSet([toy_data], 64, 0.1, grasps_per_crop=16, crops_per_batch=4, cache_dir=cache_dir, seed=3)
+    assert listed.data_dirs == [toy_data] and listed.describe() == one.describe()
+    for i in range(one.n_batches()):
+        a, b = one.batch(1, i), listed.batch(1, i)
+        for f in ("points", "crop_index", "R", "t_rel", "q", "c", "grasp_id"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+
+
+def test_several_folders_concatenate_with_their_scenes_kept_apart(toy_data, cache_dir, tmp_path):
+    import pytest
+
+    from tests.train.conftest import make_toy_dataset
+
+    other = tmp_path / "other"
+    other.mkdir()
+    make_toy_dataset(other, cache_dir, seeds=(13,))
+    a, b = _src(toy_data, cache_dir), _src(other, cache_dir)
+    both = GraspTrainSet([toy_data, other], 64, 0.1, grasps_per_crop=16, crops_per_batch=4, cache_dir=cache_dir)
+    assert both.n_grasps == a.n_grasps + b.n_grasps and len(both.q) == len(a.q) + len(b.q)
+    # toy scenes 0, 1 then the other folder's scene 0 as scene 2, with its own cloud
+    assert both.scene_offsets == [0, 2] and sorted(both.clouds) == [0, 1, 2]
+    np.testing.assert_array_equal(both.clouds[2][0], b.clouds[0][0])
+    np.testing.assert_array_equal(both.q, np.concatenate([a.q, b.q]))
+    ids = np.concatenate([both.batch(0, i).grasp_id for i in range(both.n_batches())])
+    assert sorted(ids.tolist()) == list(range(both.n_grasps))
+    desc = both.describe()
+    assert desc["folder"] == [str(toy_data), str(other)] and desc["n_grasps_in_folder"] == len(both.q)
+    assert [f["n_grasps_in_folder"] for f in desc["folders"]] == [len(a.q), len(b.q)]
+    with pytest.raises(ValueError, match="^data_dir: a folder is given twice"):
+        GraspTrainSet([toy_data, toy_data], 64, cache_dir=cache_dir)
+    val = tmp_path / "val"
+    val.mkdir()
+    make_toy_dataset(val, cache_dir, seeds=(14,), split="val")
+    with pytest.raises(ValueError, match="^data_dir: folders of different object splits"):
+        GraspTrainSet([toy_data, val], 64, cache_dir=cache_dir)
