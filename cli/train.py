@@ -33,6 +33,8 @@ def train(
     threads: int | None = typer.Option(None, help="torch intra-op threads"),
     device: str | None = typer.Option(None, help="cpu / cuda (default: cuda when available)"),
     resume: bool = typer.Option(True, help="continue from OUT/last.pt when it exists"),
+    init: Path | None = typer.Option(None, help="start from this checkpoint's weights (fine-tuning: fresh optimizer "
+                                     "and schedule; same model config); ignored when resuming OUT/last.pt"),
     progress: bool = typer.Option(True),
 ) -> None:
     """Train a model with the paper's recipe on a generated dataset."""
@@ -68,6 +70,12 @@ def train(
                + (f" from {len(data)} folders" if len(data) > 1 else "")
                + (f", val {vsrc.n_grasps} grasps" if vsrc else "") + f"; out {out}")
     trainer = Trainer(cfg, tc, src, out, val_src=vsrc, device=device, progress=progress)
+    if init is not None and not (resume and (out / "last.pt").exists()):
+        try:
+            trainer.init_weights(init)
+        except ValueError as e:
+            raise typer.BadParameter(str(e), param_hint="--init") from e
+        typer.echo(f"weights from {init} ({trainer.init_from['weights_id']})")
     n_par = sum(p.numel() for p in trainer.net.parameters())
     typer.echo(f"{n_par:,} parameters, {trainer.steps_per_epoch} steps/epoch, {trainer.total_steps} steps "
                f"({epochs:.2f} epochs), lr {trainer.base_lr:g} x{tc.lr_decay} every {tc.lr_decay_every:.3g} epochs, "

@@ -228,6 +228,7 @@ class Trainer:
         self.train_seconds = 0.0
         self.history: list[dict] = []
         self.stop_reason: str | None = None
+        self.init_from: dict | None = None  # the checkpoint the weights started from (fine-tuning)
 
     # -- schedule ---------------------------------------------------------------------------------
     def lr_at(self, step: int) -> float:
@@ -242,7 +243,7 @@ class Trainer:
                 "train_seconds": round(self.train_seconds, 1), "stop_reason": self.stop_reason,
                 "data": self.train_src.describe(),
                 "val_data": self.val_src.describe() if self.val_src is not None else None,
-                "machine": _machine(), "history": self.history}
+                "machine": _machine(), "history": self.history, "init_from": self.init_from}
 
     def save(self, path: str | Path, resumable: bool = True) -> Path:
         """``{"config", "state_dict", "meta"}`` (loads with ``GraspEvaluator.from_checkpoint``);
@@ -258,6 +259,25 @@ class Trainer:
         torch.save(blob, tmp)
         os.replace(tmp, path)  # a kill mid-write never leaves a truncated last.pt
         return path
+
+    def init_weights(self, path: str | Path) -> None:
+        """Start from another run's weights (fine-tuning): the network's parameters only; the
+        optimizer, schedule, step count and RNG start fresh. The checkpoint must hold this model
+        config (points per crop included), so that its weights mean the same thing here."""
+        import hashlib
+
+        path = Path(path)
+        try:
+            blob = path.read_bytes()
+            ck = torch.load(path, map_location="cpu", weights_only=False)
+            cfg, state = ModelConfig.from_dict(ck["config"]), ck["state_dict"]
+        except (OSError, KeyError, TypeError, ValueError, RuntimeError, EOFError) as e:
+            raise ValueError(f"init: {path} is not a readable checkpoint ({e})") from e
+        if cfg != self.cfg:
+            raise ValueError(f"init: {path} holds model {cfg.name!r} with another config than {self.cfg.name!r}")
+        self.net.load_state_dict(state)
+        self.init_from = {"path": str(path), "weights_id": hashlib.sha256(blob).hexdigest()[:12],
+                          "seen_grasps": int(ck.get("meta", {}).get("seen_grasps", 0) or 0)}
 
     def resume(self, path: str | Path) -> None:
         ck = load_training_checkpoint(path)
@@ -277,6 +297,7 @@ class Trainer:
         self.train_seconds = float(ck["train"]["train_seconds"])
         torch.set_rng_state(ck["train"]["torch_rng"])
         self.history = list(ck["meta"].get("history", []))
+        self.init_from = ck["meta"].get("init_from")
         self.stop_reason = ck["meta"].get("stop_reason")
         log.info("resumed %s at step %d / %d", path, self.step, self.total_steps)
 

@@ -110,3 +110,31 @@ def test_train_on_two_folders_sees_both_and_records_both(toy_data, cache_dir, tm
     bad = CliRunner().invoke(app, ["train", "--data", str(toy_data), "--data", str(tmp_path / "missing"), "--out",
                                    str(tmp_path / "bad"), *common])
     assert bad.exit_code == 2 and "--data" in bad.output
+
+
+def test_init_starts_from_another_runs_weights_with_a_fresh_schedule(toy_data, cache_dir, tmp_path, monkeypatch):
+    """--init: the new run starts from the given checkpoint's weights (at a vanishing lr they stay
+    them, while a run without --init does not), its step count starts fresh, the source is
+    recorded; a checkpoint of another config is refused naming --init."""
+    monkeypatch.setenv("EQUIGQ_CACHE", str(cache_dir))
+    base = ["train", "--config", "graspgen", "--data", str(toy_data), "--n-points", "64", "--threads", "1",
+            "--no-progress"]
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "a"), "--epochs", "2", "--seed", "3"])
+    assert r.exit_code == 0, r.output
+    src = tmp_path / "a" / "final.pt"
+    tiny = ["--epochs", "0.01", "--lr", "1e-12"]
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "b"), "--init", str(src)] + tiny)
+    assert r.exit_code == 0, r.output
+    fresh = CliRunner().invoke(app, base + ["--out", str(tmp_path / "c")] + tiny)
+    assert fresh.exit_code == 0, fresh.output
+    a, b, c = (torch.load(tmp_path / n / "final.pt", weights_only=False) for n in "abc")
+    # parameters only: BatchNorm's running statistics move with every training batch, whatever the lr
+    gap = lambda x, y: max(float((x["state_dict"][k].float() - y["state_dict"][k].float()).abs().max())  # noqa: E731
+                           for k in x["state_dict"] if x["state_dict"][k].is_floating_point() and "running_" not in k)
+    assert gap(a, b) < 1e-6 < 1e-3 < gap(a, c)
+    assert b["meta"]["init_from"]["path"] == str(src) and b["meta"]["init_from"]["seen_grasps"] == a["meta"]["seen_grasps"]
+    assert b["meta"]["seen_grasps"] < a["meta"]["seen_grasps"] and c["meta"]["init_from"] is None
+    r = CliRunner().invoke(app, ["train", "--config", "pointnetgpd_light", "--data", str(toy_data), "--n-points", "64",
+                                 "--threads", "1", "--no-progress", "--out", str(tmp_path / "d"), "--epochs", "0.01",
+                                 "--init", str(src)])
+    assert r.exit_code != 0 and "--init" in r.output and "another config" in r.output
