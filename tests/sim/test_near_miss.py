@@ -154,7 +154,7 @@ def test_v2_mix_yields_its_shares(scene_of):
         counts = np.bincount([c.sampler for c in cands], minlength=len(Sampler))
         want = apportion(100, MIXES["v2"])
         assert counts.tolist() == [want.get(s, 0) for s in Sampler]
-        assert counts.tolist() == [40, 15, 15, 4, 4, 5, 3, 4, 10]
+        assert counts.tolist() == [40, 15, 15, 4, 4, 5, 3, 4, 10, 0]  # planner picks: equigq data onpolicy only
         assert all(c.instance == inst for c in cands)
 
 
