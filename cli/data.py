@@ -9,6 +9,12 @@ import typer
 
 app = typer.Typer(no_args_is_help=True)
 
+#: options `generate` and `onpolicy` share (the same protocol knobs, named and explained once)
+Trials = Annotated[int, typer.Option(help="physics trials per collision-free grasp (paper: 25)")]
+EarlyStop = Annotated[int, typer.Option(help="stop after k unanimous trials (0 = full protocol)")]
+MinObjects = Annotated[int, typer.Option(help="fewest objects per scene (paper: 1)")]
+MaxObjects = Annotated[int, typer.Option(help="most objects per scene (paper: 12)")]
+
 
 @app.command("generate")
 def generate(
@@ -20,10 +26,10 @@ def generate(
     object_set: Annotated[str, typer.Option(help="'pybullet', 'household', 'mixed' (both, the v2 data) or a folder "
                                                   "of .urdf/.obj/.stl objects")] = "pybullet",
     grasps_per_object: Annotated[int, typer.Option(help="candidates per object instance (paper: 100)")] = 100,
-    trials: Annotated[int, typer.Option(help="physics trials per collision-free grasp (paper: 25)")] = 25,
-    early_stop: Annotated[int, typer.Option(help="stop after k unanimous trials (0 = full protocol)")] = 0,
-    min_objects: Annotated[int, typer.Option(help="fewest objects per scene (paper: 1)")] = 1,
-    max_objects: Annotated[int, typer.Option(help="most objects per scene (paper: 12)")] = 12,
+    trials: Trials = 25,
+    early_stop: EarlyStop = 0,
+    min_objects: MinObjects = 1,
+    max_objects: MaxObjects = 12,
     workers: Annotated[int, typer.Option(help="worker processes (0 = all cores)")] = 0,
     mix: Annotated[str, typer.Option(help="sampler mix: 'paper' (50/25/25) or 'v2' (+30 % near-miss and CEM-shaped "
                                           "grasps, data/README.md)")] = "paper",
@@ -71,11 +77,11 @@ def onpolicy(
     object_set: Annotated[str, typer.Option(help="'pybullet', 'household', 'mixed' (the v2 data) or a folder of "
                                                   "objects")] = "mixed",
     picks_per_object: Annotated[int, typer.Option(help="best distinct planner picks labelled per object")] = 4,
-    trials: Annotated[int, typer.Option(help="physics trials per collision-free grasp (paper: 25)")] = 25,
-    early_stop: Annotated[int, typer.Option(help="stop after k unanimous trials (0 = full protocol)")] = 5,
+    trials: Trials = 25,
+    early_stop: EarlyStop = 5,
     label: Annotated[str, typer.Option(help="label protocol: 'full' or 'fast' (data/v2/train's)")] = "fast",
-    min_objects: Annotated[int, typer.Option(help="fewest objects per scene (paper: 1)")] = 1,
-    max_objects: Annotated[int, typer.Option(help="most objects per scene (paper: 12)")] = 12,
+    min_objects: MinObjects = 1,
+    max_objects: MaxObjects = 12,
     cem_iterations: Annotated[int, typer.Option(help="CEM rounds after the seeds (paper: 10)")] = 10,
     cem_samples: Annotated[int, typer.Option(help="CEM candidates per crop per round (paper: 128)")] = 128,
     cem_seeds: Annotated[int, typer.Option(help="antipodal seeds per crop (paper: 256)")] = 256,

@@ -17,6 +17,7 @@ the batches an uninterrupted run would have seen.
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import logging
 import math
@@ -269,7 +270,7 @@ class Trainer:
         path = Path(path)
         try:
             blob = path.read_bytes()
-            ck = torch.load(path, map_location="cpu", weights_only=False)
+            ck = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=False)  # one read: hashed and loaded
             cfg, state = ModelConfig.from_dict(ck["config"]), ck["state_dict"]
         except (OSError, KeyError, TypeError, ValueError, RuntimeError, EOFError) as e:
             raise ValueError(f"init: {path} is not a readable checkpoint ({e})") from e

@@ -15,6 +15,7 @@ from cli import app
 from sim.dataset import ShardCorrupt, load_dataset, scene_seed, stats, verify, write_shard
 from sim.onpolicy import distinct_picks
 from tests.service.helpers import tiny_checkpoint
+from tests.train.conftest import _one_thread  # noqa: F401 -- autouse: one torch thread, as in training
 
 TRIALS = 2
 PICKS = 2
@@ -24,12 +25,6 @@ ARGS = ["--scenes", "2", "--seed", "3", "--max-objects", "2", "--trials", str(TR
         "--workers", "1", "--threads", "1"]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")
