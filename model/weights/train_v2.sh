@@ -5,6 +5,14 @@
 # reuse the episode logs they already have).
 #
 #   model/weights/train_v2.sh [STEP...]      STEP: freeze train select table map cell   (default: all)
+#   model/weights/train_v2.sh train MODEL...      train those runs only, one after the other
+#   model/weights/train_v2.sh persist [MODEL...]   copy the runs' resumable state into PERSIST (tracked)
+#
+# runs/ is not tracked, and a fresh clone (a new session, another machine) starts without it: the
+# training state lives on in PERSIST (model/weights/v2_progress/<model>/: last.pt, candidates/,
+# metrics.jsonl, log.jsonl) and the frozen data snapshot's manifest (PERSIST/data_train.manifest.json,
+# whose shards are tracked in TRAIN). `freeze` rebuilds the same snapshot from it and `train`
+# restores each run from it before resuming, so a run continues bit-exactly on any clone.
 #
 # Budget rules (issue 13; MODEL_CARD.md "Evaluator v2"): BUDGET grasp samples (10x the 135,855 of
 # the v1 runs) unless validation loss plateaus first (PATIENCE validations without gain, one every
@@ -19,6 +27,7 @@ TRAIN=${TRAIN:-data/v2/train} VAL=${VAL:-data/v2/val} VAL_V1=${VAL_V1:-data/val}
 NPTS=${NPTS:-512}            # EquiGQNet / (c) / light / late fusion crop size: MODEL_CARD.md "Points per crop"
 BUDGET=${BUDGET:-1358550} BUDGET_C=${BUDGET_C:-460000} BUDGET_PUB=${BUDGET_PUB:-800000}
 VAL_EVERY=${VAL_EVERY:-100000} PATIENCE=${PATIENCE:-4}
+PERSIST=${PERSIST:-model/weights/v2_progress}
 PY=${PY:-.venv/bin/python} EQ=${EQ:-.venv/bin/equigq}
 MODELS=(equigqnet pointnetgpd_published pointnetgpd_light graspgen early_fusion_c)
 declare -A LABEL=([equigqnet]=equigqnet [pointnetgpd_published]=pointnetgpd_published
@@ -30,14 +39,35 @@ mkdir -p "$RUNS"
 freeze() {  # freeze SRC DST: manifest first, then the shards it lists (a growing folder stays consistent)
   mkdir -p "$2"
   [ -f "$2/manifest.json" ] && return 0
-  cp "$1/manifest.json" "$2/manifest.json"
+  if [ -f "$PERSIST/data_train.manifest.json" ]; then  # the snapshot the persisted runs trained on
+    cp "$PERSIST/data_train.manifest.json" "$2/manifest.json"
+  else
+    cp "$1/manifest.json" "$2/manifest.json"
+    cp "$2/manifest.json" "$PERSIST/data_train.manifest.json"
+  fi
   $PY -c "import json,sys; print('\n'.join(e['file'] for e in json.load(open(sys.argv[1]))['shards'].values()))" \
     "$2/manifest.json" | while read -r f; do cp "$1/$f" "$2/$f"; done
   $EQ data verify "$2"
 }
 
+restore() {  # restore MODEL: a fresh clone has no runs/; continue from the persisted state
+  local m=$1
+  [ -f "$RUNS/$m/last.pt" ] || [ ! -f "$PERSIST/$m/last.pt" ] || {
+    mkdir -p "$RUNS/$m"; cp -r "$PERSIST/$m/." "$RUNS/$m/"; echo "restored $m from $PERSIST/$m"; }
+}
+
+persist() {  # persist MODEL: what a fresh clone needs to resume it (weights-only candidates included)
+  local m=$1
+  [ -f "$RUNS/$m/last.pt" ] || return 0
+  mkdir -p "$PERSIST/$m/candidates"
+  cp "$RUNS/$m/last.pt" "$PERSIST/$m/last.pt.tmp" && mv "$PERSIST/$m/last.pt.tmp" "$PERSIST/$m/last.pt"
+  for f in metrics.jsonl log.jsonl final.pt; do [ -f "$RUNS/$m/$f" ] && cp "$RUNS/$m/$f" "$PERSIST/$m/$f"; done
+  [ -d "$RUNS/$m/candidates" ] && cp -n "$RUNS/$m/candidates/"*.pt "$PERSIST/$m/candidates/" 2>/dev/null || true
+}
+
 train() {  # train MODEL BUDGET [extra args]
   local m=$1 b=$2; shift 2
+  restore "$m"
   local npts=(--n-points "$NPTS")
   [ "$m" = pointnetgpd_published ] && npts=()  # its config's 2,048 crop points (model/config.py)
   nice -n 10 $EQ train --config "$m" --data "$RUNS/data/train" --val "$VAL" "${npts[@]}" \
@@ -49,6 +79,18 @@ select_one() {  # select MODEL: the cell picks among its candidates (logs reused
   nice -n 10 $EQ replay select "$RUNS/$1" --out "$RUNS/$1/selection" | tee "$RUNS/$1.select.txt"
 }
 
+if [ "${STEPS[0]}" = persist ]; then
+  P=("${STEPS[@]:1}"); [ ${#P[@]} -eq 0 ] && P=("${MODELS[@]}")
+  for m in "${P[@]}"; do persist "$m"; done
+  exit 0
+fi
+declare -A BUDGETS=([equigqnet]=$BUDGET [pointnetgpd_published]=$BUDGET_PUB [pointnetgpd_light]=$BUDGET
+                    [graspgen]=$BUDGET [early_fusion_c]=$BUDGET_C)
+if [ "${STEPS[0]}" = train ] && [ ${#STEPS[@]} -gt 1 ]; then  # train MODEL...: those runs only, in order
+  freeze "$TRAIN" "$RUNS/data/train"
+  for m in "${STEPS[@]:1}"; do train "$m" "${BUDGETS[$m]}"; [ "$m" = equigqnet ] && { select_one equigqnet || true; }; done
+  exit 0
+fi
 want freeze && freeze "$TRAIN" "$RUNS/data/train"
 if want train; then
   # two lanes, one core each (~12 h and ~8 h): EquiGQNet first, and its selection right after it
