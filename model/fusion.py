@@ -7,7 +7,7 @@ from torch import nn
 
 from model.layers import MixConv
 
-__all__ = ["align_features", "aligned_translation", "pose9d", "MidLevelActionFusion", "QualityHead"]
+__all__ = ["align_features", "aligned_translation", "pose9d", "max_projection", "MidLevelActionFusion", "QualityHead"]
 
 
 def align_features(F_equiv: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
@@ -34,6 +34,58 @@ def pose9d(R: torch.Tensor, t_rel: torch.Tensor) -> torch.Tensor:
     return torch.cat([t_rel, R[:, :, 0], R[:, :, 1]], dim=-1)
 
 
+#: grasps per chunk of the max-pooled projection: 8 x 512 points x 512 channels of output stay in
+#: the cache instead of an (M, N, 512) tensor going through memory (and being kept for backward).
+MAX_PROJ_CHUNK = 8
+
+
+class _MaxProjection(torch.autograd.Function):
+    """``max_n (x_n W^T)`` with an argmax backward: of the (M, N, P) projection only the M x P
+    maxima receive gradient, so the backward gathers those rows of x (for dW) and scatters rows
+    of W (for dx) instead of two dense (M N) x P x D GEMMs through a dense max-pool gradient."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, W: torch.Tensor) -> torch.Tensor:
+        Wc = W.to(x.dtype)
+        vals, idx = [], []
+        for s in range(0, len(x), MAX_PROJ_CHUNK):
+            v, i = torch.matmul(x[s:s + MAX_PROJ_CHUNK], Wc.t()).max(dim=1)
+            vals.append(v)
+            idx.append(i)
+        out, arg = torch.cat(vals), torch.cat(idx)  # (M, P)
+        ctx.save_for_backward(x, W, arg)
+        return out
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        x, W, arg = ctx.saved_tensors
+        m, n, d = x.shape
+        rows = (arg + torch.arange(m, device=x.device).unsqueeze(1) * n).reshape(-1)  # (M P) rows of x
+        acc = torch.promote_types(W.dtype, torch.float32)
+        gx = gW = None
+        if ctx.needs_input_grad[0]:  # dx[m, arg[m, p]] += g[m, p] W[p]
+            # accumulated in fp32: a point that holds the maximum of many channels sums many rows
+            src = (g.unsqueeze(-1).to(acc) * W.to(acc).unsqueeze(0)).reshape(-1, d)
+            gx = torch.zeros(m * n, d, device=x.device, dtype=acc).index_add_(0, rows, src).view(m, n, d).to(x.dtype)
+        if ctx.needs_input_grad[1]:  # dW[p] = sum_m g[m, p] x[m, arg[m, p]]
+            xs = x.reshape(m * n, d).index_select(0, rows).view(m, -1, d)
+            gW = torch.einsum("mp,mpd->pd", g.to(acc), xs.to(acc)).to(W.dtype)
+        return gx, gW
+
+
+def max_projection(x: torch.Tensor, W: torch.Tensor) -> torch.Tensor:
+    """``max_n H_ij,n`` without its bias, ``H_ij,n = W F_ij,n`` (eq. maf_aggregation's max half):
+    x (M, N, D) point features, W (P, D) -> (M, P). Computed in chunks of grasps, in x's dtype
+    (bf16 under autocast, W cast to it). The gradient goes to one maximal point per channel (as
+    ``torch.max``); ``amax`` would split it among tied points, which bf16 makes common."""
+    if len(x) == 0:  # the dense form, so that an empty batch still has a graph
+        return torch.matmul(x, W.to(x.dtype).t()).amax(dim=1)
+    if torch.is_grad_enabled() and (x.requires_grad or W.requires_grad):
+        return _MaxProjection.apply(x, W)
+    Wc = W.to(x.dtype)
+    return torch.cat([torch.matmul(x[s:s + MAX_PROJ_CHUNK], Wc.t()).amax(dim=1) for s in range(0, len(x), MAX_PROJ_CHUNK)])
+
+
 class MidLevelActionFusion(nn.Module):
     """MAF (eqs. mixconv, maf_aggregation): ``F_ij^(l) = MixConv^(l)([F_canon,ij^(l) ; 1_N a_ij^T])``,
     ``H_ij = Linear([F_ij^(l)]_l)``, ``h_ij = [max_n H_ij,n ; mean_n H_ij,n]``.
@@ -55,7 +107,7 @@ class MidLevelActionFusion(nn.Module):
         # The projection of every point is the hot GEMM of the model. The bias is constant over n,
         # so max_n(W x_n + b) = max_n(W x_n) + b and mean_n(W x_n + b) = W mean_n(x_n) + b: the
         # pooled results are the paper's, without a bias pass or a second pass over H.
-        H_max = torch.matmul(x, W.t()).amax(dim=1) + b  # (M, proj)
+        H_max = max_projection(x, W) + b  # (M, proj)
         # the mean as a GEMM with a ones row: accumulates in fp32 without copying a bf16 x to fp32
         ones = x.new_full((len(x), 1, x.shape[1]), 1.0 / x.shape[1])
         H_mean = self.proj(torch.bmm(ones, x).squeeze(1))

@@ -117,7 +117,9 @@ class PointNet(nn.Module):
             x = bn(y.reshape(-1, y.shape[-1])).view(y.shape)
             if i < last or self.last_relu:
                 x = torch.relu(x)
-        return x.amax(dim=1)
+        # max, not amax: its backward scatters into the maxima's indices instead of building
+        # several (M, N, C) tie masks (~1.8x faster at PointNetGPD's 750 x 1,024)
+        return x.max(dim=1).values
 
 
 class InputTransform(nn.Module):

@@ -35,3 +35,29 @@ def test_check_detects_a_non_equivariant_layer():
     level = EdgeConv(d_in=21, d_equiv=3, d_prop=30, k=8).eval()
     f = lambda V: level(V.flatten(-2))[0].unflatten(-1, (1, 3))  # noqa: E731
     assert equivariance_error(f, X) > 1e-2
+
+
+@pytest.mark.parametrize("m", [0, 1, 19])  # 19: chunks of 8 plus a partial one
+def test_max_projection_matches_dense_max_pool_and_its_gradient(m):
+    """In float64 (no ties) the chunked forward and the argmax backward give the dense
+    ``amax(x W^T)`` and autograd's gradients of it."""
+    from model.fusion import max_projection
+
+    g = torch.Generator().manual_seed(m)
+    x0 = torch.randn(m, 37, 11, generator=g, dtype=torch.float64)
+    W0 = torch.randn(23, 11, generator=g, dtype=torch.float64)
+    w = torch.linspace(-1, 2, 23, dtype=torch.float64)
+    out = {}
+    for name, f in (("dense", lambda x, W: torch.matmul(x, W.t()).amax(dim=1)), ("fused", max_projection)):
+        x, W = x0.clone().requires_grad_(), W0.clone().requires_grad_()
+        y = f(x, W)
+        (y * w).sum().backward()
+        out[name] = (y.detach(), x.grad, W.grad)
+    assert out["fused"][0].shape == (m, 23)
+    for a, b in zip(out["dense"], out["fused"]):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    if m:
+        # one point per channel receives that channel's gradient
+        assert int((out["fused"][1].abs().sum(-1) > 0).sum()) <= m * 23
+        with torch.no_grad():
+            torch.testing.assert_close(max_projection(x0, W0), out["dense"][0])
