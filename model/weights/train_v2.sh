@@ -7,6 +7,7 @@
 #   model/weights/train_v2.sh [STEP...]      STEP: freeze train select table map cell   (default: all)
 #   model/weights/train_v2.sh train MODEL...      train those runs only, one after the other
 #   model/weights/train_v2.sh persist [MODEL...]   copy the runs' resumable state into PERSIST (tracked)
+#   model/weights/train_v2.sh restore [MODEL...]   the reverse, for runs missing from RUNS (train does it too)
 #
 # runs/ is not tracked, and a fresh clone (a new session, another machine) starts without it: the
 # training state lives on in PERSIST (model/weights/v2_progress/<model>/: last.pt, candidates/,
@@ -79,9 +80,9 @@ select_one() {  # select MODEL: the cell picks among its candidates (logs reused
   nice -n 10 $EQ replay select "$RUNS/$1" --out "$RUNS/$1/selection" | tee "$RUNS/$1.select.txt"
 }
 
-if [ "${STEPS[0]}" = persist ]; then
+if [ "${STEPS[0]}" = persist ] || [ "${STEPS[0]}" = restore ]; then
   P=("${STEPS[@]:1}"); [ ${#P[@]} -eq 0 ] && P=("${MODELS[@]}")
-  for m in "${P[@]}"; do persist "$m"; done
+  for m in "${P[@]}"; do "${STEPS[0]}" "$m"; done
   exit 0
 fi
 declare -A BUDGETS=([equigqnet]=$BUDGET [pointnetgpd_published]=$BUDGET_PUB [pointnetgpd_light]=$BUDGET
