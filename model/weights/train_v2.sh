@@ -8,6 +8,8 @@
 #   model/weights/train_v2.sh train MODEL...      train those runs only, one after the other
 #   model/weights/train_v2.sh persist [MODEL...]   copy the runs' resumable state into PERSIST (tracked)
 #   model/weights/train_v2.sh restore [MODEL...]   the reverse, for runs missing from RUNS (train does it too)
+#   model/weights/train_v2.sh keep [MINUTES]       loop: persist every run and commit PERSIST and the verified
+#                                                  TRAIN folder by path (never -a), every MINUTES (35)
 #
 # runs/ is not tracked, and a fresh clone (a new session, another machine) starts without it: the
 # training state lives on in PERSIST (model/weights/v2_progress/<model>/: last.pt, candidates/,
@@ -80,6 +82,16 @@ select_one() {  # select MODEL: the cell picks among its candidates (logs reused
   nice -n 10 $EQ replay select "$RUNS/$1" --out "$RUNS/$1/selection" | tee "$RUNS/$1.select.txt"
 }
 
+if [ "${STEPS[0]}" = keep ]; then  # keep [MINUTES]: the session's safety net while runs go on
+  every=$(( ${STEPS[1]:-35} * 60 ))
+  while sleep "$every"; do
+    for m in "${MODELS[@]}"; do persist "$m"; done
+    paths=("$PERSIST")
+    $EQ data verify "$TRAIN" >/dev/null 2>&1 && paths+=("$TRAIN")  # a shard half-written is not committed
+    git add "${paths[@]}"
+    git commit -q -m "v2 progress: run states persisted; $TRAIN verified" -- "${paths[@]}" && echo "$(date -u) committed ${paths[*]}"
+  done
+fi
 if [ "${STEPS[0]}" = persist ] || [ "${STEPS[0]}" = restore ]; then
   P=("${STEPS[@]:1}"); [ ${#P[@]} -eq 0 ] && P=("${MODELS[@]}")
   for m in "${P[@]}"; do "${STEPS[0]}" "$m"; done
