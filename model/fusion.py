@@ -34,8 +34,8 @@ def pose9d(R: torch.Tensor, t_rel: torch.Tensor) -> torch.Tensor:
     return torch.cat([t_rel, R[:, :, 0], R[:, :, 1]], dim=-1)
 
 
-#: grasps per chunk of the max-pooled projection: 8 x 512 points x 512 channels of output stay in
-#: the cache instead of an (M, N, 512) tensor going through memory (and being kept for backward).
+#: grasps per chunk of the max-pooled projection in training: 8 x 512 points x 512 channels of
+#: output stay in the cache instead of an (M, N, 512) tensor kept for the backward pass.
 MAX_PROJ_CHUNK = 8
 
 
@@ -76,14 +76,12 @@ class _MaxProjection(torch.autograd.Function):
 def max_projection(x: torch.Tensor, W: torch.Tensor) -> torch.Tensor:
     """``max_n H_ij,n`` without its bias, ``H_ij,n = W F_ij,n`` (eq. maf_aggregation's max half):
     x (M, N, D) point features, W (P, D) -> (M, P). Computed in chunks of grasps, in x's dtype
-    (bf16 under autocast, W cast to it). The gradient goes to one maximal point per channel (as
+    (bf16 under autocast, W cast to it) when training. The gradient goes to one maximal point per channel (as
     ``torch.max``); ``amax`` would split it among tied points, which bf16 makes common."""
-    if len(x) == 0:  # the dense form, so that an empty batch still has a graph
-        return torch.matmul(x, W.to(x.dtype).t()).amax(dim=1)
-    if torch.is_grad_enabled() and (x.requires_grad or W.requires_grad):
+    if len(x) and torch.is_grad_enabled() and (x.requires_grad or W.requires_grad):
         return _MaxProjection.apply(x, W)
-    Wc = W.to(x.dtype)
-    return torch.cat([torch.matmul(x[s:s + MAX_PROJ_CHUNK], Wc.t()).amax(dim=1) for s in range(0, len(x), MAX_PROJ_CHUNK)])
+    # inference (and an empty batch): the evaluator already hands over cache-sized chunks
+    return torch.matmul(x, W.to(x.dtype).t()).amax(dim=1)
 
 
 class MidLevelActionFusion(nn.Module):
