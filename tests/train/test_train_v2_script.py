@@ -18,10 +18,16 @@ def test_persist_then_restore_on_a_fresh_clone(tmp_path):
     (run / "last.pt").write_bytes(b"state-at-step-40")
     (run / "candidates" / "step-0000020.pt").write_bytes(b"weights-20")
     (run / "metrics.jsonl").write_text('{"seen_grasps": 4000}\n')
+    (run / "selection" / "step-0000020").mkdir(parents=True)  # the cell's episode logs of selection
+    (run / "selection" / "step-0000020" / "isolated-a-000.msgpack").write_bytes(b"episode")
+    (run / "selection" / "server-logs").mkdir()
+    (run / "selection" / "server-logs" / "server-1.log").write_text("uvicorn ...")
     assert _run(tmp_path, "persist", "equigqnet", "graspgen").returncode == 0
     kept = tmp_path / "persist" / "equigqnet"
     assert (kept / "last.pt").read_bytes() == b"state-at-step-40"
     assert (kept / "candidates" / "step-0000020.pt").read_bytes() == b"weights-20"
+    assert (kept / "selection" / "step-0000020" / "isolated-a-000.msgpack").read_bytes() == b"episode"
+    assert not (kept / "selection" / "server-logs").exists()  # servers' logs are not state
     assert not (tmp_path / "persist" / "graspgen").exists()  # a model with no run persists nothing
 
     subprocess.run(["rm", "-r", str(tmp_path / "runs")], check=True)  # the fresh clone
@@ -29,6 +35,7 @@ def test_persist_then_restore_on_a_fresh_clone(tmp_path):
     assert r.returncode == 0 and "restored equigqnet" in r.stdout
     assert (run / "last.pt").read_bytes() == b"state-at-step-40"
     assert (run / "metrics.jsonl").read_text() == '{"seen_grasps": 4000}\n'
+    assert (run / "selection" / "step-0000020" / "isolated-a-000.msgpack").read_bytes() == b"episode"
 
     # a run that exists is newer than the persisted copy: restore leaves it alone
     (run / "last.pt").write_bytes(b"state-at-step-60")
