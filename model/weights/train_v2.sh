@@ -67,8 +67,11 @@ persist() {  # persist MODEL: what a fresh clone needs to resume it (weights-onl
   for f in metrics.jsonl log.jsonl final.pt; do [ -f "$RUNS/$m/$f" ] && cp "$RUNS/$m/$f" "$PERSIST/$m/$f"; done
   [ -d "$RUNS/$m/candidates" ] && cp -n "$RUNS/$m/candidates/"*.pt "$PERSIST/$m/candidates/" 2>/dev/null || true
   # the cell's episode logs of selection (~4 MB), so that `select` on a fresh clone replays nothing
-  [ -d "$RUNS/$m/selection" ] && { mkdir -p "$PERSIST/$m/selection"
-    cp -ru "$RUNS/$m/selection/." "$PERSIST/$m/selection/"; rm -rf "$PERSIST/$m/selection/server-logs"; } || true
+  local e
+  for e in "$RUNS/$m/selection/"*; do  # not the servers' logs
+    [ -e "$e" ] && [ "${e##*/}" != server-logs ] && mkdir -p "$PERSIST/$m/selection" && cp -ru "$e" "$PERSIST/$m/selection/"
+  done
+  return 0
 }
 
 train() {  # train MODEL BUDGET [extra args]
