@@ -22,12 +22,15 @@ ADMISSIBILITY = {"all": None, "none": {"table": False, "free_space": False},
 
 
 def _planner(method: str, iterations: int | None, samples: int | None, seeds: int | None,
-             admissibility: str = "all", sampler: str | None = None):
+             admissibility: str = "all", sampler: str | None = None, finger_margin: float | None = None):
     from clients.replay import PlannerConfig
 
     cem = {k: v for k, v in (("iterations", iterations), ("samples", samples), ("seeds_per_crop", seeds))
            if v is not None}
-    return PlannerConfig(method=method, cem=cem or None, admissibility=ADMISSIBILITY[admissibility], sampler=sampler)
+    adm = ADMISSIBILITY[admissibility]
+    if finger_margin is not None:
+        adm = {**(adm or {}), "finger_margin_m": float(finger_margin)}
+    return PlannerConfig(method=method, cem=cem or None, admissibility=adm, sampler=sampler)
 
 
 @app.command("run")
@@ -51,6 +54,8 @@ def run(
     admissibility: str = typer.Option("all", help="scene tests: all (server default) | none (the paper's planner) "
                                       "| table | free_space"),
     sampler: Optional[str] = typer.Option(None, help="seed sampler: image_antipodal (server default) | normal_pairs"),
+    finger_margin: Optional[float] = typer.Option(None, min=0.0, max=0.01, help="admissibility.finger_margin_m (m); "
+                                                  "default: the server's"),
     plane: str = typer.Option("table", help="table: send the cell's table plane z = 0 with each cloud; none: let "
                               "the server fit it or fall back"),
     random_init: bool = typer.Option(False, help="serve a seeded random-init model (the planner-only baseline)"),
@@ -112,7 +117,7 @@ def run(
             typer.echo(f"{label}: {srv.url} serves {info.name} (weights {info.weights_id}"
                        f"{', RANDOM INIT' if info.random_init else ''})")
             for method in planner:
-                pcfg = _planner(method, cem_iterations, cem_samples, cem_seeds, admissibility, sampler)
+                pcfg = _planner(method, cem_iterations, cem_samples, cem_seeds, admissibility, sampler, finger_margin)
                 folder = out / label / method
                 t0, n = time.perf_counter(), 0
 

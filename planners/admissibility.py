@@ -6,7 +6,10 @@ needs the hand to stay above the table and out of what the camera sees (issue 11
 * **table**: every corner of the fingers and palm, at the grasp and along the straight pre-grasp
   approach (``planners.hand``), lies at least ``clearance`` above the support plane;
 * **collision_points**: at most ``max_hand_points`` observed points inside the finger or palm
-  volume swept by that approach (a small count tolerates sensor speckle);
+  volume swept by that approach (a small count tolerates sensor speckle), the fingers grown by
+  ``finger_margin`` on every side but the back: a finger that only grazes an observed surface
+  (a can's rim, a box's edge) stops the cell's approach as surely as one inside it, and the
+  depth camera places a surface a few mm off;
 * **empty**: at least ``min_closing_points`` observed points between the open fingers and at
   least ``min_depth`` behind the fingertips, i.e. there is something to close on, deep enough
   in the pads to hold (the dataset's grasps hold their contacts 5-40 mm deep, data/README.md);
@@ -49,12 +52,14 @@ class AdmissibilityParams:
     min_closing_points: int = 5  # observed points needed between the open fingers ...
     min_depth: float = 0.01  # m ... at least this far inside the pads (behind the fingertips)
     pre_grasp: float = hand.PRE_GRASP_DISTANCE  # m of straight approach swept behind the grasp
+    finger_margin: float = 0.004  # m the fingers are grown by for the collision_points test
 
     def __post_init__(self) -> None:
         for name in ("table", "free_space"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
-        for name, lo, hi in (("clearance", 0.0, 0.1), ("pre_grasp", 0.0, 0.5), ("min_depth", 0.0, hand.FINGER_DEPTH)):
+        for name, lo, hi in (("clearance", 0.0, 0.1), ("pre_grasp", 0.0, 0.5), ("min_depth", 0.0, hand.FINGER_DEPTH),
+                             ("finger_margin", 0.0, 0.01)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)) or not (np.isfinite(v) and lo <= v <= hi):
                 raise ValueError(f"{name}: expected metres in [{lo}, {hi}], got {v!r}")
@@ -112,6 +117,15 @@ def _swept(pre_grasp: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return _SWEPT_CACHE[pre_grasp]
 
 
+def grown_fingers(lo: np.ndarray, hi: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """The swept boxes with the fingers (all but the last, the palm) grown by ``margin`` along x,
+    y and ahead of the fingertips (+z); behind them they run into the palm, which stays as it is."""
+    lo, hi = lo.copy(), hi.copy()
+    lo[:-1, :2] -= margin
+    hi[:-1] += margin
+    return lo, hi
+
+
 def check_admissibility(R: np.ndarray, t: np.ndarray, scene, params: AdmissibilityParams = AdmissibilityParams()
                         ) -> Admissibility:
     """R (M, 3, 3), t (M, 3) ``T_world_grasp``; scene: ``planners.scene.ObservedScene`` (or None:
@@ -135,7 +149,8 @@ def check_admissibility(R: np.ndarray, t: np.ndarray, scene, params: Admissibili
     if params.free_space and live.size:
         # cheapest first, and each test only on the poses that passed the ones before (a pose is
         # counted under its first failing test, so the later ones need not run for it)
-        hand_n = _hand_counts(scene, keep, R[live], t[live], list(zip(lo, hi)))
+        g_lo, g_hi = grown_fingers(lo, hi, float(params.finger_margin))
+        hand_n = _hand_counts(scene, keep, R[live], t[live], list(zip(g_lo, g_hi)))
         out.hand_points[live] = hand_n
         out.collision_points[live] = hand_n > params.max_hand_points
         live = live[hand_n <= params.max_hand_points]

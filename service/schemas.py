@@ -247,13 +247,16 @@ class AdmissibilityPublic(BaseModel):
     min_depth_m: float = Field(0.01, ge=0, le=0.05, description="how deep (m) the object must reach into the pads")
     pre_grasp_m: float = Field(0.05, ge=0, le=0.5, description="straight approach swept behind the grasp "
                                "(the cell's pre-grasp distance)")
+    finger_margin_m: float = Field(0.004, ge=0, le=0.01, description="metres the fingers are grown by on every "
+                                   "side but the back for the hand-points test (a grazing finger stops the approach too)")
 
     def params(self):
         from planners.admissibility import AdmissibilityParams
 
         return AdmissibilityParams(table=self.table, free_space=self.free_space, clearance=self.clearance_m,
                                    max_hand_points=self.max_hand_points, min_closing_points=self.min_closing_points,
-                                   min_depth=self.min_depth_m, pre_grasp=self.pre_grasp_m)
+                                   min_depth=self.min_depth_m, pre_grasp=self.pre_grasp_m,
+                                   finger_margin=self.finger_margin_m)
 
 
 class _Schema(BaseModel):

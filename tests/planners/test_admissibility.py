@@ -97,6 +97,20 @@ def test_a_pose_whose_finger_contains_a_point_is_rejected(box_scene):
         assert check_admissibility(R, t, sc).collision_points[0] == rejected, n_pts
 
 
+def test_a_finger_grazing_a_surface_is_rejected_by_the_margin():
+    # a 76 mm box in the 80 mm opening: 2 mm between each pad and the box, a graze in the cell
+    p, lab = box_points(size=(0.076, 0.03, 0.05))
+    sc = observe_scene(p, lab, plane=TABLE)
+    R, t = grasp((1, 0, 0), (0, 0, 0.03))
+    grazing = check_admissibility(R, t, sc)
+    assert grazing.collision_points[0] and grazing.hand_points[0] > 2
+    bare = check_admissibility(R, t, sc, AdmissibilityParams(finger_margin=0.0))
+    assert bare.ok[0] and bare.hand_points[0] == 0
+    # a 66 mm box (7 mm a side) passes with the default margin
+    p, lab = box_points(size=(0.066, 0.03, 0.05))
+    assert check_admissibility(R, t, observe_scene(p, lab, plane=TABLE)).ok[0]
+
+
 def test_the_approach_path_counts(box_scene):
     # a small patch 2 cm behind the palm's back: hit on the way in from the pre-grasp, not at the grasp
     R, t = grasp((1, 0, 0), (0.3, 0.0, 0.03))
@@ -156,6 +170,7 @@ def test_reasons_are_counted_by_first_failure(box_scene):
 
 
 @pytest.mark.parametrize("kw, name", [({"clearance": -0.001}, "clearance"), ({"max_hand_points": -1}, "max_hand_points"),
+                                      ({"finger_margin": 0.02}, "finger_margin"), ({"finger_margin": -0.001}, "finger_margin"),
                                       ({"min_closing_points": 2.5}, "min_closing_points"), ({"table": 1}, "table"),
                                       ({"min_depth": 0.2}, "min_depth"), ({"pre_grasp": float("nan")}, "pre_grasp")])
 def test_bad_parameters_name_the_argument(kw, name):
@@ -189,23 +204,24 @@ def test_hand_geometry_matches_conventions():
     assert hand.PALM_BOX[1][2] < 0 and hand.PALM_BOX[1][2] > -hand.FINGER_LENGTH
 
 
-def test_the_culled_test_counts_what_a_brute_force_test_counts():
+@pytest.mark.parametrize("margin", [0.0, AdmissibilityParams().finger_margin])
+def test_the_culled_test_counts_what_a_brute_force_test_counts(margin):
     """KD-tree culling must not lose a point: compare with transforming every point for every pose."""
-    from planners.admissibility import _swept
+    from planners.admissibility import _swept, grown_fingers
 
     rng = np.random.default_rng(5)
     p1, l1 = box_points(size=(0.05, 0.03, 0.07), center=(0.0, 0.0), label=1)
     p2, l2 = box_points(size=(0.03, 0.03, 0.04), center=(0.05, 0.02), label=2)
     scene = observe_scene(np.vstack([p1, p2]), np.r_[l1, l2], plane=TABLE)
-    M = 300
+    M = 600
     yaw = rng.uniform(0, np.pi, M)
     from planners.seeds import perturb_rotations
 
     R = perturb_rotations(top_down_frames(np.c_[np.cos(yaw), np.sin(yaw), np.zeros(M)], UP), np.deg2rad(20), rng)
     t = np.c_[rng.uniform(-0.04, 0.08, (M, 2)), rng.uniform(0.01, 0.08, M)]
-    params = AdmissibilityParams()
+    params = AdmissibilityParams(finger_margin=margin)
     a = check_admissibility(R, t, scene, params)
-    lo, hi, _ = _swept(params.pre_grasp)
+    lo, hi = grown_fingers(*_swept(params.pre_grasp)[:2], params.finger_margin)
     fine, _, _ = scene.cloud(params.clearance)
     coarse, _, _ = scene.cloud(params.clearance, coarse=True)
     c_lo, c_hi = hand.closing_region()

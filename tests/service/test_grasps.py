@@ -177,6 +177,7 @@ def test_plan_inline_observation_creates_a_session(client, cloud):
         ({"method": "rank", "candidates": [np.eye(4).tolist()], "crop": 7}, "crop"),
         ({"method": "cem", "admissibility": {"clearance_m": -0.01}}, "admissibility.clearance_m"),
         ({"method": "cem", "admissibility": {"max_hand_points": -1}}, "admissibility.max_hand_points"),
+        ({"method": "cem", "admissibility": {"finger_margin_m": 0.05}}, "admissibility.finger_margin_m"),
         ({"method": "cem", "admissibility": {"min_closing_points": 1.5}}, "admissibility.min_closing_points"),
         ({"method": "cem", "admissibility": {"table": "maybe"}}, "admissibility.table"),
         ({"method": "cem", "admissibility": {"walls": True}}, "admissibility.walls"),
