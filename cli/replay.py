@@ -275,6 +275,41 @@ def label(logs: list[Path] = typer.Argument(..., help="log files or folders"),
         json_out.write_text(json.dumps(rows, indent=1) + "\n")
 
 
+@app.command("contacts")
+def contacts(logs: list[Path] = typer.Argument(..., help="replay logs or folders of them"),
+             kind: Optional[str] = typer.Option(None, help="only isolated or cluttered episodes"),
+             margins: str = typer.Option("0,2,4,6,8", help="finger margins to count the observed points for (mm)"),
+             json_out: Optional[Path] = typer.Option(None, "--json", help="also write the rows here")) -> None:
+    """For each collision: which link hit what, at the grasp pose or only on the approach, and how
+    close the camera's nearest point was; then, per outcome, the share of picks each finger margin
+    would have rejected (clients/replay/contacts.py). Choose a margin on val logs, not test logs."""
+    import json
+
+    from clients.replay.contacts import hand_contacts, margin_counts, margin_markdown
+    from clients.replay.report import load_logs
+
+    if kind not in (None, "isolated", "cluttered"):
+        raise typer.BadParameter(f"expected isolated or cluttered, got {kind!r}", param_hint="--kind")
+    try:
+        mm = [float(x) / 1e3 for x in margins.split(",") if x.strip()]
+    except ValueError as e:
+        raise typer.BadParameter(f"expected comma-separated millimetres, got {margins!r}", param_hint="--margins") from e
+    if not mm or any(not (0 <= m <= 0.01) for m in mm):
+        raise typer.BadParameter(f"expected millimetres in [0, 10], got {margins!r}", param_hint="--margins")
+    sel = [lg for lg in load_logs(logs) if kind is None or lg["config"]["kind"] == kind]
+    rows = hand_contacts(sel)
+    for r in rows:
+        typer.echo(f"{r['episode']} #{r['attempt']}: {'in collision at the grasp' if r['at_grasp'] else 'approach only'}, "
+                   f"stopped {r['stopped_mm']} mm before it, hits {r['hits']}, nearest observed point {r['seen_mm']} mm")
+    at = sum(r["at_grasp"] for r in rows)
+    typer.echo(f"{len(rows)} collisions: {at} in collision at the grasp pose, {len(rows) - at} on the approach only")
+    counts = margin_counts(sel, mm)
+    typer.echo(margin_markdown(counts, mm))
+    if json_out is not None:
+        json_out.write_text(json.dumps({"collisions": rows, "margins_m": mm,
+                                        "counts": {k: v.tolist() for k, v in counts.items()}}, indent=1) + "\n")
+
+
 @app.command("figure")
 def figure(log: Path = typer.Argument(...), attempt: int = typer.Option(0),
            out: Path = typer.Option(Path("episode.png"))) -> None:

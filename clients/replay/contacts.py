@@ -1,0 +1,125 @@
+"""What the hand hit, and what a grown finger would have seen, for the picks of replay logs.
+
+A collision in the cell says only that the approach touched something. To decide what to change
+(the planner's margins, the network, the labels) one needs which link touched which body, whether
+the grasp pose itself is in collision (what the dataset labels) or only the approach, and whether
+the camera saw the surface that was hit. ``hand_contacts`` answers that per collision attempt by
+rebuilding the attempt's scene (the logged grasps before it replayed, as ``clients.replay.label``
+does) and driving the open hand along its approach until the first contact.
+
+``margin_counts`` counts, for every executed pick, the observed points inside the swept fingers
+grown by each margin (``planners.admissibility.grown_fingers``), so that a margin can be chosen on
+validation logs by what it would have rejected per outcome.
+"""
+from __future__ import annotations
+
+from collections import Counter, defaultdict
+from typing import Any, Iterable
+
+import numpy as np
+
+__all__ = ["hand_contacts", "margin_counts", "margin_markdown"]
+
+
+def _cells(log: dict[str, Any], object_set=None):
+    """(attempt index, attempt, cell with the scene as that attempt saw it, observed points, labels)
+    for every executed attempt; the caller closes nothing (each cell is closed after its yield)."""
+    from clients.replay.episode import _Cell, _spec
+
+    attempts = log["attempts"]
+    for k, att in enumerate(attempts):
+        if att.get("grasp") is None:
+            continue
+        cell = _Cell(_spec(log), object_set)
+        try:
+            for prev in attempts[:k]:
+                cell.observe()
+                if prev["grasp"] is not None:
+                    cell.execute(np.asarray(prev["grasp"], np.float64))
+            points, labels = cell.observe()
+            yield k, att, cell, points, labels
+        finally:
+            cell.close()
+
+
+def hand_contacts(logs: Iterable[dict[str, Any]], object_set=None) -> list[dict[str, Any]]:
+    """One row per attempt whose cell outcome was ``collision``: ``at_grasp`` (the open hand at the
+    grasp pose already intersects the scene: the dataset's collision label), ``stopped_mm`` (how far
+    before the grasp the approach touched; None when the pre-grasp pose itself collides),
+    ``hits`` {"link/body": count} with body ``object`` or ``table``, and ``seen_mm``: the distance
+    from the contact to the nearest observed point (small: the camera saw what was hit)."""
+    from scipy.spatial import cKDTree
+
+    from model.pose import Pose
+    from sim.trial import PREGRASP_BACKOFF
+
+    rows = []
+    for log in logs:
+        for k, att, cell, points, _ in _cells(log, object_set):
+            if att.get("outcome") != "collision":
+                continue
+            g, p = cell.gripper, cell.scene.world.p
+            T = Pose.from_matrix(np.asarray(att["grasp"], np.float64))
+            g.reset(T)
+            at_grasp = g.in_collision()
+            g.reset(T @ Pose(np.eye(3), np.array([0.0, 0.0, -PREGRASP_BACKOFF])))
+            stopped = None
+            if g.in_collision():
+                contacts = [c for b in cell.scene.world.bodies.values() if b.uid != g.body.uid
+                            for c in p.getClosestPoints(g.body.uid, b.uid, 0.0)]
+            else:
+                g.move_linear(T, speed=0.2, abort_on_contact=True)
+                contacts = p.getContactPoints(bodyA=g.body.uid)
+                stopped = float(np.dot(T.t - g.T_world_tcp.t, T.R[:, 2]))
+            objects = {b.uid for b in cell.scene.bodies}
+            hits = Counter()
+            for c in contacts:
+                link = p.getJointInfo(g.body.uid, c[3])[12].decode() if c[3] >= 0 else "palm"
+                hits[f"{link}/{'object' if c[2] in objects else 'table'}"] += 1
+            seen = cKDTree(points).query(np.asarray([c[6] for c in contacts]))[0] if contacts else []
+            rows.append({"episode": log["episode"], "attempt": k, "at_grasp": bool(at_grasp),
+                         "stopped_mm": None if stopped is None else round(1e3 * stopped, 1), "hits": dict(hits),
+                         "seen_mm": round(1e3 * float(np.min(seen)), 1) if len(seen) else None})
+    return rows
+
+
+def margin_counts(logs: Iterable[dict[str, Any]], margins: Iterable[float], object_set=None
+                  ) -> dict[str, np.ndarray]:
+    """{cell outcome: (picks, len(margins)) int array}: observed points (scene voxel cloud, above the
+    table's clearance, as the admissibility test sees them) inside the two swept fingers grown by
+    each margin, for every executed pick of the logs."""
+    from planners import hand
+    from planners.admissibility import AdmissibilityParams, _box_arrays, _in_box, grown_fingers
+    from planners.scene import observe_scene
+
+    margins = [float(m) for m in margins]
+    lo, hi = _box_arrays(hand.swept_boxes(hand.MAX_OPENING, AdmissibilityParams().pre_grasp))
+    out: dict[str, list] = defaultdict(list)
+    for log in logs:
+        for _, att, _, points, labels in _cells(log, object_set):
+            plane = att["encode"]["request"].get("plane") or log["config"].get("plane")
+            scene = observe_scene(points, labels, plane=plane)
+            pts, _, tree = scene.cloud(AdmissibilityParams().clearance if scene.plane is not None else None)
+            T = np.asarray(att["grasp"], np.float64)
+            R, t = T[None, :3, :3], T[None, :3, 3]
+            row = []
+            for m in margins:
+                g_lo, g_hi = grown_fingers(lo, hi, m)
+                row.append(sum(len(_in_box(pts, R, t, g_lo[f], g_hi[f], tree)[0]) for f in range(2)))
+            out[att["outcome"]].append(row)
+    return {k: np.asarray(v, dtype=np.int64).reshape(-1, len(margins)) for k, v in out.items()}
+
+
+def margin_markdown(counts: dict[str, np.ndarray], margins: Iterable[float], max_points: int | None = None) -> str:
+    """Per outcome, the share of picks a margin would reject (more than ``max_points`` points in the
+    grown fingers; default the admissibility's ``max_hand_points``)."""
+    from planners.admissibility import AdmissibilityParams
+
+    lim = AdmissibilityParams().max_hand_points if max_points is None else int(max_points)
+    margins = [float(m) for m in margins]
+    lines = ["| outcome (picks) | " + " | ".join(f"{1e3 * m:g} mm" for m in margins) + " |",
+             "|---|" + "---|" * len(margins)]
+    for outcome, a in sorted(counts.items(), key=lambda kv: -len(kv[1])):
+        lines.append(f"| {outcome} ({len(a)}) | " + " | ".join(f"{100 * np.mean(a[:, j] > lim):.0f} %"
+                                                              for j in range(len(margins))) + " |")
+    return "\n".join(lines)

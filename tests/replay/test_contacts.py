@@ -1,0 +1,48 @@
+"""``clients.replay.contacts``: a finger put onto an object's top is found to hit it at the grasp
+pose, with the observed points the grown fingers count (real PyBullet scene, no server)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from cli import app
+from clients.replay.contacts import hand_contacts, margin_counts, margin_markdown
+
+
+@pytest.fixture(scope="module")
+def finger_on_top_log():
+    from clients.replay.episode import _Cell
+    from sim.clutter import isolated_scene
+    from sim.objects import load_object_set
+
+    oid = load_object_set("pybullet").usable_ids("test")[0]
+    spec = isolated_scene(oid, seed=3)
+    cell = _Cell(spec)
+    lo, hi = (np.asarray(v) for v in cell.scene.bodies[0].aabb())
+    cell.close()
+    centre = (lo + hi) / 2
+    # top-down, closing along world x; TCP 53 mm off the centre in +x: the -x finger
+    # (x in [-66.4, -40] mm of the TCP) comes down on the middle of the object, 1 cm below its top
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = [centre[0] + 0.053, centre[1], hi[2] - 0.01]
+    attempt = {"grasp": T.astype(np.float32), "outcome": "collision", "encode": {"request": {"plane": [0, 0, 1, 0]}}}
+    return {"episode": "isolated-test", "spec": spec.to_dict(), "config": {"kind": "isolated", "plane": [0, 0, 1, 0]},
+            "attempts": [attempt]}
+
+
+def test_a_finger_on_the_object_is_a_contact_at_the_grasp_pose(finger_on_top_log):
+    (row,) = hand_contacts([finger_on_top_log])
+    assert row["at_grasp"] and row["stopped_mm"] is not None and row["stopped_mm"] > 5.0
+    assert set(row["hits"]) <= {"left_finger/object", "right_finger/object"} and row["hits"]
+    assert row["seen_mm"] < 6.0  # the camera saw the top the finger came down on
+    counts = margin_counts([finger_on_top_log], [0.0, 0.004])
+    assert counts["collision"].shape == (1, 2) and counts["collision"][0, 0] > 2  # inside the finger already
+    assert counts["collision"][0, 1] >= counts["collision"][0, 0]
+    assert margin_markdown(counts, [0.0, 0.004]).splitlines()[-1] == "| collision (1) | 100 % | 100 % |"
+
+
+def test_bad_margins_name_the_option(tmp_path):
+    res = CliRunner().invoke(app, ["replay", "contacts", str(tmp_path), "--margins", "0,20"])
+    assert res.exit_code != 0 and "--margins" in res.output
