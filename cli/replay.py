@@ -22,12 +22,15 @@ ADMISSIBILITY = {"all": None, "none": {"table": False, "free_space": False},
 
 
 def _planner(method: str, iterations: int | None, samples: int | None, seeds: int | None,
-             admissibility: str = "all", sampler: str | None = None):
+             admissibility: str = "all", sampler: str | None = None, finger_margin: float | None = None):
     from clients.replay import PlannerConfig
 
     cem = {k: v for k, v in (("iterations", iterations), ("samples", samples), ("seeds_per_crop", seeds))
            if v is not None}
-    return PlannerConfig(method=method, cem=cem or None, admissibility=ADMISSIBILITY[admissibility], sampler=sampler)
+    adm = ADMISSIBILITY[admissibility]
+    if finger_margin is not None:
+        adm = {**(adm or {}), "finger_margin_m": float(finger_margin)}
+    return PlannerConfig(method=method, cem=cem or None, admissibility=adm, sampler=sampler)
 
 
 @app.command("run")
@@ -51,6 +54,8 @@ def run(
     admissibility: str = typer.Option("all", help="scene tests: all (server default) | none (the paper's planner) "
                                       "| table | free_space"),
     sampler: Optional[str] = typer.Option(None, help="seed sampler: image_antipodal (server default) | normal_pairs"),
+    finger_margin: Optional[float] = typer.Option(None, min=0.0, max=0.01, help="admissibility.finger_margin_m (m); "
+                                                  "default: the server's"),
     plane: str = typer.Option("table", help="table: send the cell's table plane z = 0 with each cloud; none: let "
                               "the server fit it or fall back"),
     random_init: bool = typer.Option(False, help="serve a seeded random-init model (the planner-only baseline)"),
@@ -112,7 +117,7 @@ def run(
             typer.echo(f"{label}: {srv.url} serves {info.name} (weights {info.weights_id}"
                        f"{', RANDOM INIT' if info.random_init else ''})")
             for method in planner:
-                pcfg = _planner(method, cem_iterations, cem_samples, cem_seeds, admissibility, sampler)
+                pcfg = _planner(method, cem_iterations, cem_samples, cem_seeds, admissibility, sampler, finger_margin)
                 folder = out / label / method
                 t0, n = time.perf_counter(), 0
 
@@ -268,6 +273,41 @@ def label(logs: list[Path] = typer.Argument(..., help="log files or folders"),
     typer.echo(label_markdown(label_summary(rows)))
     if json_out is not None:
         json_out.write_text(json.dumps(rows, indent=1) + "\n")
+
+
+@app.command("contacts")
+def contacts(logs: list[Path] = typer.Argument(..., help="replay logs or folders of them"),
+             kind: Optional[str] = typer.Option(None, help="only isolated or cluttered episodes"),
+             margins: str = typer.Option("0,2,4,6,8", help="finger margins to count the observed points for (mm)"),
+             json_out: Optional[Path] = typer.Option(None, "--json", help="also write the rows here")) -> None:
+    """For each collision: which link hit what, at the grasp pose or only on the approach, and how
+    close the camera's nearest point was; then, per outcome, the share of picks each finger margin
+    would have rejected (clients/replay/contacts.py). Choose a margin on val logs, not test logs."""
+    import json
+
+    from clients.replay.contacts import hand_contacts, margin_counts, margin_markdown
+    from clients.replay.report import load_logs
+
+    if kind not in (None, "isolated", "cluttered"):
+        raise typer.BadParameter(f"expected isolated or cluttered, got {kind!r}", param_hint="--kind")
+    try:
+        mm = [float(x) / 1e3 for x in margins.split(",") if x.strip()]
+    except ValueError as e:
+        raise typer.BadParameter(f"expected comma-separated millimetres, got {margins!r}", param_hint="--margins") from e
+    if not mm or any(not (0 <= m <= 0.01) for m in mm):
+        raise typer.BadParameter(f"expected millimetres in [0, 10], got {margins!r}", param_hint="--margins")
+    sel = [lg for lg in load_logs(logs) if kind is None or lg["config"]["kind"] == kind]
+    rows = hand_contacts(sel)
+    for r in rows:
+        typer.echo(f"{r['episode']} #{r['attempt']}: {'in collision at the grasp' if r['at_grasp'] else 'approach only'}, "
+                   f"stopped {r['stopped_mm']} mm before it, hits {r['hits']}, nearest observed point {r['seen_mm']} mm")
+    at = sum(r["at_grasp"] for r in rows)
+    typer.echo(f"{len(rows)} collisions: {at} in collision at the grasp pose, {len(rows) - at} on the approach only")
+    counts = margin_counts(sel, mm)
+    typer.echo(margin_markdown(counts, mm))
+    if json_out is not None:
+        json_out.write_text(json.dumps({"collisions": rows, "margins_m": mm,
+                                        "counts": {k: v.tolist() for k, v in counts.items()}}, indent=1) + "\n")
 
 
 @app.command("figure")
