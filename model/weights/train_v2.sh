@@ -32,9 +32,15 @@ BUDGET=${BUDGET:-1358550} BUDGET_C=${BUDGET_C:-460000} BUDGET_PUB=${BUDGET_PUB:-
 VAL_EVERY=${VAL_EVERY:-100000} PATIENCE=${PATIENCE:-4}
 PERSIST=${PERSIST:-model/weights/v2_progress}
 PY=${PY:-.venv/bin/python} EQ=${EQ:-.venv/bin/equigq}
-MODELS=(equigqnet pointnetgpd_published pointnetgpd_light graspgen early_fusion_c)
+MODELS=(equigqnet pointnetgpd_published pointnetgpd_light graspgen early_fusion_c equigqnet_long)
 declare -A LABEL=([equigqnet]=equigqnet [pointnetgpd_published]=pointnetgpd_published
-                  [pointnetgpd_light]=pointnetgpd_light [graspgen]=late_fusion [early_fusion_c]=early_fusion_c)
+                  [pointnetgpd_light]=pointnetgpd_light [graspgen]=late_fusion [early_fusion_c]=early_fusion_c
+                  [equigqnet_long]=equigqnet)
+# equigqnet_long: the v2 EquiGQNet run continued (its validation loss was still falling at the end
+# of BUDGET): the paper's schedule restarted from its final checkpoint for another BUDGET samples,
+# seed 1 (new batch order and augmentation), same data; 2 x BUDGET in all, within the ~8 h cap.
+declare -A CONFIG=([equigqnet_long]=equigqnet)
+declare -A EXTRA=([equigqnet_long]="--init $RUNS/equigqnet/final.pt --seed 1")
 STEPS=("$@"); [ ${#STEPS[@]} -eq 0 ] && STEPS=(freeze train select table map cell)
 want() { local s; for s in "${STEPS[@]}"; do [ "$s" = "$1" ] && return 0; done; return 1; }
 mkdir -p "$RUNS"
@@ -77,11 +83,13 @@ persist() {  # persist MODEL: what a fresh clone needs to resume it (weights-onl
 train() {  # train MODEL BUDGET [extra args]
   local m=$1 b=$2; shift 2
   restore "$m"
+  [ "$m" = equigqnet_long ] && restore equigqnet  # its --init
   local npts=(--n-points "$NPTS")
   [ "$m" = pointnetgpd_published ] && npts=()  # its config's 2,048 crop points (model/config.py)
-  nice -n 10 $EQ train --config "$m" --data "$RUNS/data/train" --val "$VAL" "${npts[@]}" \
+  local extra=(--seed 0); [ -n "${EXTRA[$m]:-}" ] && read -r -a extra <<< "${EXTRA[$m]}"
+  nice -n 10 $EQ train --config "${CONFIG[$m]:-$m}" --data "$RUNS/data/train" --val "$VAL" "${npts[@]}" \
     --budget-grasps "$b" --val-every-grasps "$VAL_EVERY" --patience "$PATIENCE" \
-    --threads 1 --seed 0 --no-progress --out "$RUNS/$m" "$@" >> "$RUNS/$m.log" 2>&1
+    --threads 1 "${extra[@]}" --no-progress --out "$RUNS/$m" "$@" >> "$RUNS/$m.log" 2>&1
 }
 
 select_one() {  # select MODEL: the cell picks among its candidates (logs reused, so cheap to rerun)
@@ -104,7 +112,7 @@ if [ "${STEPS[0]}" = persist ] || [ "${STEPS[0]}" = restore ]; then
   exit 0
 fi
 declare -A BUDGETS=([equigqnet]=$BUDGET [pointnetgpd_published]=$BUDGET_PUB [pointnetgpd_light]=$BUDGET
-                    [graspgen]=$BUDGET [early_fusion_c]=$BUDGET_C)
+                    [graspgen]=$BUDGET [early_fusion_c]=$BUDGET_C [equigqnet_long]=$BUDGET)
 if [ "${STEPS[0]}" = train ] && [ ${#STEPS[@]} -gt 1 ]; then  # train MODEL...: those runs only, in order
   freeze "$TRAIN" "$RUNS/data/train"
   for m in "${STEPS[@]:1}"; do train "$m" "${BUDGETS[$m]}"; [ "$m" = equigqnet ] && { select_one equigqnet || true; }; done
