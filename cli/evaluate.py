@@ -29,12 +29,12 @@ def evaluate_checkpoint(weights: Path, data: Path, device: str = "cpu", progress
     """Table III metrics of one checkpoint on one dataset folder (see module docstring)."""
     from model.evaluator import GraspEvaluator
     from model.metrics import table_iii
-    from sim.trainset import GraspTrainSet
+    from sim.trainset import TABLE_PLANE, GraspTrainSet, table_admissible_mask
 
     ev = GraspEvaluator.from_checkpoint(weights, device=device)
     src = GraspTrainSet(data, ev.n_points, ev.crop_radius, augment=False, grasps_per_crop=1 << 30,
                         progress=progress)
-    q, c, qg, cg = [], [], [], []
+    q, c, qg, cg, adm = [], [], [], [], []
     it = range(len(src.objects))
     if progress:
         from tqdm import tqdm
@@ -46,14 +46,20 @@ def evaluate_checkpoint(weights: Path, data: Path, device: str = "cpu", progress
     for oi in it:
         rows = src.objects[oi].grasps
         pts, ctr = src.object_cloud(oi)
-        res = ev.score(ev.encode(pts, ctr[None]), src.R[rows], src.t[rows], crop=0)
+        res = ev.score(ev.encode(pts, ctr[None], plane=TABLE_PLANE), src.R[rows], src.t[rows], crop=0)
         q.append(res.quality)
         c.append(res.collision)
         qg.append(src.q[rows])
         cg.append(src.c[rows])
-    q, qg, c, cg = (np.concatenate(a) for a in (q, qg, c, cg))
+        adm.append(table_admissible_mask(src.R[rows], src.t[rows]))
+    q, qg, c, cg, adm = (np.concatenate(a) for a in (q, qg, c, cg, adm))
     m = table_iii(q, qg, c, cg)
     m.update(supplementary_metrics(q, qg, c, cg))
+    # The poses the default planner asks about: it drops the rest (the hand in the table) unscored.
+    sub_m = table_iii(q[adm], qg[adm], c[adm], cg[adm])
+    sub_s = supplementary_metrics(q[adm], qg[adm], c[adm], cg[adm])
+    m.update({f"adm_{k}": v for k, v in sub_m.items() if k != "pos_rate"},
+             adm_auroc_free=sub_s["auroc_free"], adm_pos_rate=sub_m["pos_rate"])
     m.update(model=ev.name, weights=str(weights), weights_id=ev.weights_id, data=str(data),
              dropped_occluded=src.dropped, seconds=round(time.perf_counter() - t0, 1))
     return m
@@ -86,6 +92,14 @@ def format_supplementary(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def format_admissible(rows: list[dict]) -> str:
+    head = f"{'Method':<16} {'Acc.(%)':>8} {'AP(%)':>8} {'AUROC(%)':>9} {'CollAcc(%)':>11} {'AUROC free(%)':>13} {'n':>7}"
+    lines = [head, "-" * len(head)]
+    lines += [f"{r['model']:<16} {_pct(r['adm_acc']):>8} {_pct(r['adm_ap']):>8} {_pct(r['adm_auroc']):>9} "
+              f"{_pct(r['adm_coll_acc']):>11} {_pct(r['adm_auroc_free']):>13} {r['adm_n']:>7}" for r in rows if "adm_n" in r]
+    return "\n".join(lines)
+
+
 def format_table(rows: list[dict], paper: bool = True) -> str:
     head = f"{'Method':<16} {'Acc.(%)':>8} {'AP(%)':>8} {'AUROC(%)':>9} {'CollAcc(%)':>11} {'n':>7}"
     if paper:
@@ -115,6 +129,9 @@ def _table(weights: list[Path], data: Path, json_out: Path | None, device: str) 
     typer.echo(format_table(rows))
     typer.echo("\nsupplementary: q on collision-free grasps only; the planners' score q(1-c) on all grasps")
     typer.echo(format_supplementary(rows))
+    typer.echo("\nsupplementary: the grasps the default planner can ask about (the hand clears the table by "
+               "admissibility's clearance_m; it drops the others unscored)")
+    typer.echo(format_admissible(rows))
     if json_out is not None:
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(rows, indent=1))
@@ -238,7 +255,7 @@ def robustness_map(
     from model.evaluator import GraspEvaluator
     from sim.clutter import isolated_scene
     from sim.objects import load_object_set
-    from sim.trainset import scene_cloud
+    from sim.trainset import TABLE_PLANE, scene_cloud
 
     if not weights:
         raise typer.BadParameter("give at least one --weights checkpoint", param_hint="--weights")
@@ -259,7 +276,7 @@ def robustness_map(
     names, ids, maps, at_gt = [], [], [], []
     for w in weights:
         ev = GraspEvaluator.from_checkpoint(w)
-        enc = ev.encode(pts, centroid[None].astype(np.float32))
+        enc = ev.encode(pts, centroid[None].astype(np.float32), plane=TABLE_PLANE)
         res = ev.score(enc, np.repeat(R[None], len(P), 0), P, crop=0)
         names.append(ev.name)
         ids.append(ev.weights_id)

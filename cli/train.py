@@ -25,9 +25,13 @@ def train(
                                         "(the plateau); default: run the whole budget"),
     lr: float | None = typer.Option(None, help="initial lr (default: the config's, paper 1e-3; GraspGen 1e-4)"),
     n_points: int | None = typer.Option(None, help="points per crop (paper 1024); lower only for a budget, say why"),
+    support_band: float | None = typer.Option(None, min=0.0, max=0.05, help="leave points within this many metres "
+                                              "of the table out of the crops (ModelConfig.support_band; 0: paper)"),
     grasps_per_crop: int = typer.Option(32, help="grasps sharing one crop encoding"),
     crops_per_batch: int = typer.Option(8, help="crops (grasp groups) per optimiser step"),
     max_grasps: int | None = typer.Option(None, help="train on a seeded subset of objects with this many grasps"),
+    table_admissible: bool = typer.Option(False, help="train on the grasps that pass the planner's table test only "
+                                          "(the poses the default planner asks about)"),
     precision: str = typer.Option("bf16", help="bf16 (autocast) or fp32"),
     seed: int = typer.Option(0),
     threads: int | None = typer.Option(None, help="torch intra-op threads"),
@@ -44,12 +48,15 @@ def train(
     from model.train import TrainConfig, Trainer
     from sim.trainset import GraspTrainSet
 
-    cfg = get_config(config, **({"n_points": n_points} if n_points else {}))
+    overrides = {**({"n_points": n_points} if n_points else {}),
+                 **({"support_band": support_band} if support_band is not None else {})}
+    cfg = get_config(config, **overrides)
     try:
         # one folder is passed as itself, not as a list of one: the run is the same as before
         src = GraspTrainSet(data[0] if len(data) == 1 else data, cfg.n_points, cfg.crop_radius,
                             grasps_per_crop=grasps_per_crop, crops_per_batch=crops_per_batch, augment=True, seed=seed,
-                            max_grasps=max_grasps, progress=progress)
+                            max_grasps=max_grasps, progress=progress, support_band=cfg.support_band,
+                            table_admissible=table_admissible)
     except ValueError as e:  # ShardCorrupt, a missing manifest, mixed splits, a folder given twice
         raise typer.BadParameter(str(e), param_hint="--data") from e
     if budget_grasps is not None:
@@ -65,7 +72,7 @@ def train(
     vsrc = None
     if val is not None:
         vsrc = GraspTrainSet(val, cfg.n_points, cfg.crop_radius, grasps_per_crop=128, crops_per_batch=4,
-                             augment=False, seed=seed, progress=progress)
+                             augment=False, seed=seed, progress=progress, support_band=cfg.support_band)
     typer.echo(f"model {cfg.name} ({cfg.description}); train {src.n_grasps} grasps / {len(src.objects)} objects"
                + (f" from {len(data)} folders" if len(data) > 1 else "")
                + (f", val {vsrc.n_grasps} grasps" if vsrc else "") + f"; out {out}")

@@ -34,6 +34,10 @@ class ModelConfig:
     crop_radius: float = 0.1
     #: points per crop after FPS / resampling (paper 1,024).
     n_points: int = 1024
+    #: metres: points closer than this to the support plane are left out of a crop (0: kept, the
+    #: paper's crops). The table fills ~2/3 of a 10 cm crop around a tabletop object after FPS;
+    #: the planner's own table test covers what the network would learn from it.
+    support_band: float = 0.0
     #: neighbours of the dynamic kNN graph (paper k = 20).
     k: int = 20
     #: retained equivariant channels per level; paper: one per level, 4 levels.
@@ -72,6 +76,8 @@ class ModelConfig:
             raise ValueError(f"maf_widths: expected {levels} values (one per level), got {len(self.maf_widths)}")
         if self.crop_radius <= 0 or self.n_points < 1 or self.k < 1:
             raise ValueError("crop_radius, n_points and k must be positive")
+        if not (0.0 <= self.support_band <= 0.05):
+            raise ValueError(f"support_band: expected metres in [0, 0.05], got {self.support_band!r}")
         if self.k > self.n_points:
             raise ValueError(f"k: {self.k} neighbours need at least as many points (n_points={self.n_points})")
 

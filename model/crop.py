@@ -13,7 +13,7 @@ import open3d as o3d
 
 from model.pose import as_points
 
-__all__ = ["crop_sphere", "resample", "make_crops"]
+__all__ = ["crop_sphere", "resample", "make_crops", "above_support"]
 
 
 def crop_sphere(points: np.ndarray, center: np.ndarray, radius: float) -> np.ndarray:
@@ -36,20 +36,38 @@ def resample(crop: np.ndarray, n_out: int) -> np.ndarray:
     return np.concatenate([crop, crop[extra]]).astype(np.float32)
 
 
-def make_crops(points, centers, radius: float, n_out: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def above_support(points: np.ndarray, plane, band: float) -> np.ndarray:
+    """(N,) bool: the points at least ``band`` m above the support plane ``[nx, ny, nz, d]``
+    (``n . p = d`` on the surface, unit n pointing up; ``planners.scene``'s convention)."""
+    p = np.asarray(plane, dtype=np.float64).reshape(-1)
+    if p.shape != (4,) or not np.all(np.isfinite(p)) or abs(np.linalg.norm(p[:3]) - 1.0) > 1e-3:
+        raise ValueError(f"plane: expected [nx, ny, nz, d] with a unit normal, got {np.asarray(plane).tolist()!r}")
+    return points.astype(np.float64) @ p[:3] - p[3] >= band
+
+
+def make_crops(points, centers, radius: float, n_out: int, *, plane=None, support_band: float = 0.0
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Crop and resample around every centre.
 
     points (N, 3), centers (K, 3) in the world frame -> (crops (K, n_out, 3) centred float32,
     centers (K, 3) float32, n_raw (K,) int64 points within r_c before resampling).
+    ``support_band`` > 0 with a ``plane``: points within that many metres of the plane are left
+    out (``ModelConfig.support_band``); a crop with nothing else in r_c (an object flatter than
+    the band) keeps them, so it is never empty for that reason.
     Raises ValueError naming ``centers[k]`` when a crop is empty.
     """
     pts = as_points(points, "points")
     ctr = as_points(centers, "centers")
     if not np.isfinite(radius) or radius <= 0:
         raise ValueError(f"crop_radius: must be positive, got {radius}")
+    if not (np.isfinite(support_band) and support_band >= 0):
+        raise ValueError(f"support_band: expected metres >= 0, got {support_band!r}")
+    lifted = pts[above_support(pts, plane, support_band)] if support_band > 0 and plane is not None else pts
     crops, n_raw = [], []
     for k, c in enumerate(ctr):
-        local = crop_sphere(pts, c, radius)
+        local = crop_sphere(lifted, c, radius)
+        if len(local) == 0 and lifted is not pts:
+            local = crop_sphere(pts, c, radius)
         if len(local) == 0:
             raise ValueError(f"centers[{k}]: no points within r_c = {radius} m of {c.tolist()} (empty crop)")
         crops.append(resample(local, n_out))

@@ -174,6 +174,10 @@ class GraspEvaluator:
     def n_parameters(self) -> int:
         return sum(p.numel() for p in self.net.parameters())
 
+    def _crops(self, points, centers, plane):
+        return make_crops(points, centers, self.crop_radius, self.n_points, plane=plane,
+                          support_band=self.config.support_band)
+
     def _autocast(self):
         if self.precision == "bf16":
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
@@ -194,14 +198,16 @@ class GraspEvaluator:
         return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)).to(self.device)
 
     # -- encode -----------------------------------------------------------------------------------
-    def encode(self, points, centers) -> EncodedCrops:
+    def encode(self, points, centers, plane=None) -> EncodedCrops:
         """Crop around every centre, resample, and run the encoder once per crop.
 
-        points (N, 3) and centers (K, 3) in the world frame, metres. Raises ValueError for NaN/inf,
-        wrong shapes, or a centre with no points within r_c.
+        points (N, 3) and centers (K, 3) in the world frame, metres; plane: the support plane
+        ``[nx, ny, nz, d]``, which a model with ``config.support_band > 0`` leaves out of its crops
+        (None: nothing is left out). Raises ValueError for NaN/inf, wrong shapes, or a centre with
+        no points within r_c.
         """
         t0 = time.perf_counter()
-        crops, ctr, n_raw = make_crops(points, centers, self.crop_radius, self.n_points)
+        crops, ctr, n_raw = self._crops(points, centers, plane)
         feats: list[torch.Tensor] = []
         if self.config.shared_encoding:
             with torch.inference_mode():
@@ -282,10 +288,10 @@ class GraspEvaluator:
         bounds = np.cumsum([0] + [len(p[0]) for p in prepared])
         return [self._result(logits[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
 
-    def score_reencode(self, points, centers, rotations, translations, crop=None) -> ScoreResult:
+    def score_reencode(self, points, centers, rotations, translations, crop=None, plane=None) -> ScoreResult:
         """The early-fusion computation with the same weights: crop, rotate each grasp's crop into
         its grasp frame (``R_j^T p_bar``) and run the encoder again for every grasp."""
-        crops, ctr, n_raw = make_crops(points, centers, self.crop_radius, self.n_points)
+        crops, ctr, n_raw = self._crops(points, centers, plane)
         enc = EncodedCrops(ctr, crops, n_raw, [], self.name)
         R, t, idx = self._prepare(enc, rotations, translations, crop)
         return self._result(self._run(enc, R, t, idx, reencode=True))

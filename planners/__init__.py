@@ -3,7 +3,7 @@ refinement and candidate ranking (paper, "Grasp Planning Pipelines").
 
     cc = find_crop_centers(points, labels=None, centers=None, up=(0, 0, 1))
     scene = observe_scene(points, labels, up=(0, 0, 1), plane=None)    # voxel copy + support plane
-    enc = ev.encode(points, cc.centers)
+    enc = ev.encode(points, cc.centers, plane=scene.plane)   # the plane: models that leave the table out
     res = plan_cem(ev, enc, scene=scene, instances=cc.instances, params=CEMParams(), seed=0)   # or
     res = rank_candidates(ev, enc, rotations, translations, scene=scene)
     res = plan_cloud(ev, points, labels=labels, method="cem")   # all of the above, timed

@@ -61,7 +61,7 @@ def plan_cloud(
     scene = observe_scene(points, labels, up=up, plane=plane, seed=seed)
     t_scene = time.perf_counter() - t0
     t0 = time.perf_counter()
-    enc = ev.encode(np.asarray(points, dtype=np.float32), cc.centers)
+    enc = ev.encode(np.asarray(points, dtype=np.float32), cc.centers, plane=scene.plane)
     t_enc = time.perf_counter() - t0
     common = dict(scene=scene, up=up, max_approach_deg=max_approach_deg, seed=seed, admissibility=admissibility,
                   sampler=sampler, instances=cc.instances)

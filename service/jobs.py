@@ -96,7 +96,7 @@ def _encode_on_worker(ev: Any, req: ObservationFields, max_crops: int) -> tuple[
         raise NoCrops(f"points: no crop to encode ({cc.reason or 'no points near any centre'})", field="points")
     scene = observe_scene(req.points, req.labels, up=req.up, plane=req.plane)
     t2 = time.perf_counter()
-    enc = ev.encode(req.points, cc.centers)
+    enc = ev.encode(req.points, cc.centers, plane=scene.plane)
     instances = np.asarray(cc.instances, np.int64)
     # reads torch storages: done here so that not even that touches torch on the event loop
     nbytes = held_bytes(enc, scene, instances)

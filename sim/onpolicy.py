@@ -250,7 +250,7 @@ def planner_picks(ev, points: np.ndarray, labels: np.ndarray, observed, *, k: in
     if len(cc) == 0:
         return ScenePicks([], [], timings, 0, cc.reason)
     t0 = time.perf_counter()
-    enc = ev.encode(np.asarray(points, np.float32), cc.centers)
+    enc = ev.encode(np.asarray(points, np.float32), cc.centers, plane=observed.plane)
     timings["encode"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     res = plan_cem(ev, enc, scene=observed, instances=cc.instances, params=params,

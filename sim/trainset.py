@@ -31,9 +31,13 @@ from model.crop import make_crops
 from model.pose import quat_to_matrix
 from model.train import GraspBatch
 
-__all__ = ["GraspTrainSet", "scene_cloud", "DEFAULT_CACHE"]
+__all__ = ["GraspTrainSet", "scene_cloud", "DEFAULT_CACHE", "TABLE_PLANE", "table_admissible_mask"]
 
 log = logging.getLogger(__name__)
+
+#: The simulated table's top face, z = 0 (``sim.world.World.add_table``), as ``[n, d]``: the support
+#: plane a model with ``support_band`` leaves out of its crops (the cell sends the same plane).
+TABLE_PLANE = (0.0, 0.0, 1.0, 0.0)
 
 #: gitignored; override with EQUIGQ_CACHE.
 DEFAULT_CACHE = Path(os.environ.get("EQUIGQ_CACHE", Path(__file__).resolve().parent.parent / "cache"))
@@ -55,6 +59,16 @@ def _with_sensor(spec_json: str, sensor) -> str:
     from sim.scene import SceneSpec
 
     return SceneSpec.from_json(spec_json).with_sensor(sensor).to_json()
+
+
+def table_admissible_mask(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(M,) bool: the grasps the planner's table test passes, for the table at z = 0."""
+    from types import SimpleNamespace
+
+    from planners.admissibility import AdmissibilityParams, check_admissibility
+
+    plane = SimpleNamespace(plane=np.asarray(TABLE_PLANE, np.float64))  # the table test reads only the plane
+    return ~check_admissibility(R, t, plane, AdmissibilityParams(free_space=False)).table
 
 
 def scene_cloud(spec_json: str, cache_dir: str | os.PathLike | None = DEFAULT_CACHE, world=None,
@@ -129,6 +143,9 @@ class GraspTrainSet:
     ``augment=False`` (validation): centroid crops, one group per object (up to
     ``grasps_per_crop``), fixed order -- every epoch's batches are identical.
     ``max_grasps`` keeps a seeded random subset of objects until that many grasps (budgeted runs).
+    ``table_admissible``: keep only the grasps that pass the planner's table test
+    (``planners.admissibility``, default clearance, table z = 0): the poses the default planner
+    can ask the network about; the others it drops before scoring.
     ``sensor`` (a ``sim.world.CameraSpec``): re-render every stored scene with this camera from its
     stored pose (None: each spec's own camera).
     """
@@ -136,7 +153,8 @@ class GraspTrainSet:
     def __init__(self, data_dir: str | os.PathLike | list[str | os.PathLike], n_points: int = 1024, crop_radius: float = 0.1, *,
                  grasps_per_crop: int = 32, crops_per_batch: int = 8, augment: bool = True, seed: int = 0,
                  center_noise: float = 0.02, translation_sigma: float = 0.005, max_grasps: int | None = None,
-                 cache_dir: str | os.PathLike | None = DEFAULT_CACHE, progress: bool = False, sensor=None) -> None:
+                 cache_dir: str | os.PathLike | None = DEFAULT_CACHE, progress: bool = False, sensor=None,
+                 support_band: float = 0.0, table_admissible: bool = False) -> None:
         from sim.dataset import load_dataset
 
         if grasps_per_crop < 1 or crops_per_batch < 1:
@@ -149,6 +167,7 @@ class GraspTrainSet:
             raise ValueError(f"data_dir: a folder is given twice in {[str(p) for p in self.data_dirs]}")
         self.data_dir = self.data_dirs[0]
         self.n_points, self.crop_radius = n_points, crop_radius
+        self.support_band = float(support_band)
         self.grasps_per_crop, self.crops_per_batch = grasps_per_crop, crops_per_batch
         self.augment, self.seed = augment, seed
         self.sensor = sensor
@@ -184,6 +203,8 @@ class GraspTrainSet:
                 pts, lab = scene_cloud(self.specs[s], cache_dir, world, sensor)
                 self.clouds[s] = (pts, lab)
                 rows = np.flatnonzero(self.scene_of == s)
+                if table_admissible:
+                    rows = rows[table_admissible_mask(self.R[rows], self.t[rows])]
                 for inst in np.unique(self.instance_of[rows]).tolist():
                     g = rows[self.instance_of[rows] == inst]
                     mask = lab == inst
@@ -246,10 +267,12 @@ class GraspTrainSet:
             if rng is not None:
                 centre = centre + rng.uniform(-self.center_noise, self.center_noise, 3)
             try:
-                crop, ctr, _ = make_crops(pts, centre[None], self.crop_radius, self.n_points)
+                crop, ctr, _ = make_crops(pts, centre[None], self.crop_radius, self.n_points, plane=TABLE_PLANE,
+                                          support_band=self.support_band)
             except ValueError:  # the perturbed centre left every point behind: use the centroid
                 centre = o.centroid
-                crop, ctr, _ = make_crops(pts, centre[None], self.crop_radius, self.n_points)
+                crop, ctr, _ = make_crops(pts, centre[None], self.crop_radius, self.n_points, plane=TABLE_PLANE,
+                                          support_band=self.support_band)
             shift = rng.normal(0.0, self.translation_sigma, 3) if rng is not None else np.zeros(3)
             crops.append(crop[0] + shift.astype(np.float32))
             shifts.append(np.broadcast_to(ctr[0].astype(np.float64) - shift, (len(g), 3)))

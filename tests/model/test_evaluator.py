@@ -137,3 +137,42 @@ def test_bf16_autocast_tracks_fp32(enc):
     a = ev32.score(ev32.encode(pts, enc.centers), R, t)
     b = ev16.score(ev16.encode(pts, enc.centers), R, t)
     assert np.abs(a.quality - b.quality).max() < 0.02
+
+
+def test_support_band_leaves_the_table_out_of_the_crop():
+    from tests.model.conftest import shape_cloud
+
+    rng = np.random.default_rng(3)
+    obj = shape_cloud(3000, rng) + np.float32([0, 0, 0.04])  # standing on z = 0
+    table = np.c_[rng.uniform(-0.15, 0.15, (6000, 2)), np.zeros(6000)].astype(np.float32)
+    pts = np.vstack([obj, table])
+    centre = [[0.0, 0.0, 0.04]]
+    plane = [0.0, 0.0, 1.0, 0.0]
+    kept, _, n_kept = make_crops(pts, centre, 0.1, 512)
+    assert np.mean(kept[0, :, 2] + 0.04 < 1e-6) > 0.3  # FPS on the whole crop: much of it is table
+    lifted, _, n_lifted = make_crops(pts, centre, 0.1, 512, plane=plane, support_band=0.01)
+    assert lifted[0, :, 2].min() + 0.04 >= 0.01 - 1e-6 and n_lifted[0] < n_kept[0]
+    # no plane, or a zero band: the paper's crop, point for point
+    np.testing.assert_array_equal(make_crops(pts, centre, 0.1, 512, support_band=0.01)[0], kept)
+    np.testing.assert_array_equal(make_crops(pts, centre, 0.1, 512, plane=plane)[0], kept)
+    # a crop holding nothing above the band keeps the table rather than failing
+    flat, _, n_flat = make_crops(table, [[0.0, 0.0, 0.0]], 0.1, 512, plane=plane, support_band=0.01)
+    assert n_flat[0] > 0 and np.allclose(flat[0, :, 2], 0.0)
+    with pytest.raises(ValueError, match="plane"):
+        make_crops(pts, centre, 0.1, 512, plane=[0, 0, 2, 0], support_band=0.01)
+    with pytest.raises(ValueError, match="support_band"):
+        get_config("equigqnet", support_band=-0.01)
+
+
+def test_an_evaluator_with_a_support_band_encodes_without_the_table():
+    from tests.model.conftest import shape_cloud
+
+    rng = np.random.default_rng(4)
+    obj = shape_cloud(3000, rng) + np.float32([0, 0, 0.04])
+    table = np.c_[rng.uniform(-0.15, 0.15, (6000, 2)), np.zeros(6000)].astype(np.float32)
+    ev = GraspEvaluator.load(config=get_config("equigqnet", n_points=256, support_band=0.01))
+    with_table = ev.encode(np.vstack([obj, table]), [[0.0, 0.0, 0.04]], plane=[0, 0, 1, 0])
+    without = ev.encode(obj[obj[:, 2] >= 0.01], [[0.0, 0.0, 0.04]])
+    np.testing.assert_array_equal(with_table.points, without.points)
+    R, t = random_rotations(8, rng), np.zeros((8, 3)) + [0, 0, 0.04]
+    np.testing.assert_allclose(ev.score(with_table, R, t).logits, ev.score(without, R, t).logits, atol=1e-6)

@@ -117,3 +117,20 @@ def test_several_folders_concatenate_with_their_scenes_kept_apart(toy_data, cach
     make_toy_dataset(val, cache_dir, seeds=(14,), split="val")
     with pytest.raises(ValueError, match="^data_dir: folders of different object splits"):
         GraspTrainSet([toy_data, val], 64, cache_dir=cache_dir)
+
+
+def test_table_admissible_keeps_the_grasps_whose_hand_clears_the_table(toy_data, cache_dir):
+    from planners import hand
+    from sim.trainset import table_admissible_mask
+
+    full = _src(toy_data, cache_dir)
+    kept = _src(toy_data, cache_dir, table_admissible=True)
+    ids = np.concatenate([o.grasps for o in kept.objects])
+    assert 0 < len(ids) < full.n_grasps == len(full.q)
+    # the lowest swept hand corner of every kept grasp is >= 5 mm above z = 0, of every other one below
+    corners = np.concatenate([hand.box_corners(a, b) for a, b in hand.swept_boxes()])
+    low = (full.t[:, None, 2] + np.einsum("mij,cj->mci", full.R.astype(np.float64), corners)[..., 2]).min(1)
+    assert np.all(low[ids] >= 0.005 - 1e-6)
+    others = np.setdiff1d(np.arange(len(full.q)), ids)
+    assert np.all(low[others] < 0.005 + 1e-6)
+    np.testing.assert_array_equal(table_admissible_mask(full.R, full.t), low >= 0.005)
