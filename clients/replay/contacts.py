@@ -4,8 +4,8 @@ A collision in the cell says only that the approach touched something. To decide
 (the planner's margins, the network, the labels) one needs which link touched which body, whether
 the grasp pose itself is in collision (what the dataset labels) or only the approach, and whether
 the camera saw the surface that was hit. ``hand_contacts`` answers that per collision attempt by
-rebuilding the attempt's scene (the logged grasps before it replayed, as ``clients.replay.label``
-does) and driving the open hand along its approach until the first contact.
+rebuilding the attempt's scene (``clients.replay.episode.attempt_cells``, as
+``clients.replay.label`` does) and driving the open hand along its approach until the first contact.
 
 ``margin_counts`` counts, for every executed pick, the observed points inside the swept fingers
 grown by each margin (``planners.admissibility.grown_fingers``), so that a margin can be chosen on
@@ -21,27 +21,6 @@ import numpy as np
 __all__ = ["hand_contacts", "margin_counts", "margin_markdown"]
 
 
-def _cells(log: dict[str, Any], object_set=None):
-    """(attempt index, attempt, cell with the scene as that attempt saw it, observed points, labels)
-    for every executed attempt; the caller closes nothing (each cell is closed after its yield)."""
-    from clients.replay.episode import _Cell, _spec
-
-    attempts = log["attempts"]
-    for k, att in enumerate(attempts):
-        if att.get("grasp") is None:
-            continue
-        cell = _Cell(_spec(log), object_set)
-        try:
-            for prev in attempts[:k]:
-                cell.observe()
-                if prev["grasp"] is not None:
-                    cell.execute(np.asarray(prev["grasp"], np.float64))
-            points, labels = cell.observe()
-            yield k, att, cell, points, labels
-        finally:
-            cell.close()
-
-
 def hand_contacts(logs: Iterable[dict[str, Any]], object_set=None) -> list[dict[str, Any]]:
     """One row per attempt whose cell outcome was ``collision``: ``at_grasp`` (the open hand at the
     grasp pose already intersects the scene: the dataset's collision label), ``stopped_mm`` (how far
@@ -50,12 +29,13 @@ def hand_contacts(logs: Iterable[dict[str, Any]], object_set=None) -> list[dict[
     from the contact to the nearest observed point (small: the camera saw what was hit)."""
     from scipy.spatial import cKDTree
 
+    from clients.replay.episode import attempt_cells
     from model.pose import Pose
     from sim.trial import PREGRASP_BACKOFF
 
     rows = []
     for log in logs:
-        for k, att, cell, points, _ in _cells(log, object_set):
+        for k, att, cell, points, _ in attempt_cells(log, object_set):
             if att.get("outcome") != "collision":
                 continue
             g, p = cell.gripper, cell.scene.world.p
@@ -88,6 +68,7 @@ def margin_counts(logs: Iterable[dict[str, Any]], margins: Iterable[float], obje
     """{cell outcome: (picks, len(margins)) int array}: observed points (scene voxel cloud, above the
     table's clearance, as the admissibility test sees them) inside the two swept fingers grown by
     each margin, for every executed pick of the logs."""
+    from clients.replay.episode import attempt_cells
     from planners import hand
     from planners.admissibility import AdmissibilityParams, _box_arrays, _in_box, grown_fingers
     from planners.scene import observe_scene
@@ -96,7 +77,7 @@ def margin_counts(logs: Iterable[dict[str, Any]], margins: Iterable[float], obje
     lo, hi = _box_arrays(hand.swept_boxes(hand.MAX_OPENING, AdmissibilityParams().pre_grasp))
     out: dict[str, list] = defaultdict(list)
     for log in logs:
-        for _, att, _, points, labels in _cells(log, object_set):
+        for _, att, _, points, labels in attempt_cells(log, object_set):
             plane = att["encode"]["request"].get("plane") or log["config"].get("plane")
             scene = observe_scene(points, labels, plane=plane)
             pts, _, tree = scene.cloud(AdmissibilityParams().clearance if scene.plane is not None else None)

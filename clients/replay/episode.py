@@ -33,7 +33,7 @@ import numpy as np
 from clients import GraspClient, wire
 
 __all__ = ["PlannerConfig", "EpisodeConfig", "run_episode", "save_log", "load_log", "replay_episode",
-           "resend_episode", "ReplayMismatch", "FORMAT", "OUTCOMES", "attempt_seed"]
+           "resend_episode", "attempt_cells", "ReplayMismatch", "FORMAT", "OUTCOMES", "attempt_seed"]
 
 FORMAT = "equigq-replay/1"
 #: ``sim.trial.Outcome`` names, plus the harness's own: the planner returned no grasp.
@@ -288,6 +288,29 @@ def _spec(log: dict[str, Any]):
     from sim.scene import SceneSpec
 
     return SceneSpec.from_dict(log["spec"])
+
+
+def attempt_cells(log: dict[str, Any], object_set=None):
+    """For every executed attempt of a log: ``(k, attempt, cell, points, labels)`` with the cell's
+    scene as that attempt saw it (a fresh scene, the logged grasps before it replayed; a restored
+    ``World.save_state`` would settle differently) and its re-rendered cloud, checked against the
+    logged digest (``ReplayMismatch``). The cell is closed when the caller moves on."""
+    attempts = log["attempts"]
+    for k, att in enumerate(attempts):
+        if att["grasp"] is None:
+            continue
+        cell = _Cell(_spec(log), object_set)
+        try:
+            for prev in attempts[:k]:
+                cell.observe()
+                if prev["grasp"] is not None:
+                    cell.execute(np.asarray(prev["grasp"], np.float64))
+            points, labels = cell.observe()
+            if cloud_digest(points, labels) != att["cloud_sha256"]:
+                raise ReplayMismatch(f"{log['episode']} attempt {att['index']}: re-rendered cloud differs from the log")
+            yield k, att, cell, points, labels
+        finally:
+            cell.close()
 
 
 def replay_episode(log: dict[str, Any], object_set=None, strict: bool = True) -> list[dict[str, Any]]:

@@ -38,7 +38,7 @@ def label_attempts(log: dict[str, Any], *, protocol: str = "fast", n_trials: int
 
     protocol: ``sim.trial.PROTOCOLS`` key (data v2 train was labelled with ``fast``); n_trials:
     the paper's 25; seed: the perturbations' generator seed (the same for every attempt)."""
-    from clients.replay.episode import ReplayMismatch, _Cell, _spec, cloud_digest
+    from clients.replay.episode import attempt_cells
     from model.pose import Pose
     from sim.trial import PROTOCOLS, label_grasp
 
@@ -47,26 +47,12 @@ def label_attempts(log: dict[str, Any], *, protocol: str = "fast", n_trials: int
     if isinstance(n_trials, bool) or not isinstance(n_trials, (int, np.integer)) or n_trials < 1:
         raise ValueError(f"n_trials: expected an integer >= 1, got {n_trials!r}")
     rows = []
-    attempts = log["attempts"]
-    for k, att in enumerate(attempts):
-        if att["grasp"] is None:
-            continue
-        cell = _Cell(_spec(log), object_set)
-        try:
-            for prev in attempts[:k]:
-                cell.observe()
-                if prev["grasp"] is not None:
-                    cell.execute(np.asarray(prev["grasp"], np.float64))
-            points, labels = cell.observe()
-            if cloud_digest(points, labels) != att["cloud_sha256"]:
-                raise ReplayMismatch(f"{log['episode']} attempt {att['index']}: re-rendered cloud differs from the log")
-            T = Pose.from_matrix(np.asarray(att["grasp"], np.float64))
-            target, gap = _nearest_body(cell.scene, T.t)
-            state = cell.scene.world.save_state()
-            lab = label_grasp(cell.scene, cell.gripper, T, target, np.random.default_rng(seed), state, n_trials,
-                              protocol=PROTOCOLS[protocol])
-        finally:
-            cell.close()
+    for _, att, cell, _, _ in attempt_cells(log, object_set):
+        T = Pose.from_matrix(np.asarray(att["grasp"], np.float64))
+        target, gap = _nearest_body(cell.scene, T.t)
+        state = cell.scene.world.save_state()
+        lab = label_grasp(cell.scene, cell.gripper, T, target, np.random.default_rng(seed), state, n_trials,
+                          protocol=PROTOCOLS[protocol])
         picked = (att["plan"]["response"].get("grasps") or [{}])[0]
         rows.append({"episode": log["episode"], "kind": log["config"]["kind"], "attempt": int(att["index"]),
                      "outcome": att["outcome"], "net_q": picked.get("quality"), "net_c": picked.get("collision"),

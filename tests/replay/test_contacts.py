@@ -12,7 +12,7 @@ from clients.replay.contacts import hand_contacts, margin_counts, margin_markdow
 
 @pytest.fixture(scope="module")
 def finger_on_top_log():
-    from clients.replay.episode import _Cell
+    from clients.replay.episode import _Cell, cloud_digest
     from sim.clutter import isolated_scene
     from sim.objects import load_object_set
 
@@ -20,6 +20,7 @@ def finger_on_top_log():
     spec = isolated_scene(oid, seed=3)
     cell = _Cell(spec)
     lo, hi = (np.asarray(v) for v in cell.scene.bodies[0].aabb())
+    digest = cloud_digest(*cell.observe())
     cell.close()
     centre = (lo + hi) / 2
     # top-down, closing along world x; TCP 53 mm off the centre in +x: the -x finger
@@ -27,7 +28,8 @@ def finger_on_top_log():
     T = np.eye(4)
     T[:3, :3] = np.diag([1.0, -1.0, -1.0])
     T[:3, 3] = [centre[0] + 0.053, centre[1], hi[2] - 0.01]
-    attempt = {"grasp": T.astype(np.float32), "outcome": "collision", "encode": {"request": {"plane": [0, 0, 1, 0]}}}
+    attempt = {"index": 0, "grasp": T.astype(np.float32), "outcome": "collision", "cloud_sha256": digest,
+               "encode": {"request": {"plane": [0, 0, 1, 0]}}}
     return {"episode": "isolated-test", "spec": spec.to_dict(), "config": {"kind": "isolated", "plane": [0, 0, 1, 0]},
             "attempts": [attempt]}
 
