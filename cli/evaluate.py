@@ -25,8 +25,11 @@ PAPER = {"equigqnet": (91.23, 85.70, 96.27), "early_fusion_c": (91.37, 85.98, 96
          "pointnetgpd_published": (91.09, 84.17, 95.99), "graspgen": (88.35, 76.89, 93.32)}
 
 
-def evaluate_checkpoint(weights: Path, data: Path, device: str = "cpu", progress: bool = False) -> dict:
-    """Table III metrics of one checkpoint on one dataset folder (see module docstring)."""
+def evaluate_checkpoint(weights: Path, data: Path, device: str = "cpu", progress: bool = False,
+                        without_table: bool = False) -> dict:
+    """Table III metrics of one checkpoint on one dataset folder (see module docstring).
+    ``without_table``: score on the objects' points only (label >= 0), the clouds as the renderer
+    made them before camera v2 (26e1f2a): how the v1 checkpoints were trained and first measured."""
     from model.evaluator import GraspEvaluator
     from model.metrics import table_iii
     from sim.trainset import TABLE_PLANE, GraspTrainSet, table_admissible_mask
@@ -46,6 +49,8 @@ def evaluate_checkpoint(weights: Path, data: Path, device: str = "cpu", progress
     for oi in it:
         rows = src.objects[oi].grasps
         pts, ctr = src.object_cloud(oi)
+        if without_table:
+            pts = pts[src.clouds[src.objects[oi].scene][1] >= 0]
         res = ev.score(ev.encode(pts, ctr[None], plane=TABLE_PLANE), src.R[rows], src.t[rows], crop=0)
         q.append(res.quality)
         c.append(res.collision)
@@ -60,7 +65,7 @@ def evaluate_checkpoint(weights: Path, data: Path, device: str = "cpu", progress
     sub_s = supplementary_metrics(q[adm], qg[adm], c[adm], cg[adm])
     m.update({f"adm_{k}": v for k, v in sub_m.items() if k != "pos_rate"},
              adm_auroc_free=sub_s["auroc_free"], adm_pos_rate=sub_m["pos_rate"])
-    m.update(model=ev.name, weights=str(weights), weights_id=ev.weights_id, data=str(data),
+    m.update(model=ev.name, weights=str(weights), weights_id=ev.weights_id, data=str(data), without_table=without_table,
              dropped_occluded=src.dropped, seconds=round(time.perf_counter() - t0, 1))
     return m
 
@@ -115,7 +120,7 @@ def format_table(rows: list[dict], paper: bool = True) -> str:
     return "\n".join(lines)
 
 
-def _table(weights: list[Path], data: Path, json_out: Path | None, device: str) -> None:
+def _table(weights: list[Path], data: Path, json_out: Path | None, device: str, without_table: bool = False) -> None:
     if not weights:
         raise typer.BadParameter("give at least one --weights checkpoint", param_hint="--weights")
     if data is None:
@@ -123,7 +128,7 @@ def _table(weights: list[Path], data: Path, json_out: Path | None, device: str) 
     rows = []
     for w in weights:
         try:
-            rows.append(evaluate_checkpoint(w, data, device, progress=True))
+            rows.append(evaluate_checkpoint(w, data, device, progress=True, without_table=without_table))
         except ValueError as e:
             raise typer.BadParameter(str(e)) from e
     typer.echo(format_table(rows))
@@ -141,20 +146,23 @@ def _table(weights: list[Path], data: Path, json_out: Path | None, device: str) 
 _W = typer.Option(None, "--weights", "-w", help="checkpoint(s) (.pt); repeat for several models")
 _D = typer.Option(None, "--data", help="validation dataset folder")
 _J = typer.Option(None, "--json", help="also write the rows as JSON")
+_T = typer.Option(False, "--without-table", help="score on the object points only: data v1's clouds as the v1 "
+                  "checkpoints saw them (the renderer dropped the table until camera v2)")
 
 
 @app.callback(invoke_without_command=True)
 def main(ctx: typer.Context, weights: list[Path] = _W, data: Path = _D, json_out: Path = _J,
-         device: str = typer.Option("cpu")) -> None:
+         device: str = typer.Option("cpu"), without_table: bool = _T) -> None:
     """Table III of the given checkpoints on a validation folder (sub-command ``map``: robustness map)."""
     if ctx.invoked_subcommand is None:
-        _table(weights or [], data, json_out, device)
+        _table(weights or [], data, json_out, device, without_table)
 
 
 @app.command("table")
-def table(weights: list[Path] = _W, data: Path = _D, json_out: Path = _J, device: str = typer.Option("cpu")) -> None:
+def table(weights: list[Path] = _W, data: Path = _D, json_out: Path = _J, device: str = typer.Option("cpu"),
+          without_table: bool = _T) -> None:
     """Same as ``equigq eval --weights ... --data ...``."""
-    _table(weights or [], data, json_out, device)
+    _table(weights or [], data, json_out, device, without_table)
 
 
 # -- robustness map ----------------------------------------------------------------------------

@@ -29,6 +29,15 @@ def test_train_then_eval_table_and_map(toy_data, cache_dir, tmp_path, monkeypatc
     # the served path (GraspEvaluator) agrees with the trainer's last validation on the same folder
     hist = ck["meta"]["history"][-1]
     assert abs(row["auroc"] - hist["auroc"]) < 1e-6 and abs(row["acc"] - hist["acc"]) < 1e-6
+    # the planner-admissible subset: the grasps whose swept hand clears the table
+    assert 0 < row["adm_n"] <= row["n"] and 0.0 <= row["adm_auroc"] <= 1.0
+    # without the table the crops, hence the scores, change (the toy clouds hold a table)
+    r = CliRunner().invoke(app, ["eval", "--weights", str(run / "final.pt"), "--data", str(toy_data), "--without-table",
+                                 "--json", str(tmp_path / "nt.json")])
+    assert r.exit_code == 0, r.output
+    nt = json.loads((tmp_path / "nt.json").read_text())[0]
+    assert nt["without_table"] and not row["without_table"] and nt["n"] == row["n"]
+    assert nt["auroc"] != row["auroc"] or nt["acc"] != row["acc"]
     png = tmp_path / "map.png"
     r = CliRunner().invoke(app, ["eval", "map", "--weights", str(run / "final.pt"), "--out", str(png),
                                  "--grid", "9", "--gt-grid", "3", "--trials", "1"])
