@@ -89,20 +89,23 @@ def supplementary_metrics(q: np.ndarray, q_gt: np.ndarray, c: np.ndarray, c_gt: 
             "auroc_score": roc_auc(y, q * (1 - c))}
 
 
-def format_supplementary(rows: list[dict]) -> str:
-    head = f"{'Method':<16} {'AP free(%)':>10} {'AUROC free(%)':>13} {'AUROC q(1-c)(%)':>15} {'n free':>7}"
+def _columns(rows: list[dict], cols: list[tuple[str, str]], count: tuple[str, str]) -> str:
+    """A "Method" column, then one percentage column per (header, row key), then a count column."""
+    head = f"{'Method':<16} " + " ".join(f"{h:>{max(8, len(h))}}" for h, _ in cols) + f" {count[0]:>7}"
     lines = [head, "-" * len(head)]
-    lines += [f"{r['model']:<16} {_pct(r['ap_free']):>10} {_pct(r['auroc_free']):>13} {_pct(r['auroc_score']):>15} "
-              f"{r['n_free']:>7}" for r in rows if "auroc_free" in r]
+    lines += [f"{r['model']:<16} " + " ".join(f"{_pct(r[k]):>{max(8, len(h))}}" for h, k in cols) + f" {r[count[1]]:>7}"
+              for r in rows if count[1] in r]
     return "\n".join(lines)
+
+
+def format_supplementary(rows: list[dict]) -> str:
+    return _columns(rows, [("AP free(%)", "ap_free"), ("AUROC free(%)", "auroc_free"),
+                           ("AUROC q(1-c)(%)", "auroc_score")], ("n free", "n_free"))
 
 
 def format_admissible(rows: list[dict]) -> str:
-    head = f"{'Method':<16} {'Acc.(%)':>8} {'AP(%)':>8} {'AUROC(%)':>9} {'CollAcc(%)':>11} {'AUROC free(%)':>13} {'n':>7}"
-    lines = [head, "-" * len(head)]
-    lines += [f"{r['model']:<16} {_pct(r['adm_acc']):>8} {_pct(r['adm_ap']):>8} {_pct(r['adm_auroc']):>9} "
-              f"{_pct(r['adm_coll_acc']):>11} {_pct(r['adm_auroc_free']):>13} {r['adm_n']:>7}" for r in rows if "adm_n" in r]
-    return "\n".join(lines)
+    return _columns(rows, [("Acc.(%)", "adm_acc"), ("AP(%)", "adm_ap"), ("AUROC(%)", "adm_auroc"),
+                           ("CollAcc(%)", "adm_coll_acc"), ("AUROC free(%)", "adm_auroc_free")], ("n", "adm_n"))
 
 
 def format_table(rows: list[dict], paper: bool = True) -> str:

@@ -33,7 +33,7 @@ import numpy as np
 
 from planners import hand
 
-__all__ = ["AdmissibilityParams", "Admissibility", "check_admissibility", "pose_masks", "REASONS", "count_reasons"]
+__all__ = ["AdmissibilityParams", "Admissibility", "check_admissibility", "table_mask", "pose_masks", "REASONS", "count_reasons"]
 
 #: Why a candidate is dropped, in the order they are tested (a pose counts under its first).
 REASONS = ("tilt", "outside_crop", "table", "collision_points", "empty", "two_objects")
@@ -126,6 +126,18 @@ def grown_fingers(lo: np.ndarray, hi: np.ndarray, margin: float) -> tuple[np.nda
     return lo, hi
 
 
+def table_mask(R: np.ndarray, t: np.ndarray, plane, params: AdmissibilityParams = AdmissibilityParams()) -> np.ndarray:
+    """(M,) bool, True = a corner of the swept hand comes closer than ``params.clearance`` to the
+    plane ``[nx, ny, nz, d]`` (the **table** test). R (M, 3, 3), t (M, 3) ``T_world_grasp``."""
+    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    t = np.asarray(t, dtype=np.float64).reshape(-1, 3)
+    _, _, corners = _swept(float(params.pre_grasp))
+    n, d = np.asarray(plane[:3], np.float64), float(plane[3])
+    # corner heights: n . (t + R c) - d, for every corner c of every swept box
+    h = (t @ n - d)[:, None] + np.einsum("mij,cj,i->mc", R, corners, n)
+    return h.min(1) < params.clearance
+
+
 def check_admissibility(R: np.ndarray, t: np.ndarray, scene, params: AdmissibilityParams = AdmissibilityParams()
                         ) -> Admissibility:
     """R (M, 3, 3), t (M, 3) ``T_world_grasp``; scene: ``planners.scene.ObservedScene`` (or None:
@@ -137,13 +149,10 @@ def check_admissibility(R: np.ndarray, t: np.ndarray, scene, params: Admissibili
     out = Admissibility(false.copy(), false.copy(), false.copy(), false.copy(), np.full(M, -1), np.full(M, -1))
     if scene is None or M == 0:
         return out
-    lo, hi, corners = _swept(float(params.pre_grasp))
+    lo, hi, _ = _swept(float(params.pre_grasp))
     keep = None
     if params.table and scene.plane is not None:
-        n, d = scene.plane[:3], scene.plane[3]
-        # corner heights: n . (t + R c) - d, for every corner c of every swept box
-        h = (t @ n - d)[:, None] + np.einsum("mij,cj,i->mc", R, corners, n)
-        out.table = h.min(1) < params.clearance
+        out.table = table_mask(R, t, scene.plane, params)
         keep = float(params.clearance)
     live = np.flatnonzero(~out.table)
     if params.free_space and live.size:

@@ -63,12 +63,9 @@ def _with_sensor(spec_json: str, sensor) -> str:
 
 def table_admissible_mask(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """(M,) bool: the grasps the planner's table test passes, for the table at z = 0."""
-    from types import SimpleNamespace
+    from planners.admissibility import table_mask
 
-    from planners.admissibility import AdmissibilityParams, check_admissibility
-
-    plane = SimpleNamespace(plane=np.asarray(TABLE_PLANE, np.float64))  # the table test reads only the plane
-    return ~check_admissibility(R, t, plane, AdmissibilityParams(free_space=False)).table
+    return ~table_mask(R, t, TABLE_PLANE)
 
 
 def scene_cloud(spec_json: str, cache_dir: str | os.PathLike | None = DEFAULT_CACHE, world=None,
