@@ -32,7 +32,8 @@ def train(
     max_grasps: int | None = typer.Option(None, help="train on a seeded subset of objects with this many grasps"),
     table_admissible: bool = typer.Option(False, help="train on the grasps that pass the planner's table test only "
                                           "(the poses the default planner asks about)"),
-    precision: str = typer.Option("bf16", help="bf16 (autocast) or fp32"),
+    precision: str = typer.Option("auto", help="bf16 (autocast), fp32, or auto: bf16 where the CPU has it in "
+                                  "hardware (or on CUDA), else fp32; a resumed run may change it (recorded)"),
     seed: int = typer.Option(0),
     threads: int | None = typer.Option(None, help="torch intra-op threads"),
     device: str | None = typer.Option(None, help="cpu / cuda (default: cuda when available)"),
@@ -45,12 +46,16 @@ def train(
     import torch
 
     from model.config import get_config
-    from model.train import TrainConfig, Trainer
+    from model.train import TrainConfig, Trainer, resolve_precision
     from sim.trainset import GraspTrainSet
 
     overrides = {**({"n_points": n_points} if n_points else {}),
                  **({"support_band": support_band} if support_band is not None else {})}
     cfg = get_config(config, **overrides)
+    try:
+        precision, precision_why = resolve_precision(precision, device)
+    except (ValueError, RuntimeError) as e:
+        raise typer.BadParameter(str(e), param_hint="--precision") from e
     try:
         # one folder is passed as itself, not as a list of one: the run is the same as before
         src = GraspTrainSet(data[0] if len(data) == 1 else data, cfg.n_points, cfg.crop_radius,
@@ -86,7 +91,7 @@ def train(
     n_par = sum(p.numel() for p in trainer.net.parameters())
     typer.echo(f"{n_par:,} parameters, {trainer.steps_per_epoch} steps/epoch, {trainer.total_steps} steps "
                f"({epochs:.2f} epochs), lr {trainer.base_lr:g} x{tc.lr_decay} every {tc.lr_decay_every:.3g} epochs, "
-               f"{precision}, threads {torch.get_num_threads()}")
+               f"{precision} ({precision_why}), threads {torch.get_num_threads()}")
     meta = trainer.fit(resume=resume)
     last = meta["history"][-1] if meta["history"] else {}
     typer.echo(json.dumps({"final": str(out / "final.pt"), "train_seconds": meta["train_seconds"],

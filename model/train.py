@@ -35,6 +35,7 @@ import torch.nn.functional as F
 from model.config import ModelConfig
 from model.metrics import table_iii
 from model.network import build_network
+from model.precision import native_bf16
 
 __all__ = ["GraspBatch", "BatchSource", "TrainConfig", "Trainer", "plateaued", "grasp_loss", "batch_logits", "predict",
            "load_training_checkpoint"]
@@ -81,6 +82,7 @@ class TrainConfig:
     lr_decay_every: float = 0.2  # ... every 0.2 epoch
     #: "bf16": autocast for the grasp-wise computation (shared encoders still encode in fp32,
     #: as the evaluator does, so the kNN graphs match inference); "fp32": no autocast.
+    #: ``resolve_precision("auto")`` picks the faster of the two for the machine.
     precision: str = "bf16"
     seed: int = 0
     #: torch intra-op threads (None = torch's default).
@@ -112,6 +114,23 @@ class TrainConfig:
             raise ValueError(f"val_every_grasps: expected >= 1, got {self.val_every_grasps}")
         if self.patience is not None and self.patience < 1:
             raise ValueError(f"patience: expected >= 1, got {self.patience}")
+
+
+def resolve_precision(precision: str, device: str | torch.device | None = None) -> tuple[str, str]:
+    """("bf16" | "fp32", why) for a training ``precision`` of "bf16", "fp32" or "auto".
+
+    "auto": bf16 on CUDA and on CPUs with bf16 in hardware (avx512_bf16 / AMX), fp32 elsewhere,
+    where autocast emulates bf16 (EquiGQNet, 1 thread, AMD EPYC without AVX-512: 26 grasps/s
+    in bf16 against 72 in fp32, same loss to 1e-3; MODEL_CARD.md "Training rates")."""
+    if precision in ("bf16", "fp32"):
+        return precision, "asked for"
+    if precision != "auto":
+        raise ValueError(f"precision: expected 'auto', 'bf16' or 'fp32', got {precision!r}")
+    dev = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if dev.type == "cuda":
+        return "bf16", "auto: CUDA"
+    ok, why = native_bf16()
+    return ("bf16" if ok else "fp32"), f"auto: {why}"
 
 
 def plateaued(val_losses: list[float], patience: int | None, min_delta: float = 1e-3) -> bool:
@@ -230,6 +249,8 @@ class Trainer:
         self.history: list[dict] = []
         self.stop_reason: str | None = None
         self.init_from: dict | None = None  # the checkpoint the weights started from (fine-tuning)
+        #: where a resumed run changed precision: [{"step", "seen_grasps", "from", "to", "machine"}]
+        self.precision_switches: list[dict] = []
 
     # -- schedule ---------------------------------------------------------------------------------
     def lr_at(self, step: int) -> float:
@@ -244,7 +265,8 @@ class Trainer:
                 "train_seconds": round(self.train_seconds, 1), "stop_reason": self.stop_reason,
                 "data": self.train_src.describe(),
                 "val_data": self.val_src.describe() if self.val_src is not None else None,
-                "machine": _machine(), "history": self.history, "init_from": self.init_from}
+                "machine": _machine(), "history": self.history, "init_from": self.init_from,
+                "precision_switches": self.precision_switches}
 
     def save(self, path: str | Path, resumable: bool = True) -> Path:
         """``{"config", "state_dict", "meta"}`` (loads with ``GraspEvaluator.from_checkpoint``);
@@ -285,7 +307,10 @@ class Trainer:
         if ModelConfig.from_dict(ck["config"]) != self.cfg:
             raise ValueError(f"resume: {path} holds model {ck['config']['name']!r} with another config")
         saved_tc = ck["meta"]["train_config"]
-        for k in ("seed", "lr", "weight_decay", "lr_decay", "lr_decay_every", "precision"):
+        # precision may change on resume: it is how this machine computes the same recipe (bf16
+        # autocast is emulated, ~3x slower than fp32, on CPUs without avx512_bf16 / AMX), not
+        # the recipe; the switch is recorded so that the run says which steps ran how
+        for k in ("seed", "lr", "weight_decay", "lr_decay", "lr_decay_every"):
             if saved_tc.get(k) != getattr(self.tc, k):
                 raise ValueError(f"resume: {path} was trained with {k}={saved_tc.get(k)!r}, not {getattr(self.tc, k)!r}")
         if ck["meta"]["steps_per_epoch"] != self.steps_per_epoch:
@@ -300,6 +325,13 @@ class Trainer:
         self.history = list(ck["meta"].get("history", []))
         self.init_from = ck["meta"].get("init_from")
         self.stop_reason = ck["meta"].get("stop_reason")
+        self.precision_switches = list(ck["meta"].get("precision_switches", []))
+        if saved_tc.get("precision") != self.tc.precision:
+            self.precision_switches.append({"step": self.step, "seen_grasps": self.seen_grasps,
+                                            "from": saved_tc.get("precision"), "to": self.tc.precision,
+                                            "native_bf16": native_bf16()[1]})
+            log.warning("resume: %s was trained with precision %s; continuing in %s from step %d",
+                        path, saved_tc.get("precision"), self.tc.precision, self.step)
         log.info("resumed %s at step %d / %d", path, self.step, self.total_steps)
 
     # -- loop -------------------------------------------------------------------------------------

@@ -19,6 +19,7 @@ def test_train_then_eval_table_and_map(toy_data, cache_dir, tmp_path, monkeypatc
                                  "--no-progress"])
     assert r.exit_code == 0, r.output
     assert (run / "final.pt").exists() and (run / "last.pt").exists()
+    assert "(auto: " in r.output  # the default precision says how it chose
     ck = torch.load(run / "final.pt", weights_only=True)
     assert ck["config"]["n_points"] == 64 and ck["meta"]["epochs_done"] == 1.0
     r = CliRunner().invoke(app, ["eval", "--weights", str(run / "final.pt"), "--data", str(toy_data),
@@ -60,6 +61,12 @@ def test_train_then_eval_table_and_map(toy_data, cache_dir, tmp_path, monkeypatc
     assert r.exit_code == 0, r.output
     keys = list(json.loads(png.with_suffix(".json").read_text())["predictions"])
     assert len(keys) == 2 and len(set(keys)) == 2 and all(k.startswith("graspgen ") for k in keys), keys
+
+
+def test_train_rejects_an_unknown_precision(toy_data, tmp_path):
+    r = CliRunner().invoke(app, ["train", "--data", str(toy_data), "--out", str(tmp_path / "r"), "--precision", "fp16"])
+    assert r.exit_code == 2 and "--precision" in r.output and "fp16" in r.output
+    assert not (tmp_path / "r").exists()
 
 
 def test_map_rank_correlation():

@@ -8,7 +8,7 @@ import torch
 
 from model.config import get_config
 from model.evaluator import GraspEvaluator
-from model.train import TrainConfig, Trainer, grasp_loss, plateaued, predict
+from model.train import TrainConfig, Trainer, grasp_loss, plateaued, predict, resolve_precision
 from sim.trainset import GraspTrainSet
 
 N_POINTS = 64  # k = 20 neighbours still fit; keeps the suite fast on two cores
@@ -83,6 +83,38 @@ def test_resumed_run_equals_uninterrupted_run(toy_data, cache_dir, tmp_path):
         assert torch.equal(v, rest.net.state_dict()[k]), k
     with pytest.raises(ValueError, match="seed"):
         Trainer(cfg, TrainConfig(epochs=3, lr=1e-3, seed=4), train, tmp_path / "part", progress=False).fit()
+
+
+def test_resume_may_change_precision_and_records_where(toy_data, cache_dir, tmp_path):
+    """A run started on an AMX machine in bf16 continues in fp32 on a CPU that emulates bf16:
+    the step count and schedule carry on, and the checkpoint says from which step it ran how."""
+    cfg = get_config("graspgen", n_points=N_POINTS)
+    train, _ = _sources(toy_data, cache_dir, cfg, seed=3)
+    tc = dict(lr=1e-3, seed=3, checkpoint_every_s=1e9)
+    part = Trainer(cfg, TrainConfig(epochs=0.5, precision="bf16", **tc), train, tmp_path / "run", progress=False)
+    part.fit()
+    stopped_at, seen = part.step, part.seen_grasps
+    rest = Trainer(cfg, TrainConfig(epochs=1, precision="fp32", **tc), train, tmp_path / "run", progress=False)
+    meta = rest.fit()
+    assert rest.step == rest.total_steps > stopped_at
+    assert meta["seen_grasps"] == train.n_grasps
+    sw = meta["precision_switches"]
+    assert [(s["step"], s["seen_grasps"], s["from"], s["to"]) for s in sw] == [(stopped_at, seen, "bf16", "fp32")]
+    assert torch.load(tmp_path / "run" / "final.pt", weights_only=True)["meta"]["precision_switches"] == sw
+    assert meta["train_config"]["precision"] == "fp32"
+
+
+def test_resolve_precision(monkeypatch):
+    import model.train as mt
+
+    assert resolve_precision("fp32") == ("fp32", "asked for")
+    assert resolve_precision("bf16", "cpu") == ("bf16", "asked for")
+    monkeypatch.setattr(mt, "native_bf16", lambda: (False, "/proc/cpuinfo flags: no avx512_bf16"))
+    assert resolve_precision("auto", "cpu") == ("fp32", "auto: /proc/cpuinfo flags: no avx512_bf16")
+    monkeypatch.setattr(mt, "native_bf16", lambda: (True, "torch.cpu._is_amx_tile_supported()=True"))
+    assert resolve_precision("auto", "cpu")[0] == "bf16"
+    with pytest.raises(ValueError, match="precision"):
+        resolve_precision("fp16")
 
 
 def test_lr_decays_by_0p95_every_fifth_of_an_epoch(toy_data, cache_dir, tmp_path):
