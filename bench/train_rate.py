@@ -29,7 +29,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--steps", type=int, default=3, help="timed steps per variant and round")
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--precision", default="bf16", choices=("bf16", "fp32"))
+    ap.add_argument("--precision", default="auto", choices=("auto", "bf16", "fp32"))
     ap.add_argument("--ab-dense-pool", action="store_true", help="also time the dense amax pool, alternated")
     a = ap.parse_args(argv)
     import torch
@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> dict:
                         acc[name][1] += len(b)
         finally:
             fusion.max_projection = variants["max_projection"]
-    res = {"config": cfg.name, "n_points": cfg.n_points, "threads": a.threads, "precision": a.precision,
+    res = {"config": cfg.name, "n_points": cfg.n_points, "threads": a.threads, "precision": tr.tc.precision,
            "grasps_per_s": {k: round(g / t, 1) for k, (t, g) in acc.items()}}
     print(json.dumps(res))
     return res

@@ -24,7 +24,7 @@ import math
 import os
 import platform
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Iterator, Protocol
 
@@ -82,8 +82,9 @@ class TrainConfig:
     lr_decay_every: float = 0.2  # ... every 0.2 epoch
     #: "bf16": autocast for the grasp-wise computation (shared encoders still encode in fp32,
     #: as the evaluator does, so the kNN graphs match inference); "fp32": no autocast.
-    #: ``resolve_precision("auto")`` picks the faster of the two for the machine.
-    precision: str = "bf16"
+    #: "auto": the faster of the two on the training device (``resolve_precision``); the
+    #: Trainer holds the resolved value, which is what checkpoints record.
+    precision: str = "auto"
     seed: int = 0
     #: torch intra-op threads (None = torch's default).
     threads: int | None = None
@@ -106,8 +107,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.epochs <= 0:
             raise ValueError(f"epochs: expected > 0, got {self.epochs}")
-        if self.precision not in ("bf16", "fp32"):
-            raise ValueError(f"precision: expected 'bf16' or 'fp32', got {self.precision!r}")
+        if self.precision not in ("auto", "bf16", "fp32"):
+            raise ValueError(f"precision: expected 'auto', 'bf16' or 'fp32', got {self.precision!r}")
         if not (0 < self.lr_decay <= 1) or self.lr_decay_every <= 0:
             raise ValueError("lr_decay must be in (0, 1] and lr_decay_every > 0")
         if self.val_every_grasps is not None and self.val_every_grasps < 1:
@@ -230,6 +231,7 @@ class Trainer:
         self.train_src, self.val_src = train_src, val_src
         self.out = Path(out)
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        self.tc = train_cfg = replace(train_cfg, precision=resolve_precision(train_cfg.precision, self.device)[0])
         self.progress = progress
         if train_cfg.threads:
             torch.set_num_threads(train_cfg.threads)

@@ -115,6 +115,22 @@ def test_resolve_precision(monkeypatch):
     assert resolve_precision("auto", "cpu")[0] == "bf16"
     with pytest.raises(ValueError, match="precision"):
         resolve_precision("fp16")
+    with pytest.raises(ValueError, match="precision"):
+        TrainConfig(precision="fp16")
+
+
+def test_trainer_resolves_auto_precision(toy_data, cache_dir, tmp_path, monkeypatch):
+    import model.train as mt
+
+    cfg = get_config("graspgen", n_points=N_POINTS)
+    train, _ = _sources(toy_data, cache_dir, cfg)
+    assert TrainConfig().precision == "auto"
+    for native, want in ((False, "fp32"), (True, "bf16")):
+        monkeypatch.setattr(mt, "native_bf16", lambda n=native: (n, "test"))
+        tr = Trainer(cfg, TrainConfig(epochs=0.1), train, tmp_path / want, progress=False, device="cpu")
+        assert tr.tc.precision == want
+        tr.fit()
+        assert torch.load(tmp_path / want / "last.pt", weights_only=True)["meta"]["train_config"]["precision"] == want
 
 
 def test_lr_decays_by_0p95_every_fifth_of_an_epoch(toy_data, cache_dir, tmp_path):
