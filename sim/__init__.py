@@ -14,6 +14,7 @@ Modules, in data-flow order (each imports only those above it; none imports torc
 ``dataset``         sharded, resumable generation; ``load_dataset``, ``verify``, ``stats``, ``render_scene``
 ``agreement``       measures cheaper labelling rules against the full 25-trial protocol
 ``visualize``       PNG of a stored scene: cloud + grasps coloured by robustness (``equigq data show``)
+``lifetime``        ``die_with_parent``: pool workers and local servers end with the process that started them
 ==================  =====================================================================
 
 Typical use (replay harness)::

@@ -513,7 +513,11 @@ def run_shards(out: str | os.PathLike, man: dict, todo: list[int], n_scenes: int
             import multiprocessing as mp
             from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+            from sim.lifetime import die_with_parent
+
+            # the workers end with this process, however it ends (sim/lifetime.py)
+            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                     initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
                 def submit(k: int):
                     fn, args = task(k)
                     return pool.submit(fn, *args)

@@ -42,14 +42,18 @@ def local_server(env: dict[str, str] | None = None, startup_s: float = 300.0, ni
                  log_dir: str | os.PathLike | None = None) -> Iterator[LocalServer]:
     """Start ``equigq serve`` with ``env`` (``EQUIGQ_*`` values; the caller's own ``EQUIGQ_*``
     variables are not inherited, so a run is described by what it passes) and wait for ``/ready``.
-    SIGTERM on exit: the server drains and stops."""
+    SIGTERM on exit: the server drains and stops; if this process dies first (SIGKILL, or SIGTERM
+    with no handler), the kernel stops the server too. Call it from the main thread: the server
+    also ends with the thread that started it."""
     port = free_port()
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix="equigq-replay-"))
     log_dir.mkdir(parents=True, exist_ok=True)
     log = log_dir / f"server-{port}.log"
     full_env = {k: v for k, v in os.environ.items() if not k.startswith("EQUIGQ_")}
     full_env.update(env or {})
-    cmd = [sys.executable, "-c", "from cli import app; app()", "serve", "--host", "127.0.0.1", "--port", str(port),
+    # the server ends with this process, however it ends (sim/lifetime.py)
+    boot = f"from sim.lifetime import die_with_parent; die_with_parent({os.getpid()}); from cli import app; app()"
+    cmd = [sys.executable, "-c", boot, "serve", "--host", "127.0.0.1", "--port", str(port),
            "--no-access-log"]
     if nice:
         cmd = ["nice", "-n", str(int(nice)), *cmd]
