@@ -137,8 +137,12 @@ if want table; then
   nice -n 10 $EQ eval --data "$VAL_V1" --json "$RUNS/table3_v1.json" "${W[@]}" | tee "$RUNS/table3_v1.txt"
 fi
 if want map; then
-  nice -n 10 $EQ eval map -w "$RUNS/equigqnet/selected.pt" -w "$RUNS/pointnetgpd_published/selected.pt" \
-    -w "$RUNS/pointnetgpd_light/selected.pt" --out "$RUNS/robustness_map.png" | tee "$RUNS/robustness_map.txt"
+  # 10 val objects (5 + 5 household) x 2 closing-axis yaws; Spearman of q with the simulated robustness,
+  # mean +- SE and paired against EquiGQNet (bench/robustness_maps.py); the ground truth is cached per map
+  W=(); for m in equigqnet equigqnet_long pointnetgpd_light pointnetgpd_published graspgen; do
+    [ -f "$RUNS/$m/selected.pt" ] && W+=(-w "$RUNS/$m/selected.pt"); done
+  nice -n 10 $PY -m bench.robustness_maps "${W[@]}" --objects pybullet:5,household:5 --yaw 0 --yaw 90 \
+    --grid 41 --gt-grid 15 --trials 25 --out "$RUNS/maps" | tee "$RUNS/maps.txt"
 fi
 if want cell; then
   # The cell: paper CEM budget, admissibility on (the defaults), 100 isolated trials + 20

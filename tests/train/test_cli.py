@@ -154,3 +154,18 @@ def test_init_starts_from_another_runs_weights_with_a_fresh_schedule(toy_data, c
                                  "--threads", "1", "--no-progress", "--out", str(tmp_path / "d"), "--epochs", "0.01",
                                  "--init", str(src)])
     assert r.exit_code != 0 and "--init" in r.output and "another config" in r.output
+
+
+def test_robustness_maps_summary_pairs_models_on_the_same_maps():
+    from bench.robustness_maps import summarise
+
+    maps = [{"rank_correlation": {"a": 0.2, "b": 0.5}}, {"rank_correlation": {"a": 0.4, "b": 0.5}},
+            {"rank_correlation": {"a": float("nan"), "b": 0.8}}]
+    s = summarise(maps, ["a", "b"])
+    a, b = s["models"]["a"], s["models"]["b"]
+    assert (a["n"], a["nan"], b["n"]) == (2, 1, 3)  # a constant grid's NaN is counted, not averaged
+    assert a["mean"] == pytest.approx(0.3) and a["se"] == pytest.approx(0.1)
+    assert b["mean"] == pytest.approx(0.6)
+    # paired over the two maps both have: differences 0.3 and 0.1
+    assert b["paired_n"] == 2 and b["paired_minus_ref"] == pytest.approx(0.2) and b["paired_se"] == pytest.approx(0.1)
+    assert "paired_minus_ref" not in a and s["reference"] == "a"
