@@ -211,7 +211,7 @@ def paired(ref: str = typer.Argument(..., help="LABEL=FOLDER of the reference ev
 
 
 @app.command("check")
-def check(logs: list[Path] = typer.Argument(..., help="log files or folders")) -> None:
+def check(logs: list[Path] = typer.Argument(..., exists=True, help="log files or folders")) -> None:
     """Replay logged episodes without a server: rebuild each scene, execute the logged grasps and
     check that every cloud and outcome comes out the same. Exit code 1 on any difference."""
     from clients.replay import replay_episode
@@ -228,7 +228,7 @@ def check(logs: list[Path] = typer.Argument(..., help="log files or folders")) -
 
 
 @app.command("resend")
-def resend(log: Path = typer.Argument(..., help="one log file"),
+def resend(log: Path = typer.Argument(..., exists=True, dir_okay=False, help="one log file"),
            url: str = typer.Option(..., help="the other server"),
            api_key: Optional[str] = typer.Option(None, envvar="EQUIGQ_API_KEY")) -> None:
     """Send a logged episode's requests to another server and compare its best grasps with the
@@ -242,7 +242,7 @@ def resend(log: Path = typer.Argument(..., help="one log file"),
 
 
 @app.command("label")
-def label(logs: list[Path] = typer.Argument(..., help="log files or folders"),
+def label(logs: list[Path] = typer.Argument(..., exists=True, help="log files or folders"),
           protocol: str = typer.Option("fast", help="sim.trial.PROTOCOLS: the labelling the training data used "
                                                     "(data v2 train: fast)"),
           trials: int = typer.Option(25, min=1, help="perturbed trials per grasp (paper 25)"),
@@ -276,7 +276,7 @@ def label(logs: list[Path] = typer.Argument(..., help="log files or folders"),
 
 
 @app.command("contacts")
-def contacts(logs: list[Path] = typer.Argument(..., help="replay logs or folders of them"),
+def contacts(logs: list[Path] = typer.Argument(..., exists=True, help="replay logs or folders of them"),
              kind: Optional[str] = typer.Option(None, help="only isolated or cluttered episodes"),
              margins: str = typer.Option("0,2,4,6,8", help="finger margins to count the observed points for (mm)"),
              json_out: Optional[Path] = typer.Option(None, "--json", help="also write the rows here")) -> None:
@@ -311,7 +311,7 @@ def contacts(logs: list[Path] = typer.Argument(..., help="replay logs or folders
 
 
 @app.command("figure")
-def figure(log: Path = typer.Argument(...), attempt: int = typer.Option(0),
+def figure(log: Path = typer.Argument(..., exists=True, dir_okay=False), attempt: int = typer.Option(0),
            out: Path = typer.Option(Path("episode.png"))) -> None:
     """PNG of one attempt: cloud, crop centres, executed grasp."""
     from clients.replay import load_log
@@ -322,7 +322,7 @@ def figure(log: Path = typer.Argument(...), attempt: int = typer.Option(0),
 
 @app.command("view")
 def view(
-    log: Path = typer.Argument(..., metavar="LOG_OR_DIR", help="a log file, or a folder of logs (searched recursively)"),
+    log: Path = typer.Argument(..., exists=True, metavar="LOG_OR_DIR", help="a log file, or a folder of logs (searched recursively)"),
     episode: Optional[str] = typer.Option(None, help="which log of a folder: its index in sorted path order "
                                           "(0-based) or its episode id; default: the only one, or every one "
                                           "(a page next to each log)"),

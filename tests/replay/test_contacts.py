@@ -48,3 +48,14 @@ def test_a_finger_on_the_object_is_a_contact_at_the_grasp_pose(finger_on_top_log
 def test_bad_margins_name_the_option(tmp_path):
     res = CliRunner().invoke(app, ["replay", "contacts", str(tmp_path), "--margins", "0,20"])
     assert res.exit_code != 0 and "--margins" in res.output
+
+
+@pytest.mark.parametrize("command", [["check"], ["resend", "--url", "http://127.0.0.1:1"], ["label"], ["contacts"],
+                                     ["figure"], ["view"]])
+def test_a_missing_log_is_a_usage_error_naming_it(tmp_path, monkeypatch, command):
+    monkeypatch.chdir(tmp_path)  # a short relative path: the error box would wrap a long one
+    res = CliRunner().invoke(app, ["replay", command[0], "cluttered-0003.msgpack", *command[1:]])
+    assert res.exit_code == 2, res.output
+    text = " ".join(res.output.replace("│", " ").split())
+    assert "does not exist" in text and "cluttered-0003.msgpack" in text
+    assert res.exception is None or isinstance(res.exception, SystemExit)
