@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> dict:
                "--out", str(png)]
         p = subprocess.run(cmd, capture_output=True, text=True)
         if p.returncode != 0:  # e.g. an object that rolled off or is not visible: logged, not fatal
-            print(f"[{k + 1}/{len(jobs)}] {oid} yaw {y:g}: skipped ({p.stderr.strip().splitlines()[-1:]})", flush=True)
+            print(f"[{k + 1}/{len(jobs)}] {oid} yaw {y:g}: skipped ({' '.join(p.stderr.replace('│', ' ').split())[-300:]})", flush=True)
             continue
         m = json.loads(png.with_suffix(".json").read_text())
         labels = labels or list(m["rank_correlation"])

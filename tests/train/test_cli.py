@@ -61,6 +61,15 @@ def test_train_then_eval_table_and_map(toy_data, cache_dir, tmp_path, monkeypatc
     assert r.exit_code == 0, r.output
     keys = list(json.loads(png.with_suffix(".json").read_text())["predictions"])
     assert len(keys) == 2 and len(set(keys)) == 2 and all(k.startswith("graspgen ") for k in keys), keys
+    # a household object: its set follows from its id (the map had looked it up in pybullet's)
+    hid = "household/packed/Amicelli_800_tex"
+    r = CliRunner().invoke(app, ["eval", "map", "--weights", str(run / "final.pt"), "--object-id", hid,
+                                 "--out", str(tmp_path / "h.png"), "--grid", "5", "--no-gt"])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "h.json").read_text())["object_id"] == hid
+    r = CliRunner().invoke(app, ["eval", "map", "--weights", str(run / "final.pt"), "--object-id", "random_urdfs/nope",
+                                 "--out", str(tmp_path / "x.png"), "--no-gt"])
+    assert r.exit_code == 2 and "--object-id" in r.output and not (tmp_path / "x.png").exists()
 
 
 def test_train_rejects_an_unknown_precision(toy_data, tmp_path):
