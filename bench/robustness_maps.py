@@ -84,7 +84,10 @@ def plot(maps: list[dict], labels: list[str], path: Path) -> None:
     ax.set_xticks(range(len(labels)))
     ax.set_xticklabels(labels, fontsize=8, rotation=15)
     ax.set_ylabel("Spearman(q, simulated robustness)")
-    ax.set_title(f"{len(maps)} maps (object x yaw); square: mean ± SE", fontsize=9)
+    n_nan = sum(not any(np.isfinite(v) for v in m["rank_correlation"].values()) for m in maps)
+    # a map whose simulated grid is all zero (no robust grasp at that height and yaw) has no ranking
+    ax.set_title(f"{len(maps)} maps (object x yaw), {n_nan} without a robust grasp (NaN, not drawn); "
+                 "square: mean ± SE", fontsize=9)
     fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
 
