@@ -248,8 +248,8 @@ def robustness_map(
     weights: list[Path] = _W,
     out: Path = typer.Option(Path("robustness_map.png"), help="PNG to write (a .json with the grids goes next to it)"),
     object_id: str | None = typer.Option(None, help="object of the val split (default: the first usable one)"),
-    object_set: str | None = typer.Option(None, help="object set of --object-id (default: household for "
-                                          "household/... ids, else pybullet)"),
+    object_set: str = typer.Option("mixed", help="object set of --object-id (mixed: pybullet and household ids "
+                                   "alike, the same scene as their own set's)"),
     scene_seed: int = typer.Option(0, help="seed of the isolated scene (object pose)"),
     yaw_deg: float = typer.Option(0.0, help="closing-axis direction in the table plane"),
     extent: float = typer.Option(0.12, help="side of the square grid, m"),
@@ -273,11 +273,10 @@ def robustness_map(
     if not weights:
         raise typer.BadParameter("give at least one --weights checkpoint", param_hint="--weights")
     oid = object_id or load_object_set("pybullet").usable_ids("val")[0]
-    oset = object_set or ("household" if oid.startswith("household/") else "pybullet")
     try:
-        spec = isolated_scene(oid, scene_seed, object_set=oset)
+        spec = isolated_scene(oid, scene_seed, object_set=object_set)
     except (KeyError, ValueError) as e:
-        raise typer.BadParameter(f"{oid!r} is not an object of set {oset!r}: {e}", param_hint="--object-id") from e
+        raise typer.BadParameter(f"{oid!r} is not an object of set {object_set!r}: {e}", param_hint="--object-id") from e
     if not spec.objects:
         raise typer.BadParameter(f"object {oid} rolled off the table with seed {scene_seed}; try another --scene-seed")
     pts, lab = scene_cloud(spec.to_json())

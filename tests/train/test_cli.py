@@ -61,7 +61,7 @@ def test_train_then_eval_table_and_map(toy_data, cache_dir, tmp_path, monkeypatc
     assert r.exit_code == 0, r.output
     keys = list(json.loads(png.with_suffix(".json").read_text())["predictions"])
     assert len(keys) == 2 and len(set(keys)) == 2 and all(k.startswith("graspgen ") for k in keys), keys
-    # a household object: its set follows from its id (the map had looked it up in pybullet's)
+    # a household object: the default mixed set holds it (the map had looked it up in pybullet's)
     hid = "household/packed/Amicelli_800_tex"
     r = CliRunner().invoke(app, ["eval", "map", "--weights", str(run / "final.pt"), "--object-id", hid,
                                  "--out", str(tmp_path / "h.png"), "--grid", "5", "--no-gt"])
