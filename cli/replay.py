@@ -17,8 +17,9 @@ EVALUATORS = {"equigqnet": "equigqnet", "early_fusion_c": "early_fusion_c", "poi
 
 
 #: --admissibility values -> the PlanRequest.admissibility switches (service/README.md)
-ADMISSIBILITY = {"all": None, "none": {"table": False, "free_space": False},
-                 "table": {"table": True, "free_space": False}, "free_space": {"table": False, "free_space": True}}
+ADMISSIBILITY = {"all": None, "none": {"table": False, "free_space": False, "unseen": False},
+                 "table": {"table": True, "free_space": False, "unseen": False},
+                 "free_space": {"table": False, "free_space": True, "unseen": False}}
 
 
 def _planner(method: str, iterations: int | None, samples: int | None, seeds: int | None,
@@ -58,6 +59,8 @@ def run(
                                                   "default: the server's"),
     plane: str = typer.Option("table", help="table: send the cell's table plane z = 0 with each cloud; none: let "
                               "the server fit it or fall back"),
+    viewpoint: bool = typer.Option(True, help="send the camera's position with each cloud (admissibility `unseen`: "
+                                   "fingers only in space the camera saw); --no-viewpoint: the server cannot tell"),
     random_init: bool = typer.Option(False, help="serve a seeded random-init model (the planner-only baseline)"),
     seed: int = typer.Option(0, help="suite seed: which objects, poses and scenes"),
     out: Path = typer.Option(Path("runs/replay"), help="logs go to OUT/<evaluator>/<planner>/; report to OUT"),
@@ -129,7 +132,8 @@ def run(
                                f"episode {rec['wall_s']['episode']:.1f} s")
 
                 for rec in run_suite(client, episodes, lambda kind: EpisodeConfig(kind, pcfg, store_clouds=clouds,
-                                                                         plane=TABLE_PLANE if plane == "table" else None),
+                                                                         plane=TABLE_PLANE if plane == "table" else None,
+                                                                         viewpoint=viewpoint),
                                    folder, on_episode=show, extra={"evaluator": label}):
                     n += 1
                     page = folder / f"{rec['episode']}.html"  # next to run_suite's <episode>.msgpack
@@ -393,6 +397,8 @@ def select(
     copy: bool = typer.Option(True, help="copy the winner to RUN/selected.pt"),
     torch_threads: int = typer.Option(1, help="EQUIGQ_TORCH_THREADS of each candidate's server"),
     server_nice: int = typer.Option(0, help="nice level of the servers"),
+    viewpoint: bool = typer.Option(True, help="send the camera's position (admissibility `unseen`); "
+                                   "--no-viewpoint: as selections before 2026-12-20 were played"),
 ) -> None:
     """Checkpoint selection by the cell (clients/replay/select.py): every candidate plays the same
     seeded validation suite with the default planner; the best GSR wins (val AUROC shown beside)."""
@@ -426,7 +432,8 @@ def select(
 
             return [load_log(p) for p in done]
         with local_server(env, nice=server_nice, log_dir=out / "server-logs") as srv, GraspClient(srv.url) as client:
-            cfg = lambda kind: EpisodeConfig(kind, PlannerConfig(method="cem"), store_clouds=False, plane=TABLE_PLANE)
+            cfg = lambda kind: EpisodeConfig(kind, PlannerConfig(method="cem"), store_clouds=False, plane=TABLE_PLANE,
+                                             viewpoint=viewpoint)
             logs = list(run_suite(client, episodes, cfg, folder, extra={"evaluator": ck.stem}))
         typer.echo(f"  {ck.name}: {sum(lg['successes'] for lg in logs)} successes in {len(logs)} episodes")
         return logs

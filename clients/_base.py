@@ -21,7 +21,7 @@ __all__ = ["BaseGraspClient", "Call", "DEFAULT_TIMEOUT"]
 
 #: Connecting should be quick; answers may not be (a CEM plan on CPU takes tens of seconds).
 DEFAULT_TIMEOUT = httpx.Timeout(300.0, connect=5.0)
-_SESSION_FIELDS = ("points", "labels", "centers", "up", "crop_radius", "max_crops", "plane")
+_SESSION_FIELDS = ("points", "labels", "centers", "up", "crop_radius", "max_crops", "plane", "viewpoint")
 
 
 @dataclass(frozen=True)
@@ -162,10 +162,12 @@ class BaseGraspClient:
     # -- calls ----------------------------------------------------------------------------------------
     @staticmethod
     def _observation(points: Any, labels: Any, centers: Any, up: Any, crop_radius: float | None,
-                     max_crops: int | None, plane: Any = None) -> dict[str, Any]:
-        """plane: optional support plane [nx, ny, nz, d], n . p = d on it, n towards the hand."""
+                     max_crops: int | None, plane: Any = None, viewpoint: Any = None) -> dict[str, Any]:
+        """plane: optional support plane [nx, ny, nz, d], n . p = d on it, n towards the hand;
+        viewpoint: optional camera position [x, y, z] (world frame), for the ``unseen`` test."""
         return _drop_none({
             "plane": None if plane is None else [float(x) for x in np.asarray(plane, np.float64).reshape(-1)],
+            "viewpoint": None if viewpoint is None else [float(x) for x in np.asarray(viewpoint, np.float64).reshape(-1)],
             "points": np.asarray(points, dtype=np.float32),
             "labels": None if labels is None else np.asarray(labels, dtype=np.int64),
             "centers": None if centers is None else np.asarray(centers, dtype=np.float32),

@@ -72,9 +72,10 @@ class AsyncGraspClient(BaseGraspClient):
 
     # -- API ----------------------------------------------------------------------------------------
     async def encode(self, points: Any, *, labels: Any = None, centers: Any = None, up: Any = None,
-                     crop_radius: float | None = None, max_crops: int | None = None, plane: Any = None) -> Session:
+                     crop_radius: float | None = None, max_crops: int | None = None, plane: Any = None,
+               viewpoint: Any = None) -> Session:
         return await self._request(self._encode_call(self._observation(points, labels, centers, up, crop_radius,
-                                                                       max_crops, plane)))
+                                                                       max_crops, plane, viewpoint)))
 
     async def encode_depth(self, depth: Any, intrinsics: Any, camera_pose: Any, *, mask: Any = None,
                      depth_scale: float | None = None, workspace: Any = None, max_range: float | None = None,
@@ -112,12 +113,12 @@ class AsyncGraspClient(BaseGraspClient):
                    candidate_positions: Any = None, candidate_quaternions: Any = None, crop: Any = None,
                    cem: Mapping[str, Any] | None = None, max_approach_deg: float = 45.0, top_k: int | None = None,
                    seed: int | None = 0, plane: Any = None, admissibility: Mapping[str, Any] | None = None,
-             sampler: str | None = None, target: Any = None) -> Plan:
+             sampler: str | None = None, target: Any = None, viewpoint: Any = None) -> Plan:
         opts = self._plan_options(method, candidates, candidate_positions, candidate_quaternions, crop, cem,
                                   max_approach_deg, top_k, seed, up if session is not None else None,
                                   admissibility, sampler, target)
         if session is None:
-            obs = self._observation(points, labels, centers, up, None, None, plane)
+            obs = self._observation(points, labels, centers, up, None, None, plane, viewpoint)
             return await self._request(self._plan_call(None, obs, None, opts))
         return await self._with_session(session, lambda sid: self._plan_call(sid, None, session, dict(opts)))
 

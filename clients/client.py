@@ -76,12 +76,13 @@ class GraspClient(BaseGraspClient):
 
     # -- API ----------------------------------------------------------------------------------------
     def encode(self, points: Any, *, labels: Any = None, centers: Any = None, up: Any = None,
-               crop_radius: float | None = None, max_crops: int | None = None, plane: Any = None) -> Session:
+               crop_radius: float | None = None, max_crops: int | None = None, plane: Any = None,
+               viewpoint: Any = None) -> Session:
         """Upload a cloud ((N, 3) metres, world frame) and encode its crops once. ``plane``: the
         support surface [nx, ny, nz, d] (n . p = d on it, n towards the hand) when the cell knows
         it; else the server fits it (service/README.md)."""
         return self._request(self._encode_call(self._observation(points, labels, centers, up, crop_radius, max_crops,
-                                                                plane)))
+                                                                plane, viewpoint)))
 
     def encode_depth(self, depth: Any, intrinsics: Any, camera_pose: Any, *, mask: Any = None,
                      depth_scale: float | None = None, workspace: Any = None, max_range: float | None = None,
@@ -122,7 +123,7 @@ class GraspClient(BaseGraspClient):
              candidate_positions: Any = None, candidate_quaternions: Any = None, crop: Any = None,
              cem: Mapping[str, Any] | None = None, max_approach_deg: float = 45.0, top_k: int | None = None,
              seed: int | None = 0, plane: Any = None, admissibility: Mapping[str, Any] | None = None,
-             sampler: str | None = None, target: Any = None) -> Plan:
+             sampler: str | None = None, target: Any = None, viewpoint: Any = None) -> Plan:
         """Plan on a session, or on an inline cloud (``points``; the returned ``plan.session`` is a
         handle for further calls). ``admissibility``: scene tests, e.g. ``{"table": False,
         "free_space": False}`` for the paper's planner (defaults: service/README.md); ``sampler``:
@@ -132,7 +133,7 @@ class GraspClient(BaseGraspClient):
                                   max_approach_deg, top_k, seed, up if session is not None else None,
                                   admissibility, sampler, target)
         if session is None:
-            obs = self._observation(points, labels, centers, up, None, None, plane)
+            obs = self._observation(points, labels, centers, up, None, None, plane, viewpoint)
             return self._request(self._plan_call(None, obs, None, opts))
         return self._with_session(session, lambda sid: self._plan_call(sid, None, session, dict(opts)))
 

@@ -75,7 +75,7 @@ class Scores:
     timings: dict[str, float]
     session_id: str
     admissible: np.ndarray | None = None  # (M,) bool, when ``admissibility`` was asked for
-    rejected_by: list[str | None] | None = None  # (M,) first failed scene test (table | collision_points | empty)
+    rejected_by: list[str | None] | None = None  # (M,) first failed scene test (planners.admissibility.REASONS)
 
     def __len__(self) -> int:
         return len(self.score)

@@ -13,6 +13,11 @@ needs the hand to stay above the table and out of what the camera sees (issue 11
 * **empty**: at least ``min_closing_points`` observed points between the open fingers and at
   least ``min_depth`` behind the fingertips, i.e. there is something to close on, deep enough
   in the pads to hold (the dataset's grasps hold their contacts 5-40 mm deep, data/README.md);
+* **unseen** (the session knows the camera's ``viewpoint``): at most ``max_unseen_fraction`` of
+  either finger's volume at the grasp lies behind an observed surface as the camera saw it. A
+  single view hides every object's back; the fingers' test above only sees the points the
+  camera saw, and a finger closing on the far side of a can or jar lands in the part the camera
+  could not see (most household collisions of the cell: clients/replay/RESULTS.md J);
 * **two_objects** (labelled clouds): the points between the fingers belong to one instance (a
   second one holds at most ``max_hand_points``): a grasp that spans two objects is not a pick,
   and in clutter it is where the unseen side of a neighbour gets hit.
@@ -32,11 +37,13 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from planners import hand
+from planners.scene import SCENE_VOXEL
 
-__all__ = ["AdmissibilityParams", "Admissibility", "check_admissibility", "table_mask", "pose_masks", "REASONS", "count_reasons"]
+__all__ = ["AdmissibilityParams", "Admissibility", "check_admissibility", "table_mask", "pose_masks", "REASONS", "count_reasons",
+           "unseen_fraction", "finger_samples"]
 
 #: Why a candidate is dropped, in the order they are tested (a pose counts under its first).
-REASONS = ("tilt", "outside_crop", "table", "collision_points", "empty", "two_objects")
+REASONS = ("tilt", "outside_crop", "table", "collision_points", "unseen", "empty", "two_objects")
 #: The ones this module's scene tests decide (the first two are the paper's pose limits).
 SCENE_REASONS = REASONS[2:]
 
@@ -53,9 +60,11 @@ class AdmissibilityParams:
     min_depth: float = 0.01  # m ... at least this far inside the pads (behind the fingertips)
     pre_grasp: float = hand.PRE_GRASP_DISTANCE  # m of straight approach swept behind the grasp
     finger_margin: float = 0.004  # m the fingers are grown by for the collision_points test
+    unseen: bool = True  # fingers in space the camera saw (needs the session's viewpoint)
+    max_unseen_fraction: float = 0.0  # share of a finger's volume tolerated behind observed surfaces
 
     def __post_init__(self) -> None:
-        for name in ("table", "free_space"):
+        for name in ("table", "free_space", "unseen"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
         for name, lo, hi in (("clearance", 0.0, 0.1), ("pre_grasp", 0.0, 0.5), ("min_depth", 0.0, hand.FINGER_DEPTH),
@@ -67,10 +76,19 @@ class AdmissibilityParams:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
                 raise ValueError(f"{name}: expected an integer >= 0, got {v!r}")
+        v = self.max_unseen_fraction
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)) or not (np.isfinite(v) and 0 <= v <= 1):
+            raise ValueError(f"max_unseen_fraction: expected a share in [0, 1], got {v!r}")
 
     @property
     def any(self) -> bool:
-        return bool(self.table or self.free_space)
+        return bool(self.table or self.free_space or self.unseen)
+
+    def applies(self, scene) -> bool:
+        """Whether any test can run against ``scene``: ``unseen`` needs the scene's viewpoint, so
+        ``table=False, free_space=False`` on a scene without one is the paper's planner exactly."""
+        return scene is not None and bool(self.table or self.free_space
+                                          or (self.unseen and getattr(scene, "viewpoint", None) is not None))
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -79,20 +97,23 @@ class AdmissibilityParams:
 @dataclass
 class Admissibility:
     """Per-pose masks (M,) bool, True = the pose fails that test; ``ok`` = fails none. Tests run
-    in the order table, collision_points, empty / two_objects, each only on the poses that passed
-    the ones before (a pose counts under its first failing test), so a later mask is False where
-    an earlier one is True. hand_points / closing_points: (M,) counts (-1 where not run)."""
+    in the order table, collision_points, unseen, empty / two_objects, each only on the poses that
+    passed the ones before (a pose counts under its first failing test), so a later mask is False
+    where an earlier one is True. hand_points / closing_points: (M,) counts (-1 where not run);
+    unseen_fraction: (M,) the larger finger's share behind observed surfaces (-1 where not run)."""
 
     table: np.ndarray
     collision_points: np.ndarray
+    unseen: np.ndarray
     empty: np.ndarray
     two_objects: np.ndarray
     hand_points: np.ndarray
     closing_points: np.ndarray
+    unseen_fraction: np.ndarray
 
     @property
     def ok(self) -> np.ndarray:
-        return ~(self.table | self.collision_points | self.empty | self.two_objects)
+        return ~(self.table | self.collision_points | self.unseen | self.empty | self.two_objects)
 
     def first_failure(self) -> list[str | None]:
         """Per pose, the first test it fails (``REASONS`` order), or None."""
@@ -146,7 +167,8 @@ def check_admissibility(R: np.ndarray, t: np.ndarray, scene, params: Admissibili
     t = np.asarray(t, dtype=np.float64).reshape(-1, 3)
     M = len(R)
     false = np.zeros(M, dtype=bool)
-    out = Admissibility(false.copy(), false.copy(), false.copy(), false.copy(), np.full(M, -1), np.full(M, -1))
+    out = Admissibility(false.copy(), false.copy(), false.copy(), false.copy(), false.copy(), np.full(M, -1),
+                        np.full(M, -1), np.full(M, -1.0))
     if scene is None or M == 0:
         return out
     lo, hi, _ = _swept(float(params.pre_grasp))
@@ -163,15 +185,65 @@ def check_admissibility(R: np.ndarray, t: np.ndarray, scene, params: Admissibili
         out.hand_points[live] = hand_n
         out.collision_points[live] = hand_n > params.max_hand_points
         live = live[hand_n <= params.max_hand_points]
-        if live.size:
-            c_lo, c_hi = hand.closing_region()
-            c_hi = c_hi.copy()
-            c_hi[2] = -params.min_depth  # a surface only touched by the fingertips is no grasp
-            close_n, second = _closing_counts(scene, keep, R[live], t[live], (c_lo, c_hi))
-            out.closing_points[live] = close_n
-            out.empty[live] = close_n < params.min_closing_points
-            out.two_objects[live] = (close_n >= params.min_closing_points) & (second > params.max_hand_points)
+    if params.unseen and live.size and scene.viewpoint is not None:
+        frac = unseen_fraction(R[live], t[live], scene, keep)
+        out.unseen_fraction[live] = frac
+        out.unseen[live] = frac > params.max_unseen_fraction
+        live = live[frac <= params.max_unseen_fraction]
+    if params.free_space and live.size:
+        c_lo, c_hi = hand.closing_region()
+        c_hi = c_hi.copy()
+        c_hi[2] = -params.min_depth  # a surface only touched by the fingertips is no grasp
+        close_n, second = _closing_counts(scene, keep, R[live], t[live], (c_lo, c_hi))
+        out.closing_points[live] = close_n
+        out.empty[live] = close_n < params.min_closing_points
+        out.two_objects[live] = (close_n >= params.min_closing_points) & (second > params.max_hand_points)
     return out
+
+
+#: Sample points per finger box (x: behind the pad, y: across it, z: along the approach), at the
+#: centres of a regular grid: 6.6 x 5.3 x 6.7 mm cells, finer than the 3 mm voxels' image is not.
+FINGER_SAMPLES = (4, 4, 8)
+#: m a sample must lie behind the observed surface to count as unseen: one voxel, the range
+#: image's own quantisation.
+UNSEEN_TOL = SCENE_VOXEL
+
+
+def finger_samples() -> list[np.ndarray]:
+    """Per finger box (``hand.finger_boxes`` at the full opening), (S, 3) points filling it."""
+    n = np.asarray(FINGER_SAMPLES)
+    grid = np.stack(np.meshgrid(*[(np.arange(k) + 0.5) / k for k in n], indexing="ij"), -1).reshape(-1, 3)
+    return [lo + grid * (hi - lo) for lo, hi in hand.finger_boxes(hand.MAX_OPENING)]
+
+
+def unseen_fraction(R: np.ndarray, t: np.ndarray, scene, keep: float | None = None) -> np.ndarray:
+    """(M,) per pose, the larger of the two fingers' shares of sample points (``finger_samples``)
+    that lie more than ``UNSEEN_TOL`` behind the surface the camera at ``scene.viewpoint`` saw
+    (``ObservedScene.range_image``). Samples within ``keep`` m of the support plane are left to
+    the table test (the table hides what is under it)."""
+    img = scene.range_image()
+    M = len(R)
+    if img is None or M == 0:
+        return np.zeros(M)
+    # straight into the virtual camera's frame: cam = Rv^T (t - o) + (Rv^T R) s, one batched GEMM
+    B = np.matmul(img.R.T[None], R).astype(np.float32)  # (M, 3, 3)
+    c0 = ((t - img.origin) @ img.R).astype(np.float32)  # (M, 3)
+    if keep is not None and scene.plane is not None:
+        n = np.asarray(scene.plane[:3], np.float64)
+        h0 = (t @ n - float(scene.plane[3])).astype(np.float32)  # (M,) TCP height
+        Rn = np.einsum("mij,i->mj", R, n).astype(np.float32)  # (M, 3) R^T n
+    worst = np.zeros(M)
+    for s in finger_samples():
+        S = s.T.astype(np.float32)  # (3, S)
+        cam = np.matmul(B, S).transpose(0, 2, 1) + c0[:, None, :]  # (M, S, 3)
+        occ = img.occluded_cam(cam, UNSEEN_TOL)
+        if keep is not None and scene.plane is not None:
+            valid = (h0[:, None] + Rn @ S) > keep
+            frac = (occ & valid).sum(1) / np.maximum(valid.sum(1), 1)
+        else:
+            frac = occ.mean(1)
+        worst = np.maximum(worst, frac)
+    return worst
 
 
 def _in_box(pts: np.ndarray, R: np.ndarray, t: np.ndarray, lo: np.ndarray, hi: np.ndarray, tree,
@@ -300,7 +372,7 @@ def pose_masks(R: np.ndarray, t: np.ndarray, crop: np.ndarray, centers: np.ndarr
     live = np.flatnonzero(~(tilt | far))
     for r in SCENE_REASONS:
         masks[r] = np.zeros(len(R), dtype=bool)
-    if scene is not None and params.any and live.size:
+    if params.applies(scene) and live.size:
         adm = check_admissibility(R[live], t[live], scene, params)
         for r in SCENE_REASONS:
             masks[r][live] = getattr(adm, r)

@@ -336,7 +336,7 @@ def plan_cem(
 
     t0 = time.perf_counter()
     n_seed = params.seeds_per_crop
-    scene_tests = scene is not None and admissibility.any
+    scene_tests = admissibility.applies(scene)
     seeds, n_adm_seeds, seed_tests = draw_admissible_seeds(
         sampler, n_seed, masks_of, scene_tests=scene_tests, crop_points=crop_points, centers=centers, scene=scene,
         crop_radius=r_c, instances=instances, up=u, noise_deg=params.seed_noise_deg, rng=rng,

@@ -39,6 +39,7 @@ def plan_cloud(
     plane=None,
     admissibility: AdmissibilityParams = AdmissibilityParams(),
     sampler: str = SAMPLERS[0],
+    viewpoint=None,
 ) -> PlanResult:
     """Plan on a raw cloud.
 
@@ -46,7 +47,8 @@ def plan_cloud(
     (:func:`plan_cem` with ``params``) or "rank" (:func:`rank_candidates` on ``rotations``,
     ``translations`` (M, 3, 3), (M, 3), or on our own seeds when both are None).
     plane: optional support plane [nx, ny, nz, d] (else fitted, ``planners.scene``); admissibility,
-    sampler: as in :func:`plan_cem`. No crop found -> an empty PlanResult whose reason says why.
+    sampler: as in :func:`plan_cem`; viewpoint: optional camera position (world frame) for the
+    ``unseen`` test (``planners.scene``). No crop found -> an empty PlanResult whose reason says why.
     Timings add "crop", "scene" and "encode" to the planner's own, and "total" covers everything.
     """
     t_start = time.perf_counter()
@@ -58,7 +60,7 @@ def plan_cloud(
     if len(cc) == 0:
         return PlanResult(reason=cc.reason, timings={"crop": t_crop, "total": time.perf_counter() - t_start})
     t0 = time.perf_counter()
-    scene = observe_scene(points, labels, up=up, plane=plane, seed=seed)
+    scene = observe_scene(points, labels, up=up, plane=plane, seed=seed, viewpoint=viewpoint)
     t_scene = time.perf_counter() - t0
     t0 = time.perf_counter()
     enc = ev.encode(np.asarray(points, dtype=np.float32), cc.centers, plane=scene.plane)

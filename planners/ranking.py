@@ -85,7 +85,7 @@ def rank_candidates(
     centers = np.asarray(enc.centers, dtype=np.float64)
     crop_points = np.asarray(enc.points, dtype=np.float64) + centers[:, None, :] if K else None
     r_c = float(ev.crop_radius)
-    scene_tests = scene is not None and admissibility.any
+    scene_tests = admissibility.applies(scene)
 
     def masks_of(R, t, g):
         if should_stop is not None:  # see plan_cem

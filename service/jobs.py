@@ -94,7 +94,7 @@ def _encode_on_worker(ev: Any, req: ObservationFields, max_crops: int) -> tuple[
     t1 = time.perf_counter()
     if len(cc) == 0:
         raise NoCrops(f"points: no crop to encode ({cc.reason or 'no points near any centre'})", field="points")
-    scene = observe_scene(req.points, req.labels, up=req.up, plane=req.plane)
+    scene = observe_scene(req.points, req.labels, up=req.up, plane=req.plane, viewpoint=req.viewpoint)
     t2 = time.perf_counter()
     enc = ev.encode(req.points, cc.centers, plane=scene.plane)
     instances = np.asarray(cc.instances, np.int64)

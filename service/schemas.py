@@ -171,6 +171,18 @@ def _plane(v: Any, info: ValidationInfo) -> np.ndarray:
 Plane = _array_type(_plane, {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 4})
 
 
+def _viewpoint(v: Any, info: ValidationInfo) -> np.ndarray:
+    from planners.scene import check_viewpoint
+
+    p = check_viewpoint(_as_float_array(v, info.field_name), info.field_name)
+    if np.abs(p).max() > MAX_COORD_M:
+        raise ValueError(f"{info.field_name}: coordinates beyond ±{MAX_COORD_M:g} m")
+    return p
+
+
+Viewpoint = _array_type(_viewpoint, {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3})
+
+
 def _image(v: Any, info: ValidationInfo) -> np.ndarray:
     """An H x W array kept in its own dtype (uint16 depth stays integer until scaled; a float32
     frame stays float32, so it back-projects bit for bit like the simulator's)."""
@@ -249,6 +261,11 @@ class AdmissibilityPublic(BaseModel):
                                "(the cell's pre-grasp distance)")
     finger_margin_m: float = Field(0.004, ge=0, le=0.01, description="metres the fingers are grown by on every "
                                    "side but the back for the hand-points test (a grazing finger stops the approach too)")
+    unseen: bool = Field(True, description="the fingers at the grasp lie in space the camera saw: at most "
+                         "`max_unseen_fraction` of either finger behind an observed surface as seen from the "
+                         "observation's `viewpoint` (no viewpoint: the test is skipped)")
+    max_unseen_fraction: float = Field(0.0, ge=0, le=1, description="share of a finger's volume tolerated "
+                                       "behind observed surfaces")
 
     def params(self):
         from planners.admissibility import AdmissibilityParams
@@ -256,7 +273,8 @@ class AdmissibilityPublic(BaseModel):
         return AdmissibilityParams(table=self.table, free_space=self.free_space, clearance=self.clearance_m,
                                    max_hand_points=self.max_hand_points, min_closing_points=self.min_closing_points,
                                    min_depth=self.min_depth_m, pre_grasp=self.pre_grasp_m,
-                                   finger_margin=self.finger_margin_m)
+                                   finger_margin=self.finger_margin_m, unseen=self.unseen,
+                                   max_unseen_fraction=self.max_unseen_fraction)
 
 
 class _Schema(BaseModel):
@@ -326,6 +344,9 @@ class ObservationFields(_Schema):
                                 "the plane fitted to the cloud; without either, the plane perpendicular to up "
                                 "through the lowest observed point is used (plan responses say which: "
                                 "plane_source). `up` still sets the approach-angle limit")
+    viewpoint: Viewpoint | None = Field(None, description="where the camera was, [x, y, z] m, world frame: the planner "
+                                   "then keeps the fingers out of space the camera could not see (admissibility "
+                                   "`unseen`). Depth frames: the camera_pose's position, unless given")
 
     _observation: dict[str, Any] | None = PrivateAttr(None)
 
@@ -380,6 +401,8 @@ class ObservationFields(_Schema):
             raise ValueError(f"depth: {len(cloud.points)} valid pixels exceed the limit of {limit} points; send a "
                              f"workspace box, a max_range or a smaller frame")
         self.points, self.labels = cloud.points, cloud.labels
+        if self.viewpoint is None:
+            self.viewpoint = np.asarray(self.camera_pose, np.float64)[:3, 3].copy()
         self._observation = cloud.summary()
 
 

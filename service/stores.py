@@ -145,7 +145,8 @@ def dumps(s: Session) -> bytes:
         "scene": None if sc is None else {
             "points": _arr(sc.points), "labels": _arr(sc.labels), "plane": _arr(sc.plane),
             "plane_source": sc.plane_source, "up": _arr(sc.up), "voxel": float(sc.voxel),
-            "n_input": int(sc.n_input), "timings": {k: float(v) for k, v in sc.timings.items()}},
+            "n_input": int(sc.n_input), "viewpoint": _arr(sc.viewpoint),
+            "timings": {k: float(v) for k, v in sc.timings.items()}},
     }
     return msgpack.packb(d)
 
@@ -166,7 +167,7 @@ def loads(raw: bytes) -> Session:
     scene = None if sc is None else ObservedScene(
         points=_unarr(sc["points"]), labels=_unarr(sc["labels"]), plane=_unarr(sc["plane"]),
         plane_source=sc["plane_source"], up=_unarr(sc["up"]), voxel=sc["voxel"], n_input=sc["n_input"],
-        timings=dict(sc["timings"]))
+        viewpoint=_unarr(sc.get("viewpoint")), timings=dict(sc["timings"]))
     return Session(encoded=enc, centers=_unarr(d["centers"]), n_raw=_unarr(d["n_raw"]), crop_source=d["crop_source"],
                    up=_unarr(d["up"]), weights_id=d["weights_id"], nbytes=d["nbytes"], scene=scene,
                    instances=_unarr(d["instances"]), idempotency_key=d["idem"], id=d["id"])

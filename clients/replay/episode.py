@@ -75,6 +75,9 @@ class EpisodeConfig:
     #: The support plane sent with each observation: the simulated table z = 0, known to the cell
     #: as a calibrated cell knows its table. None: the server fits it or falls back (planners.scene).
     plane: tuple[float, float, float, float] | None = TABLE_PLANE
+    #: Send the camera's position with each observation (a calibrated cell knows where its camera
+    #: is): the planner then keeps the fingers out of what the camera could not see.
+    viewpoint: bool = True
 
     def __post_init__(self):
         if self.kind not in ("isolated", "cluttered"):
@@ -89,6 +92,7 @@ class EpisodeConfig:
         d["planner"] = PlannerConfig(**d["planner"])
         # logs written before the plane was sent had none
         d["plane"] = tuple(d["plane"]) if d.get("plane") is not None else None
+        d.setdefault("viewpoint", False)  # logs written before the camera position was sent
         return cls(**d)
 
 
@@ -166,10 +170,11 @@ def _grasp_dict(g) -> dict[str, Any]:
             "score": g.score, "crop": g.crop, "width": g.width}
 
 
-def _ask(client: GraspClient, points, labels, plan_req: dict, plane=None) -> tuple[dict, dict, float, float]:
+def _ask(client: GraspClient, points, labels, plan_req: dict, plane=None, viewpoint=None
+         ) -> tuple[dict, dict, float, float]:
     """encode + plan through the SDK; (encode record, plan record, encode s, plan s) wall time."""
     t0 = time.perf_counter()
-    session = client.encode(points, labels=labels, up=UP, plane=plane)
+    session = client.encode(points, labels=labels, up=UP, plane=plane, viewpoint=viewpoint)
     t1 = time.perf_counter()
     plan = client.plan(session, method=plan_req["method"], cem=plan_req.get("cem"), top_k=plan_req["top_k"],
                        max_approach_deg=plan_req["max_approach_deg"], seed=plan_req["seed"],
@@ -213,11 +218,13 @@ def run_episode(client: GraspClient, spec, cfg: EpisodeConfig, episode_id: str =
                 end = "nothing_visible"
                 break
             plan_req = _plan_request(cfg.planner, attempt_seed(spec.seed, k))
-            enc, pl, enc_s, plan_s = _ask(client, points, labels, plan_req, cfg.plane)
+            viewpoint = [float(v) for v in spec.camera.eye] if cfg.viewpoint else None
+            enc, pl, enc_s, plan_s = _ask(client, points, labels, plan_req, cfg.plane, viewpoint)
             att: dict[str, Any] = {
                 "index": k, "cloud_sha256": cloud_digest(points, labels), "n_points": int(len(points)),
                 "visible": sorted(int(v) for v in np.unique(labels[labels >= 0])),
                 "encode": {"request": {"up": list(UP), "plane": None if cfg.plane is None else list(cfg.plane),
+                                       "viewpoint": viewpoint,
                                        **({"points": points, "labels": labels}
                                                            if cfg.store_clouds else {})}, "response": enc},
                 "plan": {"request": plan_req, "response": pl},
@@ -356,7 +363,8 @@ def resend_episode(log: dict[str, Any], client: GraspClient, object_set=None) ->
             req = att["encode"]["request"]
             if "points" in req:
                 points, labels = req["points"], req["labels"]
-            enc, pl, enc_s, plan_s = _ask(client, points, labels, att["plan"]["request"], req.get("plane"))
+            enc, pl, enc_s, plan_s = _ask(client, points, labels, att["plan"]["request"], req.get("plane"),
+                                          req.get("viewpoint"))
             old = att["plan"]["response"]["grasps"]
             new = pl["grasps"]
             row: dict[str, Any] = {"index": att["index"], "logged_grasps": len(old), "grasps": len(new),

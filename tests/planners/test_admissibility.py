@@ -245,3 +245,81 @@ def test_the_culled_test_counts_what_a_brute_force_test_counts(margin):
             continue
         assert abs(a.closing_points[i] - in_close.sum()) <= 1, i
     assert (a.hand_points > 0).sum() > 30 and (a.closing_points > 0).sum() > 30  # the poses exercise both
+
+
+# -- unseen: the fingers stay in space the camera saw --------------------------------------------------
+
+def seen_from(points: np.ndarray, labels: np.ndarray, eye, size=(0.04, 0.06, 0.05)) -> tuple[np.ndarray, np.ndarray]:
+    """The faces of ``box_points`` a camera at ``eye`` sees (outward normal towards it): one view."""
+    sx, sy, sz = size
+    n = np.zeros_like(points)
+    n[np.isclose(points[:, 2], sz)] = (0, 0, 1)
+    for axis, half in ((0, sx / 2), (1, sy / 2)):
+        for s in (-1, 1):
+            face = np.isclose(points[:, axis], s * half) & ~np.isclose(points[:, 2], sz)
+            n[face] = 0
+            n[face, axis] = s
+    keep = np.einsum("ij,ij->i", n, np.asarray(eye) - points) > 0
+    return points[keep], labels[keep]
+
+
+LOW_EYE = (0.5, 0.0, 0.15)  # low, on the box's +x side: it hides the space behind the -x face
+
+
+def test_range_image_says_what_lies_behind_a_surface():
+    from planners.scene import range_image
+
+    g = np.arange(-0.1, 0.1, 0.003)
+    X, Y = np.meshgrid(g, g)
+    floor = np.c_[X.ravel(), Y.ravel(), np.zeros(X.size)]
+    img = range_image(floor, (0.0, 0.0, 1.0), 0.003)
+    q = np.array([[0.0, 0.0, -0.02], [0.05, 0.02, -0.01], [0.0, 0.0, 0.02], [0.0, 0.0, -0.002], [0.5, 0.5, -0.02]])
+    # 2 cm and 1 cm below the floor: hidden; above it, or within the 3 mm tolerance: seen;
+    # outside what the camera saw (no return there): nothing says it is hidden
+    assert img.occluded(q, 0.003).tolist() == [True, True, False, False, False]
+
+
+def test_a_finger_behind_the_box_as_the_camera_saw_it_is_rejected():
+    p, lab = seen_from(*box_points(), LOW_EYE)
+    sc = observe_scene(p, lab, plane=TABLE, viewpoint=LOW_EYE)
+    # closing along x: one finger goes down behind the -x face, which the camera could not see
+    R, t = grasp((1, 0, 0), (0, 0, 0.03))
+    a = check_admissibility(R, t, sc)
+    assert a.unseen[0] and a.unseen_fraction[0] > 0.2 and not a.collision_points[0]
+    # closing along y, beside the 6 cm faces: both fingers in space the camera's rays crossed
+    R, t = grasp((0, 1, 0), (0, 0, 0.03))
+    a = check_admissibility(R, t, sc)
+    assert a.ok[0] and a.unseen_fraction[0] == 0.0, (a.unseen_fraction, a.first_failure())
+    # the same x-closing grasp seen from straight above: nothing hides the fingers
+    eye = (0.0, 0.0, 0.8)
+    p2, lab2 = seen_from(*box_points(), eye)
+    R, t = grasp((1, 0, 0), (0, 0, 0.03))
+    assert check_admissibility(R, t, observe_scene(p2, lab2, plane=TABLE, viewpoint=eye)).ok[0]
+
+
+def test_unseen_switches_and_needs_a_viewpoint():
+    p, lab = seen_from(*box_points(), LOW_EYE)
+    R, t = grasp((1, 0, 0), (0, 0, 0.03))
+    with_eye = observe_scene(p, lab, plane=TABLE, viewpoint=LOW_EYE)
+    assert not check_admissibility(R, t, with_eye, AdmissibilityParams(unseen=False)).unseen[0]
+    assert check_admissibility(R, t, with_eye, AdmissibilityParams(max_unseen_fraction=0.99)).ok[0]
+    no_eye = check_admissibility(R, t, observe_scene(p, lab, plane=TABLE))
+    assert no_eye.ok[0] and no_eye.unseen_fraction[0] == -1.0  # not run: the scene cannot tell
+    m = pose_masks(R, t, np.zeros(1, int), np.zeros((1, 3)), up=UP, max_approach_deg=45, crop_radius=0.1,
+                   scene=with_eye)
+    assert count_reasons(m)["unseen"] == 1 and not m["ok"][0]
+
+
+@pytest.mark.parametrize("kw, name", [({"max_unseen_fraction": 1.5}, "max_unseen_fraction"),
+                                      ({"max_unseen_fraction": float("nan")}, "max_unseen_fraction"),
+                                      ({"unseen": "yes"}, "unseen")])
+def test_bad_unseen_parameters_name_the_argument(kw, name):
+    with pytest.raises(ValueError, match=name):
+        AdmissibilityParams(**kw)
+
+
+def test_a_bad_viewpoint_names_the_argument():
+    with pytest.raises(ValueError, match="viewpoint"):
+        observe_scene(box_points()[0], viewpoint=(0.0, float("inf"), 1.0))
+    with pytest.raises(ValueError, match="viewpoint"):
+        observe_scene(box_points()[0], viewpoint=(0.0, 1.0))

@@ -33,7 +33,9 @@ def test_cell_suite_picks_the_better_of_two_known_checkpoints(tmp_path):
     run.mkdir()
     cmd = [sys.executable, "-c", "from cli import app; app()", "replay", "select", str(run),
            "--candidate", str(bad), "--candidate", str(SHIPPED), "--n-objects", "2", "--poses", "1",
-           "--scenes", "0", "--out", str(tmp_path / "sel")]
+           "--scenes", "0", "--out", str(tmp_path / "sel"),
+           # without the unseen test: with it, on two episodes, even the negated network's picks held
+           "--no-viewpoint"]
     r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
     res = json.loads((tmp_path / "sel" / "selection.json").read_text())

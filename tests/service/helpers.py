@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 #: PlanRequest.admissibility with the scene tests off: the paper's planner. Tests of the model's
 #: ranking on synthetic blobs (no graspable object) use it.
-NO_SCENE_TESTS = {"table": False, "free_space": False}
+NO_SCENE_TESTS = {"table": False, "free_space": False, "unseen": False}
 
 
 def box_on_table(rng: np.random.Generator, center=(0.0, 0.0), n_table: int = 1500, n_box: int = 800,

@@ -53,7 +53,8 @@ def test_plan_reports_what_was_dropped_and_keeps_only_admissible_grasps(client, 
     d = r.json()
     assert d["plane_source"] == "given" and d["seeds"]["sampler"] == "image_antipodal"
     assert d["seeds"]["antipodal_pairs"][0] > 0 and d["seeds"]["admissible_seeds"][0] > 0
-    assert set(d["dropped"]) <= {"tilt", "outside_crop", "table", "collision_points", "empty", "two_objects"}
+    assert set(d["dropped"]) <= {"tilt", "outside_crop", "table", "collision_points", "unseen", "empty",
+                                 "two_objects"}
     assert sum(d["dropped"].values()) + d["evaluations"] == d["candidates"]
     assert d["grasps"], d["reason"]
     poses = np.asarray([g["matrix"] for g in d["grasps"]])
@@ -68,7 +69,7 @@ def test_switching_the_tests_off_is_the_papers_planner(client, table_box):
     body = {"session_id": sid, "method": "cem", "top_k": 5, "seed": 0, "sampler": "normal_pairs",
             "admissibility": NO_SCENE_TESTS, "cem": {"iterations": 1, "samples": 16, "seeds_per_crop": 32}}
     d = client.post("/plan", json=body).json()
-    assert not set(d["dropped"]) & {"table", "collision_points", "empty", "two_objects"}
+    assert not set(d["dropped"]) & {"table", "collision_points", "unseen", "empty", "two_objects"}
     assert d["seeds"]["sampler"] == "normal_pairs"
 
 
@@ -87,3 +88,66 @@ def test_score_flags_poses_when_asked_and_stays_a_model_call(client, table_box):
     off = client.post("/score", json={"session_id": sid, "poses": P.tolist(),
                                       "admissibility": {"table": False, "free_space": False}}).json()
     assert off["admissible"] == [True, True, True]
+
+
+def _one_view(cloud: np.ndarray, eye) -> np.ndarray:
+    """The table and the box faces a camera at ``eye`` sees (box_on_table's 4 x 6 x 5 cm box)."""
+    box = cloud[:, 2] > 1e-6
+    n = np.zeros_like(cloud)
+    top = box & np.isclose(cloud[:, 2], 0.05)
+    n[top] = (0, 0, 1)
+    for axis, half in ((0, 0.02), (1, 0.03)):
+        face = box & ~top & np.isclose(np.abs(cloud[:, axis]), half)
+        n[face, axis] = np.sign(cloud[face, axis])
+    return cloud[~box | (np.einsum("ij,ij->i", n, np.asarray(eye) - cloud) > 0)]
+
+
+def test_a_viewpoint_keeps_the_fingers_out_of_what_the_camera_did_not_see(client, table_box):
+    eye = [0.5, 0.0, 0.15]  # low on the box's +x side
+    seen = _one_view(table_box, eye)
+    poses = top_down_poses(np.random.default_rng(0), 2, center=(0.0, 0.0, 0.03), spread=0.0)
+    poses[:, :3, :3] = [[[1, 0, 0], [0, -1, 0], [0, 0, -1]], [[0, 1, 0], [1, 0, 0], [0, 0, -1]]]  # close along x, y
+    flags = {}
+    for name, vp in (("with", eye), ("without", None)):
+        sid, _ = _encode(client, points=seen, plane=[0, 0, 1, 0], **({"viewpoint": vp} if vp else {}))
+        flags[name] = client.post("/score", json={"session_id": sid, "poses": poses.tolist(),
+                                                  "admissibility": {}}).json()["rejected_by"]
+        plan = client.post("/plan", json={"session_id": sid, "method": "cem", "seed": 0, "top_k": 3,
+                                          "cem": {"iterations": 2, "samples": 32, "seeds_per_crop": 64}}).json()
+        flags[name + "_plan"] = plan
+    # the x-closing finger behind the -x face is in space the camera could not see; along y it is not
+    assert flags["with"] == ["unseen", None] and flags["without"] == [None, None]
+    assert flags["with_plan"]["dropped"]["unseen"] > 0 and flags["with_plan"]["grasps"]
+    assert flags["without_plan"]["dropped"].get("unseen", 0) == 0
+
+
+@pytest.mark.parametrize("vp", ["[0, 0]", "[0, 0, 1e400]", '["a", 0, 1]', "5"])
+def test_bad_viewpoints_are_422_naming_the_field(client, cloud, vp):
+    points = json.dumps(cloud[:100].tolist())
+    for path in ("/encode", "/plan"):
+        r = client.post(path, content=f'{{"points": {points}, "viewpoint": {vp}}}',
+                        headers={"Content-Type": "application/json"})
+        assert r.status_code == 422, (path, vp, r.text)
+        assert r.json()["field"] == "viewpoint", r.json()
+
+
+def test_the_shared_store_keeps_the_viewpoint(table_box):
+    """A session read back from Redis (service.stores) plans with the same unseen test."""
+    import torch
+
+    from model.evaluator import EncodedCrops
+    from planners import observe_scene
+    from service.sessions import Session
+    from service.stores import dumps, loads
+
+    sc = observe_scene(table_box, plane=[0, 0, 1, 0], viewpoint=[0.5, 0.0, 0.15])
+    enc = EncodedCrops(centers=np.zeros((1, 3), np.float32), points=np.zeros((1, 8, 3), np.float32),
+                       n_raw=np.ones(1, np.int64), features=[torch.zeros(1, 2, 3)], config_name="x", encode_s=0.0)
+    s = Session(encoded=enc, centers=np.zeros((1, 3), np.float32), n_raw=np.ones(1), crop_source="explicit",
+                up=np.array([0.0, 0, 1]), weights_id="w", nbytes=1, scene=sc)
+    back = loads(dumps(s)).scene
+    np.testing.assert_array_equal(back.viewpoint, [0.5, 0.0, 0.15])
+    P = top_down_poses(np.random.default_rng(0), 1, center=(0.0, 0.0, 0.03), spread=0.0)
+    from planners.admissibility import unseen_fraction
+
+    assert unseen_fraction(P[:, :3, :3], P[:, :3, 3], back) == pytest.approx(unseen_fraction(P[:, :3, :3], P[:, :3, 3], sc))
