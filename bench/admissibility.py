@@ -6,7 +6,8 @@ the same evaluator, interleaved repeat by repeat so that a busy machine slows bo
 
 * ``paper``: ``plan_cem`` without a scene (3-D normal-pair seeds, approach + radius limits only);
 * ``admissible``: the observed scene built from the cloud (``observe_scene``, part of the timed
-  work, as ``/encode`` does it), image antipodal seeds, every scene test on.
+  work, as ``/encode`` does it) with the camera's ``VIEWPOINT``, image antipodal seeds, every
+  scene test on (``unseen`` included).
 
 Run: ``equigq bench admissibility`` (the CLI calls :func:`main`).
 """
@@ -19,7 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["main"]
+__all__ = ["main", "VIEWPOINT"]
+
+#: m, world frame: a camera 1 m from the table centre, 20 deg off vertical (the paper's nominal view).
+VIEWPOINT = (0.0, -0.342, 0.940)
 
 
 def _test_cost(scene, n_poses: int, repeats: int, rng: np.random.Generator) -> dict:
@@ -57,7 +61,7 @@ def main(n_q: int = 5, repeats: int = 3, weights: str | None = None, config: str
     pts, labels, centers = bench_scene(n_q, seed)
     params = CEMParams()
     rng = np.random.default_rng(seed)
-    scene = observe_scene(pts, labels, up=(0, 0, 1))
+    scene = observe_scene(pts, labels, up=(0, 0, 1), viewpoint=VIEWPOINT)
     cost = _test_cost(scene, 1000, max(3, repeats), rng)
     say(f"admissibility test: {cost['ms_per_1000_poses_p50']:.1f} ms per 1,000 poses against "
         f"{cost['scene_points']} scene points")
@@ -72,7 +76,7 @@ def main(n_q: int = 5, repeats: int = 3, weights: str | None = None, config: str
             if name == "paper":
                 res = plan_cem(ev, enc, params=params, seed=seed + r, sampler="normal_pairs")
             else:
-                sc = observe_scene(pts, labels, up=(0, 0, 1))
+                sc = observe_scene(pts, labels, up=(0, 0, 1), viewpoint=VIEWPOINT)
                 res = plan_cem(ev, enc, scene=sc, instances=instances, params=params, seed=seed + r)
             dt = time.perf_counter() - t0
             if r:
