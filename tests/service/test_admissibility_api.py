@@ -33,15 +33,20 @@ def test_the_support_plane_is_given_fitted_or_the_lowest_point(client, table_box
     assert 0 < s["scene_points"] <= len(cloud)
 
 
+def _assert_422_naming(client, cloud, field: str, raw: str) -> None:
+    """/encode and inline /plan of a cloud with ``field`` set to the raw JSON ``raw``: 422 naming it."""
+    points = json.dumps(cloud[:100].tolist())
+    for path in ("/encode", "/plan"):
+        r = client.post(path, content=f'{{"points": {points}, "{field}": {raw}}}',
+                        headers={"Content-Type": "application/json"})
+        assert r.status_code == 422, (path, raw, r.text)
+        assert r.json()["field"] == field, r.json()
+
+
 @pytest.mark.parametrize("plane", ["[0, 0, 0, 1]", "[0, 0, 1]", "[0, 0, 1, 0, 0]", "[0, 0, -1, 0]", "[1, 0, 0, 0]",
                                    '["a", 0, 1, 0]', "[0, 0, 1e400, 0]", "[0, 0, 1, 1e400]", "5"])
 def test_bad_planes_are_422_naming_the_field(client, cloud, plane):
-    points = json.dumps(cloud[:100].tolist())
-    for path in ("/encode", "/plan"):
-        r = client.post(path, content=f'{{"points": {points}, "plane": {plane}}}',
-                        headers={"Content-Type": "application/json"})
-        assert r.status_code == 422, (path, plane, r.text)
-        assert r.json()["field"] == "plane", r.json()
+    _assert_422_naming(client, cloud, "plane", plane)
 
 
 def test_plan_reports_what_was_dropped_and_keeps_only_admissible_grasps(client, table_box):
@@ -123,12 +128,7 @@ def test_a_viewpoint_keeps_the_fingers_out_of_what_the_camera_did_not_see(client
 
 @pytest.mark.parametrize("vp", ["[0, 0]", "[0, 0, 1e400]", '["a", 0, 1]', "5"])
 def test_bad_viewpoints_are_422_naming_the_field(client, cloud, vp):
-    points = json.dumps(cloud[:100].tolist())
-    for path in ("/encode", "/plan"):
-        r = client.post(path, content=f'{{"points": {points}, "viewpoint": {vp}}}',
-                        headers={"Content-Type": "application/json"})
-        assert r.status_code == 422, (path, vp, r.text)
-        assert r.json()["field"] == "viewpoint", r.json()
+    _assert_422_naming(client, cloud, "viewpoint", vp)
 
 
 def test_the_shared_store_keeps_the_viewpoint(table_box):
