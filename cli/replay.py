@@ -426,11 +426,13 @@ def select(
 
     def play(ck: Path, episodes, folder: Path) -> list[dict]:
         env = {"EQUIGQ_WEIGHTS": str(ck.resolve()), "EQUIGQ_WARMUP": "true", "EQUIGQ_TORCH_THREADS": str(torch_threads)}
+        from clients.replay.suite import skipped_marker
+
         done = [folder / f"{e.episode_id}.msgpack" for e in episodes]
-        if all(p.exists() for p in done):  # resumed selection: no server needed
+        if all(p.exists() or skipped_marker(p).exists() for p in done):  # resumed selection: no server needed
             from clients.replay.episode import load_log
 
-            return [load_log(p) for p in done]
+            return [load_log(p) for p in done if p.exists()]
         with local_server(env, nice=server_nice, log_dir=out / "server-logs") as srv, GraspClient(srv.url) as client:
             cfg = lambda kind: EpisodeConfig(kind, PlannerConfig(method="cem"), store_clouds=False, plane=TABLE_PLANE,
                                              viewpoint=viewpoint)

@@ -23,7 +23,7 @@ import numpy as np
 from clients import GraspClient
 from clients.replay.episode import EpisodeConfig, load_log, run_episode, save_log
 
-__all__ = ["EpisodeSpec", "isolated_episodes", "cluttered_episodes", "run_suite"]
+__all__ = ["EpisodeSpec", "isolated_episodes", "cluttered_episodes", "run_suite", "skipped_marker"]
 
 log = logging.getLogger("equigq.replay")
 
@@ -79,6 +79,12 @@ def cluttered_episodes(n_scenes: int, objects_per_scene: int = 5, seed: int = 0,
                         objects_per_scene, object_set) for i in range(n_scenes)]
 
 
+def skipped_marker(log_path: Path) -> Path:
+    """``<episode>.skipped`` next to where the episode's log would be: the episode has nothing to
+    evaluate (deterministic in its seed), so it counts as done."""
+    return Path(log_path).with_suffix(".skipped")
+
+
 def run_suite(client: GraspClient, episodes: list[EpisodeSpec], cfg_for: Callable[[str], EpisodeConfig],
               out_dir: str | Path, on_episode: Callable[[dict], None] | None = None,
               extra: dict | None = None) -> Iterator[dict]:
@@ -90,11 +96,16 @@ def run_suite(client: GraspClient, episodes: list[EpisodeSpec], cfg_for: Callabl
         if path.exists():
             yield load_log(path)
             continue
+        if skipped_marker(path).exists():
+            continue
         t0 = time.perf_counter()
         spec = ep.make()
         t1 = time.perf_counter()
         if not spec.objects:  # every object rolled off while settling: nothing to evaluate
             log.warning("%s: no object stayed in the workspace; skipped", ep.episode_id)
+            # remembered, so that a resumed suite (and selection's "all logged?") need not settle it again
+            out_dir.mkdir(parents=True, exist_ok=True)
+            skipped_marker(path).write_text("no object stayed in the workspace\n")
             continue
         rec = run_episode(client, spec, cfg_for(ep.kind), episode_id=ep.episode_id, cluster=ep.cluster)
         rec["wall_s"] = {"scene": t1 - t0, "episode": time.perf_counter() - t1}
