@@ -407,7 +407,7 @@ def select(
     from clients.replay.episode import TABLE_PLANE
     from clients.replay.select import SelectionSuite, candidate_checkpoints, select_checkpoint
     from clients.replay.server import local_server
-    from clients.replay.suite import run_suite
+    from clients.replay.suite import run_suite, skipped_marker
 
     try:
         suite = SelectionSuite(n_objects=n_objects, poses=poses, scenes=scenes, object_set=objects, split=split,
@@ -426,8 +426,6 @@ def select(
 
     def play(ck: Path, episodes, folder: Path) -> list[dict]:
         env = {"EQUIGQ_WEIGHTS": str(ck.resolve()), "EQUIGQ_WARMUP": "true", "EQUIGQ_TORCH_THREADS": str(torch_threads)}
-        from clients.replay.suite import skipped_marker
-
         done = [folder / f"{e.episode_id}.msgpack" for e in episodes]
         if all(p.exists() or skipped_marker(p).exists() for p in done):  # resumed selection: no server needed
             from clients.replay.episode import load_log

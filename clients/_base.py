@@ -21,7 +21,6 @@ __all__ = ["BaseGraspClient", "Call", "DEFAULT_TIMEOUT"]
 
 #: Connecting should be quick; answers may not be (a CEM plan on CPU takes tens of seconds).
 DEFAULT_TIMEOUT = httpx.Timeout(300.0, connect=5.0)
-_SESSION_FIELDS = ("points", "labels", "centers", "up", "crop_radius", "max_crops", "plane", "viewpoint")
 
 
 @dataclass(frozen=True)

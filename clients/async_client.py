@@ -73,7 +73,7 @@ class AsyncGraspClient(BaseGraspClient):
     # -- API ----------------------------------------------------------------------------------------
     async def encode(self, points: Any, *, labels: Any = None, centers: Any = None, up: Any = None,
                      crop_radius: float | None = None, max_crops: int | None = None, plane: Any = None,
-               viewpoint: Any = None) -> Session:
+                     viewpoint: Any = None) -> Session:
         return await self._request(self._encode_call(self._observation(points, labels, centers, up, crop_radius,
                                                                        max_crops, plane, viewpoint)))
 
@@ -113,7 +113,7 @@ class AsyncGraspClient(BaseGraspClient):
                    candidate_positions: Any = None, candidate_quaternions: Any = None, crop: Any = None,
                    cem: Mapping[str, Any] | None = None, max_approach_deg: float = 45.0, top_k: int | None = None,
                    seed: int | None = 0, plane: Any = None, admissibility: Mapping[str, Any] | None = None,
-             sampler: str | None = None, target: Any = None, viewpoint: Any = None) -> Plan:
+                   sampler: str | None = None, target: Any = None, viewpoint: Any = None) -> Plan:
         opts = self._plan_options(method, candidates, candidate_positions, candidate_quaternions, crop, cem,
                                   max_approach_deg, top_k, seed, up if session is not None else None,
                                   admissibility, sampler, target)

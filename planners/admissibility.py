@@ -80,10 +80,6 @@ class AdmissibilityParams:
         if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)) or not (np.isfinite(v) and 0 <= v <= 1):
             raise ValueError(f"max_unseen_fraction: expected a share in [0, 1], got {v!r}")
 
-    @property
-    def any(self) -> bool:
-        return bool(self.table or self.free_space or self.unseen)
-
     def applies(self, scene) -> bool:
         """Whether any test can run against ``scene``: ``unseen`` needs the scene's viewpoint, so
         ``table=False, free_space=False`` on a scene without one is the paper's planner exactly."""
@@ -216,6 +212,10 @@ def finger_samples() -> list[np.ndarray]:
     return [lo + grid * (hi - lo) for lo, hi in hand.finger_boxes(hand.MAX_OPENING)]
 
 
+#: (3, S) float32 per finger: what ``unseen_fraction`` multiplies on every CEM round.
+_FINGER_SAMPLES_T = [np.ascontiguousarray(s.T, dtype=np.float32) for s in finger_samples()]
+
+
 def unseen_fraction(R: np.ndarray, t: np.ndarray, scene, keep: float | None = None) -> np.ndarray:
     """(M,) per pose, the larger of the two fingers' shares of sample points (``finger_samples``)
     that lie more than ``UNSEEN_TOL`` behind the surface the camera at ``scene.viewpoint`` saw
@@ -228,16 +228,16 @@ def unseen_fraction(R: np.ndarray, t: np.ndarray, scene, keep: float | None = No
     # straight into the virtual camera's frame: cam = Rv^T (t - o) + (Rv^T R) s, one batched GEMM
     B = np.matmul(img.R.T[None], R).astype(np.float32)  # (M, 3, 3)
     c0 = ((t - img.origin) @ img.R).astype(np.float32)  # (M, 3)
-    if keep is not None and scene.plane is not None:
+    by_table = keep is not None and scene.plane is not None
+    if by_table:  # sample heights n . (t + R s) - d = (n . t - d) + (R^T n) . s, without world points
         n = np.asarray(scene.plane[:3], np.float64)
         h0 = (t @ n - float(scene.plane[3])).astype(np.float32)  # (M,) TCP height
         Rn = np.einsum("mij,i->mj", R, n).astype(np.float32)  # (M, 3) R^T n
     worst = np.zeros(M)
-    for s in finger_samples():
-        S = s.T.astype(np.float32)  # (3, S)
+    for S in _FINGER_SAMPLES_T:
         cam = np.matmul(B, S).transpose(0, 2, 1) + c0[:, None, :]  # (M, S, 3)
         occ = img.occluded_cam(cam, UNSEEN_TOL)
-        if keep is not None and scene.plane is not None:
+        if by_table:
             valid = (h0[:, None] + Rn @ S) > keep
             frac = (occ & valid).sum(1) / np.maximum(valid.sum(1), 1)
         else:

@@ -234,6 +234,7 @@ def observe_scene(points, labels=None, *, up=(0.0, 0.0, 1.0), plane=None, voxel:
     if u.shape != (3,) or not np.all(np.isfinite(u)) or np.linalg.norm(u) < 1e-9:
         raise ValueError(f"up: expected a finite non-zero 3-vector, got {np.asarray(up).tolist()}")
     u = u / np.linalg.norm(u)
+    vpt = None if viewpoint is None else check_viewpoint(viewpoint)
     if not (isinstance(voxel, (int, float, np.floating)) and np.isfinite(voxel) and 0 <= voxel <= 0.05):
         raise ValueError(f"voxel: expected metres in [0, 0.05], got {voxel!r}")
     if labels is not None:
@@ -258,5 +259,4 @@ def observe_scene(points, labels=None, *, up=(0.0, 0.0, 1.0), plane=None, voxel:
         if pl is None and lowest_point_fallback:
             pl, source = np.array([*u, float((vp @ u).min())]), "lowest_point"
     timings["plane"] = time.perf_counter() - t1
-    vpt = None if viewpoint is None else check_viewpoint(viewpoint)
     return ObservedScene(vp, vl, pl, source, u, float(voxel), len(pts), vpt, timings)
