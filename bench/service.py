@@ -9,6 +9,12 @@ interleaving the three modes round by round so that drift on a shared machine hi
 * ``/encode`` of a ``points``-point cloud (default 20k: table + objects, crops found by clustering)
   over both transports, against ``find_crop_centers`` + ``GraspEvaluator.encode`` in process.
 
+* ``/plan`` on an inline cloud (``plan_crops`` objects of ``bench.plan.bench_scene``, one crop
+  each: N_q = 5 by default; CEM at the paper's budget with the service's default scene tests and
+  viewpoint) through the SDK (msgpack), against ``planners.plan_cloud`` in this process with the
+  same arguments and seed, so both run the same network evaluations (checked: their counts are
+  reported side by side).
+
 Overhead = p50(HTTP wall time) / p50(in-process) - 1. The server also reports its own compute
 time per request, so ``transport_ms`` = p50(client wall - server compute) isolates what HTTP,
 (de)serialisation and validation cost, independent of how noisy the forward pass is.
@@ -95,9 +101,52 @@ def _start_server(host: str, port: int, env: dict[str, str], log: Path) -> subpr
         time.sleep(0.25)
 
 
+#: where bench_scene's camera looks from (the cell's: 1 m out, 20 deg off vertical), for `unseen`
+PLAN_VIEWPOINT = (0.0, -0.342, 0.940)
+
+
+def _plan_rounds(ev, client, n_crops: int, rounds: int, warmup: int, say) -> dict[str, Any]:
+    """/plan through the SDK vs ``plan_cloud`` in process, alternating, on one N_q-crop scene."""
+    from bench.plan import bench_scene
+    from planners import plan_cloud
+
+    pts, labels, _ = bench_scene(n_crops)
+    plane = np.array([0.0, 0.0, 1.0, 0.0])
+    wall = {"plan_inproc": [], "plan_binary": []}
+    server, evals = [], {"plan_inproc": [], "plan_binary": []}
+    for r in range(warmup + rounds):
+        record = r >= warmup
+        t0 = time.perf_counter()
+        res = plan_cloud(ev, pts, labels=labels, plane=plane, viewpoint=PLAN_VIEWPOINT, max_crops=n_crops)
+        dt = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        plan = client.plan(points=pts, labels=labels, plane=plane, viewpoint=PLAN_VIEWPOINT)
+        dt_http = time.perf_counter() - t0
+        client.delete_session(plan.session)
+        if record:
+            wall["plan_inproc"].append(1e3 * dt)
+            wall["plan_binary"].append(1e3 * dt_http)
+            server.append(float(plan.timings["total_ms"]))
+            evals["plan_inproc"].append(int(res.evaluations))
+            evals["plan_binary"].append(int(plan.evaluations))
+        say(f"plan round {r + 1}/{warmup + rounds}{'' if record else ' (warm-up)'}: in-process {dt:.2f} s, "
+            f"SDK {dt_http:.2f} s")
+    base = _pct(wall["plan_inproc"])
+    st = _pct(wall["plan_binary"])
+    st["overhead_pct"] = 100.0 * (st["p50_ms"] / base["p50_ms"] - 1.0)
+    st["transport_p50_ms"] = float(np.percentile(np.subtract(wall["plan_binary"], server), 50))
+    st["transport_p95_ms"] = float(np.percentile(np.subtract(wall["plan_binary"], server), 95))
+    st["server_compute_p50_ms"] = float(np.percentile(server, 50))
+    st["transport_vs_compute_pct"] = 100.0 * st["transport_p50_ms"] / st["server_compute_p50_ms"]
+    base["evaluations"], st["evaluations"] = evals["plan_inproc"], evals["plan_binary"]
+    base["n_crops"] = st["n_crops"] = n_crops
+    return {"plan_inproc": base, "plan_binary": st}
+
+
 def main(*, poses: int = 1536, points: int = 20_000, repeats: int = 5, warmup: int = 1,
          weights: str | None = None, config: str = "equigqnet", seed: int = 0, torch_threads: int | None = None,
-         host: str = "127.0.0.1", port: int = 0, out: str | None = None, quiet: bool = False) -> dict[str, Any]:
+         host: str = "127.0.0.1", port: int = 0, out: str | None = None, quiet: bool = False,
+         plan_crops: int = 5, plan_repeats: int | None = None) -> dict[str, Any]:
     """Run the benchmark; returns (and optionally writes as JSON) every figure it prints."""
     import torch
 
@@ -175,6 +224,8 @@ def main(*, poses: int = 1536, points: int = 20_000, repeats: int = 5, warmup: i
                         transport[name].append(wall - s.timings["compute_ms"])
                         compute[name].append(s.timings["compute_ms"])
                 say(f"round {r + 1}/{warmup + repeats}{'' if record else ' (warm-up)'} done")
+            plan_modes = (_plan_rounds(ev, cb, plan_crops, plan_repeats or repeats, warmup, say)
+                          if plan_crops > 0 else {})
     finally:
         proc.terminate()
         try:
@@ -196,6 +247,7 @@ def main(*, poses: int = 1536, points: int = 20_000, repeats: int = 5, warmup: i
             # robust on a noisy machine: what HTTP adds, relative to the work itself
             st["transport_vs_compute_pct"] = 100.0 * st["transport_p50_ms"] / st["server_compute_p50_ms"]
             results["modes"][name] = st
+    results["modes"].update(plan_modes)
     say(f"\n{'mode':<16}{'p50 ms':>10}{'p95 ms':>10}{'wall ovh':>10}{'transport p50':>15}{'p95':>9}"
         f"{'server p50':>12}{'transport/compute':>19}")
     for name, st in results["modes"].items():
@@ -222,7 +274,10 @@ if __name__ == "__main__":
     p.add_argument("--weights", default=None)
     p.add_argument("--config", default="equigqnet")
     p.add_argument("--torch-threads", type=int, default=None)
+    p.add_argument("--plan-crops", type=int, default=5, help="N_q of the /plan comparison (0: skip it)")
+    p.add_argument("--plan-repeats", type=int, default=None, help="timed /plan rounds (default: --repeats)")
     p.add_argument("--out", default=None, help="write the results as JSON")
     a = p.parse_args()
     main(poses=a.poses, points=a.points, repeats=a.repeats, warmup=a.warmup, weights=a.weights,
-         config=a.config, torch_threads=a.torch_threads, out=a.out)
+         config=a.config, torch_threads=a.torch_threads, out=a.out, plan_crops=a.plan_crops,
+         plan_repeats=a.plan_repeats)

@@ -131,9 +131,13 @@ def service(
     batching: bool = typer.Option(True, "--batching/--no-batching",
                                   help="--replicas: also /score-only load with micro-batching on and off"),
     weights: Optional[str] = typer.Option(None, help="checkpoint (default: the shipped weights)"),
+    plan_crops: int = typer.Option(5, min=0, help="N_q of the /plan-through-the-SDK vs in-process comparison "
+                                   "(paper CEM budget; 0: skip it)"),
+    plan_repeats: Optional[int] = typer.Option(None, min=1, help="timed /plan rounds (default: --repeats)"),
     out: Optional[str] = typer.Option(None, help="write the full result as JSON"),
 ) -> None:
-    """/score over HTTP (JSON and binary) vs in-process; /encode of large clouds. With --replicas:
+    """/score over HTTP (JSON and binary) vs in-process; /encode of large clouds; /plan through the
+    SDK vs planners.plan_cloud in process at N_q = --plan-crops. With --replicas:
     throughput and p95 per endpoint against 1..N replicas, micro-batching on/off, Redis cost per /score."""
     if replicas:
         from bench.scale import main as scale
@@ -146,4 +150,5 @@ def service(
         return
     from bench.service import main
 
-    main(poses=poses, points=points, repeats=repeats, weights=weights, out=out)
+    main(poses=poses, points=points, repeats=repeats, weights=weights, out=out, plan_crops=plan_crops,
+         plan_repeats=plan_repeats)

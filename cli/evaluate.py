@@ -26,15 +26,19 @@ PAPER = {"equigqnet": (91.23, 85.70, 96.27), "early_fusion_c": (91.37, 85.98, 96
 
 
 def evaluate_checkpoint(weights: Path, data: Path, device: str = "cpu", progress: bool = False,
-                        without_table: bool = False) -> dict:
+                        without_table: bool = False, precision: str = "fp32") -> dict:
     """Table III metrics of one checkpoint on one dataset folder (see module docstring).
     ``without_table``: score on the objects' points only (label >= 0), the clouds as the renderer
-    made them before camera v2 (26e1f2a): how the v1 checkpoints were trained and first measured."""
+    made them before camera v2 (26e1f2a): how the v1 checkpoints were trained and first measured.
+    ``precision``: what scoring runs in (fp32 | bf16; encoding stays fp32), as the service's
+    ``EQUIGQ_PRECISION`` does: the validation half of a bf16 check (model/weights/precision_checks.json)."""
     from model.evaluator import GraspEvaluator
     from model.metrics import table_iii
     from sim.trainset import TABLE_PLANE, GraspTrainSet, table_admissible_mask
 
-    ev = GraspEvaluator.from_checkpoint(weights, device=device)
+    if precision not in ("fp32", "bf16"):
+        raise ValueError(f"precision: expected fp32 or bf16, got {precision!r}")
+    ev = GraspEvaluator.from_checkpoint(weights, device=device, precision=precision)
     src = GraspTrainSet(data, ev.n_points, ev.crop_radius, augment=False, grasps_per_crop=1 << 30,
                         progress=progress)
     q, c, qg, cg, adm = [], [], [], [], []
@@ -66,6 +70,7 @@ def evaluate_checkpoint(weights: Path, data: Path, device: str = "cpu", progress
     m.update({f"adm_{k}": v for k, v in sub_m.items() if k != "pos_rate"},
              adm_auroc_free=sub_s["auroc_free"], adm_pos_rate=sub_m["pos_rate"])
     m.update(model=ev.name, weights=str(weights), weights_id=ev.weights_id, data=str(data), without_table=without_table,
+             precision=precision,
              dropped_occluded=src.dropped, seconds=round(time.perf_counter() - t0, 1))
     return m
 
@@ -123,7 +128,8 @@ def format_table(rows: list[dict], paper: bool = True) -> str:
     return "\n".join(lines)
 
 
-def _table(weights: list[Path], data: Path, json_out: Path | None, device: str, without_table: bool = False) -> None:
+def _table(weights: list[Path], data: Path, json_out: Path | None, device: str, without_table: bool = False,
+           precision: str = "fp32") -> None:
     if not weights:
         raise typer.BadParameter("give at least one --weights checkpoint", param_hint="--weights")
     if data is None:
@@ -131,9 +137,10 @@ def _table(weights: list[Path], data: Path, json_out: Path | None, device: str, 
     rows = []
     for w in weights:
         try:
-            rows.append(evaluate_checkpoint(w, data, device, progress=True, without_table=without_table))
+            rows.append(evaluate_checkpoint(w, data, device, progress=True, without_table=without_table,
+                                            precision=precision))
         except ValueError as e:
-            raise typer.BadParameter(str(e)) from e
+            raise typer.BadParameter(str(e), param_hint="--precision" if str(e).startswith("precision") else None) from e
     typer.echo(format_table(rows))
     typer.echo("\nsupplementary: q on collision-free grasps only; the planners' score q(1-c) on all grasps")
     typer.echo(format_supplementary(rows))
@@ -151,21 +158,23 @@ _D = typer.Option(None, "--data", help="validation dataset folder")
 _J = typer.Option(None, "--json", help="also write the rows as JSON")
 _T = typer.Option(False, "--without-table", help="score on the object points only: data v1's clouds as the v1 "
                   "checkpoints saw them (the renderer dropped the table until camera v2)")
+_P = typer.Option("fp32", "--precision", help="scoring precision, fp32 | bf16 (encoding stays fp32), as the "
+                  "service's EQUIGQ_PRECISION")
 
 
 @app.callback(invoke_without_command=True)
 def main(ctx: typer.Context, weights: list[Path] = _W, data: Path = _D, json_out: Path = _J,
-         device: str = typer.Option("cpu"), without_table: bool = _T) -> None:
+         device: str = typer.Option("cpu"), without_table: bool = _T, precision: str = _P) -> None:
     """Table III of the given checkpoints on a validation folder (sub-command ``map``: robustness map)."""
     if ctx.invoked_subcommand is None:
-        _table(weights or [], data, json_out, device, without_table)
+        _table(weights or [], data, json_out, device, without_table, precision)
 
 
 @app.command("table")
 def table(weights: list[Path] = _W, data: Path = _D, json_out: Path = _J, device: str = typer.Option("cpu"),
-          without_table: bool = _T) -> None:
+          without_table: bool = _T, precision: str = _P) -> None:
     """Same as ``equigq eval --weights ... --data ...``."""
-    _table(weights or [], data, json_out, device, without_table)
+    _table(weights or [], data, json_out, device, without_table, precision)
 
 
 # -- robustness map ----------------------------------------------------------------------------

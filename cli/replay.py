@@ -67,6 +67,8 @@ def run(
     clouds: bool = typer.Option(True, help="store every cloud in the logs (resend then needs no re-render)"),
     torch_threads: Optional[int] = typer.Option(None, help="EQUIGQ_TORCH_THREADS of the local server"),
     server_nice: int = typer.Option(0, help="nice level of the local server process"),
+    precision: Optional[str] = typer.Option(None, help="EQUIGQ_PRECISION of the local server: auto | fp32 | bf16 "
+                                            "(default: the server's, auto); the log records what it served"),
     api_key: Optional[str] = typer.Option(None, envvar="EQUIGQ_API_KEY", help="X-API-Key for --url"),
     viewer: bool = typer.Option(False, help="also write each episode's viewer page next to its log "
                                 "(<episode>.html; see `equigq replay view`)"),
@@ -91,6 +93,8 @@ def run(
         raise typer.BadParameter("expected table or none", param_hint="--plane")
     if split not in ("test", "val", "train", "all"):
         raise typer.BadParameter("expected test, val, train or all", param_hint="--split")
+    if precision not in (None, "auto", "fp32", "bf16"):
+        raise typer.BadParameter("expected auto, fp32 or bf16", param_hint="--precision")
     if setting not in ("isolated", "cluttered", "both"):
         raise typer.BadParameter("expected isolated, cluttered or both", param_hint="--setting")
     for e in evaluator:
@@ -111,13 +115,16 @@ def run(
                 env["EQUIGQ_TORCH_THREADS"] = str(torch_threads)
             if random_init:
                 env["EQUIGQ_RANDOM_INIT"] = "true"
+            if precision:
+                env["EQUIGQ_PRECISION"] = precision
             ctx = local_server(env, nice=server_nice, log_dir=out / "server-logs")
         else:
             ctx = contextlib.nullcontext(SimpleNamespace(url=url))
         with ctx as srv, GraspClient(srv.url, api_key=api_key) as client:
             info = client.info()
             label = ev or info.name
-            typer.echo(f"{label}: {srv.url} serves {info.name} (weights {info.weights_id}"
+            served = (info.precision or {}).get("precision", "unknown")
+            typer.echo(f"{label}: {srv.url} serves {info.name} (weights {info.weights_id}, {served}"
                        f"{', RANDOM INIT' if info.random_init else ''})")
             for method in planner:
                 pcfg = _planner(method, cem_iterations, cem_samples, cem_seeds, admissibility, sampler, finger_margin)

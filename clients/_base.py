@@ -275,7 +275,9 @@ class BaseGraspClient:
 
     @staticmethod
     def _info_call() -> Call:
-        return Call("GET", "/info", None, lambda d: ServerInfo(**{k: d[k] for k in ServerInfo.__dataclass_fields__}))
+        optional = {"precision"}
+        return Call("GET", "/info", None, lambda d: ServerInfo(**{k: d[k] if k not in optional else d.get(k)
+                                                                 for k in ServerInfo.__dataclass_fields__}))
 
     @staticmethod
     def _health_call(path: str) -> Call:

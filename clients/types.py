@@ -141,3 +141,6 @@ class ServerInfo:
     limits: dict[str, Any]
     transports: dict[str, str]
     auth: bool
+    #: how scoring precision was chosen (service's PrecisionInfo: ``precision`` is what it serves);
+    #: None from a server that does not say
+    precision: dict[str, Any] | None = None

@@ -264,6 +264,7 @@ def run_episode(client: GraspClient, spec, cfg: EpisodeConfig, episode_id: str =
         "kind": cfg.kind, "seed": int(spec.seed), "spec": spec.to_dict(), "config": cfg.to_dict(),
         "server": {"url": client.base_url, "name": info.name, "weights_id": info.weights_id,
                    "random_init": info.random_init, "version": info.version,
+                   "precision": (info.precision or {}).get("precision"),  # scoring precision served
                    "crop_radius": float(info.crop_radius)},  # r_c of the crop spheres (replay view)
         "attempts": attempts, "end": end, "initial_objects": cell.initial, "removed": removed,
         "left_workspace": sum(len(a["left_workspace"]) for a in attempts),

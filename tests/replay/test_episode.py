@@ -47,6 +47,8 @@ def test_cluttered_episode_end_to_end(episode):
     assert log["initial_objects"] >= 1 and log["attempts"], log["end"]
     assert log["end"] in ("clear", "consecutive_failures", "no_grasp", "max_attempts", "nothing_visible")
     assert log["server"]["name"] == "tiny-test" and not log["server"]["random_init"]
+    # auto serves bf16 only for weights with a recorded check (model/weights/precision_checks.json)
+    assert log["server"]["precision"] == "fp32"
     fails = 0
     for a in log["attempts"]:
         assert a["outcome"] in OUTCOMES
@@ -176,6 +178,16 @@ def test_replay_cli_run_against_url(server, tmp_path):
     # A second run finds both logs and runs nothing again (resume).
     res2 = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res2.returncode == 0 and "0/1 ok" not in res2.stdout and "1/1 ok" not in res2.stdout
+
+
+def test_replay_cli_rejects_an_unknown_precision(tmp_path):
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    res = CliRunner().invoke(app, ["replay", "run", "--precision", "fp16", "--out", str(tmp_path / "r")])
+    assert res.exit_code == 2 and "--precision" in res.output, res.output
+    assert not (tmp_path / "r").exists()
 
 
 def test_label_the_cells_picks_with_the_dataset_protocol(episode, tmp_path):

@@ -39,6 +39,17 @@ def test_train_then_eval_table_and_map(toy_data, cache_dir, tmp_path, monkeypatc
     nt = json.loads((tmp_path / "nt.json").read_text())[0]
     assert nt["without_table"] and not row["without_table"] and nt["n"] == row["n"]
     assert nt["auroc"] != row["auroc"] or nt["acc"] != row["acc"]
+    # bf16 scoring, as the service's EQUIGQ_PRECISION=bf16: the same grasps, scores within bf16's
+    # rounding, the row says which precision made it
+    r = CliRunner().invoke(app, ["eval", "--weights", str(run / "final.pt"), "--data", str(toy_data),
+                                 "--precision", "bf16", "--json", str(tmp_path / "bf.json")])
+    assert r.exit_code == 0, r.output
+    bf = json.loads((tmp_path / "bf.json").read_text())[0]
+    assert bf["precision"] == "bf16" and row["precision"] == "fp32" and bf["n"] == row["n"]
+    assert abs(bf["auroc"] - row["auroc"]) < 0.05 and abs(bf["acc"] - row["acc"]) < 0.05
+    r = CliRunner().invoke(app, ["eval", "--weights", str(run / "final.pt"), "--data", str(toy_data),
+                                 "--precision", "fp16"])
+    assert r.exit_code == 2 and "--precision" in r.output and "fp16" in r.output
     png = tmp_path / "map.png"
     r = CliRunner().invoke(app, ["eval", "map", "--weights", str(run / "final.pt"), "--out", str(png),
                                  "--grid", "9", "--gt-grid", "3", "--trials", "1"])
