@@ -23,10 +23,12 @@ ADMISSIBILITY = {"all": None, "none": {"table": False, "free_space": False, "uns
 
 
 def _planner(method: str, iterations: int | None, samples: int | None, seeds: int | None,
-             admissibility: str = "all", sampler: str | None = None, finger_margin: float | None = None):
+             admissibility: str = "all", sampler: str | None = None, finger_margin: float | None = None,
+             stop_patience: int | None = None, stop_min_gain: float | None = None):
     from clients.replay import PlannerConfig
 
-    cem = {k: v for k, v in (("iterations", iterations), ("samples", samples), ("seeds_per_crop", seeds))
+    cem = {k: v for k, v in (("iterations", iterations), ("samples", samples), ("seeds_per_crop", seeds),
+                             ("stop_patience", stop_patience), ("stop_min_gain", stop_min_gain))
            if v is not None}
     adm = ADMISSIBILITY[admissibility]
     if finger_margin is not None:
@@ -52,6 +54,10 @@ def run(
     cem_iterations: Optional[int] = typer.Option(None, help="default: the server's (paper: 10)"),
     cem_samples: Optional[int] = typer.Option(None, help="default: the server's (paper: 128)"),
     cem_seeds: Optional[int] = typer.Option(None, help="seeds per crop (rank: candidates); default 256"),
+    cem_stop_patience: Optional[int] = typer.Option(None, min=0, help="CEM early stop: rounds without a gain in a "
+                                                    "crop's best score before it stops (default: the server's, 0 = off)"),
+    cem_stop_min_gain: Optional[float] = typer.Option(None, min=0.0, max=0.99, help="CEM early stop: the gain that "
+                                                      "counts (default: the server's, 0)"),
     admissibility: str = typer.Option("all", help="scene tests: all (server default) | none (the paper's planner) "
                                       "| table | free_space"),
     sampler: Optional[str] = typer.Option(None, help="seed sampler: image_antipodal (server default) | normal_pairs"),
@@ -127,7 +133,8 @@ def run(
             typer.echo(f"{label}: {srv.url} serves {info.name} (weights {info.weights_id}, {served}"
                        f"{', RANDOM INIT' if info.random_init else ''})")
             for method in planner:
-                pcfg = _planner(method, cem_iterations, cem_samples, cem_seeds, admissibility, sampler, finger_margin)
+                pcfg = _planner(method, cem_iterations, cem_samples, cem_seeds, admissibility, sampler, finger_margin,
+                                cem_stop_patience, cem_stop_min_gain)
                 folder = out / label / method
                 t0, n = time.perf_counter(), 0
 

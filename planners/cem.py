@@ -48,6 +48,12 @@ class CEMParams:
     elite_frac: float = 0.25  # top quarter refits the Gaussian
     seeds_per_crop: int = 256  # antipodal top-down seeds per crop
     seed_noise_deg: float = 15.0  # per-axis std of the seeds' local axis-angle perturbation
+    #: early stop per crop (not in the paper; 0 = off, the paper's fixed budget): a crop stops
+    #: after this many consecutive rounds in which its best score rose by no more than
+    #: ``stop_min_gain``. The other crops' samples are unchanged (every crop's draw is made), so
+    #: stopping only drops evaluations of crops that had stalled
+    stop_patience: int = 0
+    stop_min_gain: float = 0.0
 
     def __post_init__(self) -> None:
         def is_int(v) -> bool:
@@ -65,6 +71,11 @@ class CEMParams:
         nd = self.seed_noise_deg
         if isinstance(nd, bool) or not isinstance(nd, (int, float, np.floating)) or not (np.isfinite(nd) and 0 <= nd <= 90):
             raise ValueError(f"seed_noise_deg: expected a standard deviation in [0, 90] degrees, got {nd!r}")
+        if not is_int(self.stop_patience) or self.stop_patience < 0:
+            raise ValueError(f"stop_patience: expected an integer >= 0 (0: no early stop), got {self.stop_patience!r}")
+        g = self.stop_min_gain
+        if isinstance(g, bool) or not isinstance(g, (int, float, np.floating)) or not (np.isfinite(g) and 0 <= g < 1):
+            raise ValueError(f"stop_min_gain: expected a score gain in [0, 1), got {g!r}")
 
     def n_elites(self, population: int) -> int:
         return max(1, math.ceil(self.elite_frac * population))
@@ -127,7 +138,8 @@ def cem_search(
     """CEM over G independent groups (crops) at once.
 
     score_fn(R (B, 3, 3), t (B, 3), group (B,) int) -> (B,) scores, higher is better; called once
-    for the seeds and once per iteration with all groups concatenated (group-major order).
+    for the seeds and once per iteration with the groups still running concatenated (group-major
+    order; all of them unless ``params.stop_patience`` stopped some, see :class:`CEMParams`).
     seed_rotations (G, S, 3, 3), seed_translations (G, S, 3): the starting population per group
     (``params.seeds_per_crop`` is not used here: S is whatever is passed).
     """
@@ -144,8 +156,8 @@ def cem_search(
     timings: dict[str, float] = {}
     Rs, ts, gs, ss, rs = [], [], [], [], []
 
-    def evaluate(R: np.ndarray, t: np.ndarray, rnd: int) -> np.ndarray:
-        g = np.repeat(np.arange(G), R.shape[1])
+    def evaluate(R: np.ndarray, t: np.ndarray, rnd: int, groups: np.ndarray) -> np.ndarray:
+        g = np.repeat(groups, R.shape[1])
         s = np.asarray(score_fn(R.reshape(-1, 3, 3), t.reshape(-1, 3), g), dtype=np.float64)
         if s.shape != (len(g),):
             raise ValueError(f"score_fn: returned shape {s.shape}, expected ({len(g)},)")
@@ -153,23 +165,33 @@ def cem_search(
             raise ValueError("score_fn: returned NaN or inf")
         Rs.append(R.reshape(-1, 3, 3)), ts.append(t.reshape(-1, 3)), gs.append(g), ss.append(s)
         rs.append(np.full(len(g), rnd))
-        return s.reshape(G, -1)
+        return s.reshape(len(groups), -1)
 
     t_cem = time.perf_counter()
     x0 = _to9(R0, t0)  # (G, S, 9)
     mu = x0.mean(1, keepdims=True)
     sd = np.maximum(x0.std(1, keepdims=True), STD_FLOOR)
-    s0 = evaluate(R0, t0, -1)
+    s0 = evaluate(R0, t0, -1, np.arange(G))
     m, s = _elite_stats((x0 - mu) / sd, s0, params.n_elites(S))
     timings["cem_seeds"] = time.perf_counter() - t_cem
+    best, stale = s0.max(1), np.zeros(G, dtype=np.int64)
+    active = np.ones(G, dtype=bool)
     for it in range(params.iterations):
+        if not active.any():
+            break
         t_it = time.perf_counter()
         z = m[:, None, :] + s[:, None, :] * rng.standard_normal((G, params.samples, 9))
         R, t = _from9(z * sd + mu)
-        sc = evaluate(R, t, it)
+        act = np.flatnonzero(active)
+        sc = evaluate(R[act], t[act], it, act)
         # Refit on the projected (valid) poses, not on the raw samples, so the Gaussian tracks
         # what was actually scored.
-        m, s = _elite_stats((_to9(R, t) - mu) / sd, sc, params.n_elites(params.samples))
+        m[act], s[act] = _elite_stats((_to9(R[act], t[act]) - mu[act]) / sd[act], sc, params.n_elites(params.samples))
+        if params.stop_patience:
+            top = sc.max(1)
+            stale[act] = np.where(top > best[act] + params.stop_min_gain, 0, stale[act] + 1)
+            best[act] = np.maximum(best[act], top)
+            active &= stale < params.stop_patience
         timings[f"cem_iter_{it}"] = time.perf_counter() - t_it
     timings["cem"] = time.perf_counter() - t_cem
     return CEMTrace(

@@ -514,6 +514,10 @@ class CEMParamsPublic(_Schema):
     elite_frac: float = Field(0.25, gt=0, le=1)
     seeds_per_crop: int = Field(256, ge=1, le=4096)
     seed_noise_deg: float = Field(15.0, ge=0, le=90)
+    stop_patience: int = Field(0, ge=0, le=100, description="early stop per crop (not in the paper): the crop "
+                               "stops after this many rounds in a row in which its best score rose by no more "
+                               "than stop_min_gain; 0: the paper's fixed budget")
+    stop_min_gain: float = Field(0.0, ge=0, lt=1)
 
 
 class PlanRequest(ObservationFields):

@@ -59,6 +59,35 @@ def test_cem_calls_the_objective_once_per_round_with_all_groups():
         np.testing.assert_array_equal(c, [8] * 4)
 
 
+def test_early_stop_drops_only_the_stalled_crops_rounds():
+    """Group 0 climbs a smooth peak; group 1 scores 0 everywhere (a crop with no admissible grasp).
+    With patience 2 the flat group stops after two rounds, the climbing one keeps its exact path:
+    the same candidates and scores as without the early stop, round for round."""
+    rng = np.random.default_rng(3)
+    t_star = np.array([0.01, -0.02, 0.0])
+
+    def objective(R, t, g):
+        return np.where(g == 0, np.exp(-(np.linalg.norm(t - t_star, axis=1) / 0.01) ** 2), 0.0)
+
+    R0 = np.tile(np.eye(3), (2, 64, 1, 1))
+    t0 = rng.normal(scale=0.02, size=(2, 64, 3))
+    full = cem_search(objective, R0, t0, params=CEMParams(iterations=8, samples=32), rng=np.random.default_rng(0))
+    early = cem_search(objective, R0, t0, params=CEMParams(iterations=8, samples=32, stop_patience=2),
+                       rng=np.random.default_rng(0))
+    flat = early.group == 1
+    assert sorted(set(early.round[flat])) == [-1, 0, 1]  # seeds + 2 stalled rounds, then stopped
+    assert flat.sum() == 64 + 2 * 32 and (full.group == 1).sum() == 64 + 8 * 32
+    a, b = early.group == 0, full.group == 0
+    np.testing.assert_array_equal(early.round[a], full.round[b])
+    np.testing.assert_allclose(early.translations[a], full.translations[b])
+    np.testing.assert_array_equal(early.score[a], full.score[b])
+    assert early.score[a].max() > 0.95
+    # min_gain: the climbing group stops too once its gains are smaller than that
+    lazy = cem_search(objective, R0, t0, params=CEMParams(iterations=8, samples=32, stop_patience=1,
+                                                             stop_min_gain=0.5), rng=np.random.default_rng(0))
+    assert (lazy.group == 0).sum() < (full.group == 0).sum()
+
+
 @pytest.mark.parametrize(
     "kwargs, name",
     [
@@ -71,6 +100,10 @@ def test_cem_calls_the_objective_once_per_round_with_all_groups():
         ({"seeds_per_crop": 0}, "seeds_per_crop"),
         ({"seed_noise_deg": -5}, "seed_noise_deg"),
         ({"seed_noise_deg": float("nan")}, "seed_noise_deg"),
+        ({"stop_patience": -1}, "stop_patience"),
+        ({"stop_patience": 1.5}, "stop_patience"),
+        ({"stop_min_gain": -0.1}, "stop_min_gain"),
+        ({"stop_min_gain": 1.0}, "stop_min_gain"),
     ],
 )
 def test_cem_params_reject_bad_values(kwargs, name):

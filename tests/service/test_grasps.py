@@ -141,6 +141,10 @@ def test_plan_cem_small(client, session_id):
         assert np.degrees(np.arccos(np.clip(-z[2], -1, 1))) <= 45 + 1e-6  # approach constraint
     again = client.post("/plan", json=body).json()
     assert [g["score"] for g in again["grasps"]] == scores  # same seed -> same plan
+    # early stop: a gain no sample can reach stops the crop after one round, so fewer evaluations
+    lazy = client.post("/plan", json={**body, "cem": {**body["cem"], "stop_patience": 1, "stop_min_gain": 0.99}})
+    assert lazy.status_code == 200, lazy.text
+    assert lazy.json()["evaluations"] < d["evaluations"]
 
 
 def test_plan_rank_matches_score(client, session_id, poses):
@@ -169,6 +173,8 @@ def test_plan_inline_observation_creates_a_session(client, cloud):
         ({"method": "dance"}, "method"),
         ({"method": "cem", "cem": {"samples": 1}}, "cem.samples"),
         ({"method": "cem", "cem": {"seed_noise_deg": 120}}, "cem.seed_noise_deg"),
+        ({"method": "cem", "cem": {"stop_patience": -1}}, "cem.stop_patience"),
+        ({"method": "cem", "cem": {"stop_min_gain": 1.5}}, "cem.stop_min_gain"),
         ({"method": "cem", "cem": {"iterations": 100, "samples": 4096}}, "cem"),
         ({"method": "cem", "max_approach_deg": -1}, "max_approach_deg"),
         ({"method": "cem", "top_k": 0}, "top_k"),
