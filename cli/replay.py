@@ -24,11 +24,12 @@ ADMISSIBILITY = {"all": None, "none": {"table": False, "free_space": False, "uns
 
 def _planner(method: str, iterations: int | None, samples: int | None, seeds: int | None,
              admissibility: str = "all", sampler: str | None = None, finger_margin: float | None = None,
-             stop_patience: int | None = None, stop_min_gain: float | None = None):
+             stop_patience: int | None = None, stop_min_gain: float | None = None, reselect_top: int | None = None):
     from clients.replay import PlannerConfig
 
     cem = {k: v for k, v in (("iterations", iterations), ("samples", samples), ("seeds_per_crop", seeds),
-                             ("stop_patience", stop_patience), ("stop_min_gain", stop_min_gain))
+                             ("stop_patience", stop_patience), ("stop_min_gain", stop_min_gain),
+                             ("reselect_top", reselect_top))
            if v is not None}
     adm = ADMISSIBILITY[admissibility]
     if finger_margin is not None:
@@ -56,6 +57,9 @@ def run(
     cem_seeds: Optional[int] = typer.Option(None, help="seeds per crop (rank: candidates); default 256"),
     cem_stop_patience: Optional[int] = typer.Option(None, min=0, help="CEM early stop: rounds without a gain in a "
                                                     "crop's best score before it stops (default: the server's, 0 = off)"),
+    cem_reselect_top: Optional[int] = typer.Option(None, min=0, help="robust final pick: candidates per crop "
+                                                   "re-scored under the label protocol's pose noise (default: the "
+                                                   "server's, 0 = off)"),
     cem_stop_min_gain: Optional[float] = typer.Option(None, min=0.0, max=0.99, help="CEM early stop: the gain that "
                                                       "counts (default: the server's, 0)"),
     admissibility: str = typer.Option("all", help="scene tests: all (server default) | none (the paper's planner) "
@@ -134,7 +138,7 @@ def run(
                        f"{', RANDOM INIT' if info.random_init else ''})")
             for method in planner:
                 pcfg = _planner(method, cem_iterations, cem_samples, cem_seeds, admissibility, sampler, finger_margin,
-                                cem_stop_patience, cem_stop_min_gain)
+                                cem_stop_patience, cem_stop_min_gain, cem_reselect_top)
                 folder = out / label / method
                 t0, n = time.perf_counter(), 0
 

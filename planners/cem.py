@@ -26,7 +26,7 @@ from planners.hand import FINGER_DEPTH, FINGER_WIDTH, MAX_OPENING
 from planners.result import Grasp, PlanResult, grasps_from_arrays
 from planners.seeds import SAMPLERS, Seeds, draw_seeds
 
-__all__ = ["CEMParams", "CEMTrace", "cem_search", "plan_cem", "admissible_seeds", "draw_admissible_seeds", "seed_masks", "estimate_widths"]
+__all__ = ["CEMParams", "CEMTrace", "cem_search", "plan_cem", "robust_scores", "admissible_seeds", "draw_admissible_seeds", "seed_masks", "estimate_widths"]
 
 #: Floors of the per-dimension spread used to standardise (metres for t, unit-vector components
 #: for r1, r2): when all seeds agree on a coordinate (e.g. exactly top-down r2 before noise) the
@@ -54,6 +54,16 @@ class CEMParams:
     #: stopping only drops evaluations of crops that had stalled
     stop_patience: int = 0
     stop_min_gain: float = 0.0
+    #: robust final pick (not in the paper; 0 = off): the best ``reselect_top`` admissible
+    #: candidates of each crop are scored again at ``reselect_samples`` poses drawn with the label
+    #: protocol's own pose noise (CONVENTIONS.md: translation sigma 2.5 mm, orientation 1 deg;
+    #: a perturbed pose failing a scene test scores 0), and ranked by their mean score
+    #: (:func:`robust_scores`): CEM maximises the network's score, so its best sample is where the
+    #: network is most optimistic, and a spike one perturbation away from a collision is an error
+    reselect_top: int = 0
+    reselect_samples: int = 8
+    reselect_sigma_m: float = 0.0025
+    reselect_sigma_deg: float = 1.0
 
     def __post_init__(self) -> None:
         def is_int(v) -> bool:
@@ -76,6 +86,14 @@ class CEMParams:
         g = self.stop_min_gain
         if isinstance(g, bool) or not isinstance(g, (int, float, np.floating)) or not (np.isfinite(g) and 0 <= g < 1):
             raise ValueError(f"stop_min_gain: expected a score gain in [0, 1), got {g!r}")
+        if not is_int(self.reselect_top) or self.reselect_top < 0:
+            raise ValueError(f"reselect_top: expected an integer >= 0 (0: no robust pick), got {self.reselect_top!r}")
+        if not is_int(self.reselect_samples) or self.reselect_samples < 1:
+            raise ValueError(f"reselect_samples: expected an integer >= 1, got {self.reselect_samples!r}")
+        for name in ("reselect_sigma_m", "reselect_sigma_deg"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)) or not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name}: expected a standard deviation >= 0, got {v!r}")
 
     def n_elites(self, population: int) -> int:
         return max(1, math.ceil(self.elite_frac * population))
@@ -300,6 +318,22 @@ def draw_admissible_seeds(sampler: str, n: int, masks_of, *, scene_tests: bool, 
     return seeds, n_adm, {r: v[flat_kept] for r, v in sm.items()}
 
 
+def robust_scores(score_poses: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray], R: np.ndarray,
+                  t: np.ndarray, group: np.ndarray, score: np.ndarray, params: CEMParams,
+                  rng: np.random.Generator) -> np.ndarray:
+    """Mean score of each candidate over itself and ``params.reselect_samples`` perturbed copies:
+    ``s_bar_j = (s_j + sum_p s(R_j exp([w_p]x), t_j + e_p)) / (P + 1)``, w_p ~ N(0, sigma_r^2 I)
+    in the grasp's own frame, e_p ~ N(0, sigma_t^2 I). score_poses(R, t, group) scores poses
+    (0 where a scene test fails). R (M, 3, 3), t (M, 3), group (M,), score (M,) -> (M,)."""
+    from planners.seeds import perturb_rotations
+
+    P = params.reselect_samples
+    Rp = perturb_rotations(np.repeat(R, P, axis=0), np.deg2rad(params.reselect_sigma_deg), rng)
+    tp = np.repeat(t, P, axis=0) + rng.normal(scale=params.reselect_sigma_m, size=(len(t) * P, 3))
+    sp = np.asarray(score_poses(Rp, tp, np.repeat(group, P)), dtype=np.float64).reshape(len(t), P)
+    return (np.asarray(score, dtype=np.float64) + sp.sum(1)) / (P + 1)
+
+
 def plan_cem(
     ev,
     enc,
@@ -368,6 +402,7 @@ def plan_cem(
 
     qs, cs, oks, n_eval = [], [], [], [0]
     dropped = {r: 0 for r in REASONS}
+    timings_extra: dict[str, float] = {}
 
     def score_fn(R: np.ndarray, t: np.ndarray, g: np.ndarray) -> np.ndarray:
         if should_stop is not None:
@@ -397,6 +432,25 @@ def plan_cem(
     s_all = trace.score
     # Inadmissible candidates rank below every admissible one, even one scoring exactly 0.
     rank = np.where(ok, s_all, -1.0)
+    if params.reselect_top:
+        # the re-scored candidates (robust score in [0, 1], shifted above every raw score) first
+        top = np.concatenate(top_per_crop(rank, trace.group, K, params.reselect_top))
+        top = top[ok[top]]
+        if len(top):
+            def score_poses(R, t, g):
+                m = masks_of(R, t, g)
+                sc = np.zeros(len(R), dtype=np.float64)
+                if m["ok"].any():
+                    sel = m["ok"]
+                    sc[sel] = ev.score(enc, R[sel].astype(np.float32), t[sel].astype(np.float32), crop=g[sel]).score
+                    n_eval[0] += int(sel.sum())
+                return sc
+
+            t1 = time.perf_counter()
+            rob = robust_scores(score_poses, trace.rotations[top], trace.translations[top], trace.group[top],
+                                s_all[top], params, rng)
+            rank[top] = 1.0 + rob
+            timings_extra = {"reselect": time.perf_counter() - t1}
     picks = top_per_crop(rank, trace.group, K, top_k)
     picks = [p[ok[p]] for p in picks]
     flat = np.concatenate(picks) if picks else np.zeros(0, dtype=np.int64)
@@ -404,18 +458,20 @@ def plan_cem(
     widths = estimate_widths(trace.rotations[flat], trace.translations[flat], width_pts, trace.group[flat])
     all_grasps = grasps_from_arrays(trace.rotations[flat], trace.translations[flat], q_all[flat], c_all[flat],
                                     s_all[flat], trace.group[flat], widths)
+    order = {id(gr): r for gr, r in zip(all_grasps, rank[flat])}
     per_crop: list[list[Grasp]] = []
     pos = 0
     for p in picks:
         per_crop.append(all_grasps[pos:pos + len(p)])
         pos += len(p)
-    overall = sorted(all_grasps, key=lambda gr: -gr.score)[:top_k]  # sorted() is stable: crop order on ties
+    # by rank: the raw score, or the robust one for re-scored candidates; stable: crop order on ties
+    overall = sorted(all_grasps, key=lambda gr: -order[id(gr)])[:top_k]
 
     reasons = [r for r in [seeds.reason] if r]
     empty = [k for k, gk in enumerate(per_crop) if not gk]
     if empty:
         reasons.append(f"no admissible grasp found in crop(s) {empty}")
-    timings = {"sample": t_sample, **trace.timings, "select": time.perf_counter() - t0,
+    timings = {"sample": t_sample, **trace.timings, **timings_extra, "select": time.perf_counter() - t0,
                "admissibility": t_tests[0], "total": time.perf_counter() - t_start}
     info = {"sampler": sampler, "antipodal_pairs": [int(v) for v in seeds.antipodal_pairs],
             "admissible_seeds": [int(v) for v in n_adm_seeds], "admissibility": admissibility.to_dict() if

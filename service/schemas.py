@@ -518,6 +518,12 @@ class CEMParamsPublic(_Schema):
                                "stops after this many rounds in a row in which its best score rose by no more "
                                "than stop_min_gain; 0: the paper's fixed budget")
     stop_min_gain: float = Field(0.0, ge=0, lt=1)
+    reselect_top: int = Field(0, ge=0, le=256, description="robust final pick (not in the paper; 0: off): the "
+                              "best reselect_top candidates per crop are ranked by their mean score over "
+                              "reselect_samples copies perturbed with the label protocol's pose noise")
+    reselect_samples: int = Field(8, ge=1, le=64)
+    reselect_sigma_m: float = Field(0.0025, ge=0, le=0.05)
+    reselect_sigma_deg: float = Field(1.0, ge=0, le=30)
 
 
 class PlanRequest(ObservationFields):

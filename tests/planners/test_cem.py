@@ -6,7 +6,10 @@ import pytest
 
 from model.evaluator import EncodedCrops
 from model.pose import approach_angle, quat_to_matrix
+from dataclasses import replace
+
 from planners import CEMParams, cem_search, plan_cem
+from planners.cem import robust_scores
 from planners.seeds import perturb_rotations, top_down_frames
 
 SMALL = CEMParams(iterations=3, samples=24, seeds_per_crop=48)
@@ -104,6 +107,10 @@ def test_early_stop_drops_only_the_stalled_crops_rounds():
         ({"stop_patience": 1.5}, "stop_patience"),
         ({"stop_min_gain": -0.1}, "stop_min_gain"),
         ({"stop_min_gain": 1.0}, "stop_min_gain"),
+        ({"reselect_top": -1}, "reselect_top"),
+        ({"reselect_samples": 0}, "reselect_samples"),
+        ({"reselect_sigma_m": -0.001}, "reselect_sigma_m"),
+        ({"reselect_sigma_deg": float("inf")}, "reselect_sigma_deg"),
     ],
 )
 def test_cem_params_reject_bad_values(kwargs, name):
@@ -152,6 +159,41 @@ def test_plan_cem_one_batched_call_per_round_and_limits_hold(ev, enc):
     g = res.grasps[0]
     again = ev.score(enc, g.matrix[None, :3, :3], g.position[None], crop=g.crop)
     assert again.score[0] == pytest.approx(g.score, rel=1e-5)
+
+
+def test_robust_scores_prefer_a_broad_peak_to_a_spike():
+    """Two candidates score 0.9 and 0.8 as they are; the first sits on a 1 mm wide spike, the
+    second on a 5 cm wide plateau: under 2.5 mm pose noise the second keeps its score, the first
+    loses most of it."""
+    def score_poses(R, t, g):
+        spike = 0.9 * np.exp(-(np.linalg.norm(t - [0.0, 0.0, 0.0], axis=1) / 0.001) ** 2)
+        broad = 0.8 * np.exp(-(np.linalg.norm(t - [0.1, 0.0, 0.0], axis=1) / 0.05) ** 2)
+        return np.maximum(spike, broad)
+
+    R = np.tile(np.eye(3), (2, 1, 1))
+    t = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]])
+    s0 = score_poses(R, t, None)
+    rob = robust_scores(score_poses, R, t, np.zeros(2, int), s0, CEMParams(reselect_samples=16),
+                        np.random.default_rng(0))
+    assert s0[0] > s0[1] and rob[1] > rob[0]
+    assert rob[1] == pytest.approx(0.8, abs=0.01) and rob[0] < 0.3
+
+
+def test_plan_cem_robust_pick_rescores_the_top_candidates(ev, enc):
+    spy = CountingEvaluator(ev)
+    plain = plan_cem(ev, enc, params=SMALL, top_k=5, seed=4)
+    res = plan_cem(spy, enc, params=replace(SMALL, reselect_top=5, reselect_samples=4), top_k=3, seed=4)
+    # one more scoring call after CEM: at most 5 candidates x 4 copies per crop
+    assert len(spy.calls) == SMALL.iterations + 2 and 0 < len(spy.calls[-1]) <= 2 * 5 * 4
+    assert res.evaluations == plain.evaluations + len(spy.calls[-1]) and "reselect" in res.timings
+    # the same CEM run, so the picks are among each crop's plain top 5, re-ordered; the numbers
+    # returned are still the network's for those poses
+    top5 = {k: [g.position.tolist() for g in p] for k, p in enumerate(plain.per_crop)}
+    assert len(res.grasps) == 3
+    for g in res.grasps:
+        assert g.position.tolist() in top5[g.crop]
+        again = ev.score(enc, g.matrix[None, :3, :3], g.position[None], crop=g.crop)
+        assert again.score[0] == pytest.approx(g.score, rel=1e-5)
 
 
 def test_plan_cem_limits_relative_to_a_tilted_up(ev, scene):

@@ -145,6 +145,10 @@ def test_plan_cem_small(client, session_id):
     lazy = client.post("/plan", json={**body, "cem": {**body["cem"], "stop_patience": 1, "stop_min_gain": 0.99}})
     assert lazy.status_code == 200, lazy.text
     assert lazy.json()["evaluations"] < d["evaluations"]
+    # robust pick: the top candidates scored again under pose noise, so more evaluations
+    robust = client.post("/plan", json={**body, "cem": {**body["cem"], "reselect_top": 4, "reselect_samples": 2}})
+    assert robust.status_code == 200, robust.text
+    assert d["evaluations"] < robust.json()["evaluations"] <= d["evaluations"] + 4 * 2 * len(d["crops"])
 
 
 def test_plan_rank_matches_score(client, session_id, poses):
@@ -175,6 +179,8 @@ def test_plan_inline_observation_creates_a_session(client, cloud):
         ({"method": "cem", "cem": {"seed_noise_deg": 120}}, "cem.seed_noise_deg"),
         ({"method": "cem", "cem": {"stop_patience": -1}}, "cem.stop_patience"),
         ({"method": "cem", "cem": {"stop_min_gain": 1.5}}, "cem.stop_min_gain"),
+        ({"method": "cem", "cem": {"reselect_top": -1}}, "cem.reselect_top"),
+        ({"method": "cem", "cem": {"reselect_samples": 0}}, "cem.reselect_samples"),
         ({"method": "cem", "cem": {"iterations": 100, "samples": 4096}}, "cem"),
         ({"method": "cem", "max_approach_deg": -1}, "max_approach_deg"),
         ({"method": "cem", "top_k": 0}, "top_k"),
