@@ -103,7 +103,20 @@ class CEMParams:
         return self.seeds_per_crop + self.iterations * self.samples
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The paper's five fields, plus the extensions (early stop, robust pick) that differ from
+        their defaults: a manifest or log written before the extensions existed describes the same
+        planner as one written with them off, so resumed folders and replayed logs still match."""
+        d = asdict(self)
+        for k in _EXTENSIONS:
+            if d[k] == _EXTENSION_DEFAULTS[k]:
+                del d[k]
+        return d
+
+
+#: CEMParams fields that are not the paper's, and their defaults (which switch them off)
+_EXTENSIONS = ("stop_patience", "stop_min_gain", "reselect_top", "reselect_samples", "reselect_sigma_m",
+               "reselect_sigma_deg")
+_EXTENSION_DEFAULTS = {k: getattr(CEMParams(), k) for k in _EXTENSIONS}
 
 
 @dataclass

@@ -118,6 +118,15 @@ def test_cem_params_reject_bad_values(kwargs, name):
         CEMParams(**kwargs)
 
 
+def test_to_dict_lists_the_extensions_only_when_switched_on():
+    # manifests and logs written before the early stop and the robust pick existed stay identical
+    assert CEMParams().to_dict() == {"iterations": 10, "samples": 128, "elite_frac": 0.25, "seeds_per_crop": 256,
+                                     "seed_noise_deg": 15.0}
+    d = CEMParams(stop_patience=3, reselect_top=16).to_dict()
+    assert d["stop_patience"] == 3 and d["reselect_top"] == 16 and "reselect_samples" not in d
+    assert CEMParams(**d) == CEMParams(stop_patience=3, reselect_top=16)
+
+
 def test_paper_budget():
     assert CEMParams().max_evaluations_per_crop == 1536
 
