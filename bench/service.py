@@ -101,12 +101,22 @@ def _start_server(host: str, port: int, env: dict[str, str], log: Path) -> subpr
         time.sleep(0.25)
 
 
-#: where bench_scene's camera looks from (the cell's: 1 m out, 20 deg off vertical), for `unseen`
-PLAN_VIEWPOINT = (0.0, -0.342, 0.940)
+def _http_stats(wall: list[float], base_p50: float, transport: list[float], compute: list[float]) -> dict[str, Any]:
+    """p50/p95 of the HTTP wall times, their overhead over the in-process p50, and what transport
+    (client wall - server compute) costs; robust on a noisy machine: what HTTP adds, relative to
+    the work itself."""
+    st = _pct(wall)
+    st["overhead_pct"] = 100.0 * (st["p50_ms"] / base_p50 - 1.0)
+    st["transport_p50_ms"] = float(np.percentile(transport, 50))
+    st["transport_p95_ms"] = float(np.percentile(transport, 95))
+    st["server_compute_p50_ms"] = float(np.percentile(compute, 50))
+    st["transport_vs_compute_pct"] = 100.0 * st["transport_p50_ms"] / st["server_compute_p50_ms"]
+    return st
 
 
 def _plan_rounds(ev, client, n_crops: int, rounds: int, warmup: int, say) -> dict[str, Any]:
     """/plan through the SDK vs ``plan_cloud`` in process, alternating, on one N_q-crop scene."""
+    from bench.admissibility import VIEWPOINT
     from bench.plan import bench_scene
     from planners import plan_cloud
 
@@ -117,10 +127,10 @@ def _plan_rounds(ev, client, n_crops: int, rounds: int, warmup: int, say) -> dic
     for r in range(warmup + rounds):
         record = r >= warmup
         t0 = time.perf_counter()
-        res = plan_cloud(ev, pts, labels=labels, plane=plane, viewpoint=PLAN_VIEWPOINT, max_crops=n_crops)
+        res = plan_cloud(ev, pts, labels=labels, plane=plane, viewpoint=VIEWPOINT, max_crops=n_crops)
         dt = time.perf_counter() - t0
         t0 = time.perf_counter()
-        plan = client.plan(points=pts, labels=labels, plane=plane, viewpoint=PLAN_VIEWPOINT)
+        plan = client.plan(points=pts, labels=labels, plane=plane, viewpoint=VIEWPOINT)
         dt_http = time.perf_counter() - t0
         client.delete_session(plan.session)
         if record:
@@ -132,12 +142,7 @@ def _plan_rounds(ev, client, n_crops: int, rounds: int, warmup: int, say) -> dic
         say(f"plan round {r + 1}/{warmup + rounds}{'' if record else ' (warm-up)'}: in-process {dt:.2f} s, "
             f"SDK {dt_http:.2f} s")
     base = _pct(wall["plan_inproc"])
-    st = _pct(wall["plan_binary"])
-    st["overhead_pct"] = 100.0 * (st["p50_ms"] / base["p50_ms"] - 1.0)
-    st["transport_p50_ms"] = float(np.percentile(np.subtract(wall["plan_binary"], server), 50))
-    st["transport_p95_ms"] = float(np.percentile(np.subtract(wall["plan_binary"], server), 95))
-    st["server_compute_p50_ms"] = float(np.percentile(server, 50))
-    st["transport_vs_compute_pct"] = 100.0 * st["transport_p50_ms"] / st["server_compute_p50_ms"]
+    st = _http_stats(wall["plan_binary"], base["p50_ms"], list(np.subtract(wall["plan_binary"], server)), server)
     base["evaluations"], st["evaluations"] = evals["plan_inproc"], evals["plan_binary"]
     base["n_crops"] = st["n_crops"] = n_crops
     return {"plan_inproc": base, "plan_binary": st}
@@ -239,14 +244,7 @@ def main(*, poses: int = 1536, points: int = 20_000, repeats: int = 5, warmup: i
         results["modes"][f"{kind}_inproc"] = base
         for tr in ("binary", "json"):
             name = f"{kind}_{tr}"
-            st = _pct(times[name])
-            st["overhead_pct"] = 100.0 * (st["p50_ms"] / base["p50_ms"] - 1.0)
-            st["transport_p50_ms"] = float(np.percentile(transport[name], 50))
-            st["transport_p95_ms"] = float(np.percentile(transport[name], 95))
-            st["server_compute_p50_ms"] = float(np.percentile(compute[name], 50))
-            # robust on a noisy machine: what HTTP adds, relative to the work itself
-            st["transport_vs_compute_pct"] = 100.0 * st["transport_p50_ms"] / st["server_compute_p50_ms"]
-            results["modes"][name] = st
+            results["modes"][name] = _http_stats(times[name], base["p50_ms"], transport[name], compute[name])
     results["modes"].update(plan_modes)
     say(f"\n{'mode':<16}{'p50 ms':>10}{'p95 ms':>10}{'wall ovh':>10}{'transport p50':>15}{'p95':>9}"
         f"{'server p50':>12}{'transport/compute':>19}")

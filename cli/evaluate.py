@@ -36,8 +36,6 @@ def evaluate_checkpoint(weights: Path, data: Path, device: str = "cpu", progress
     from model.metrics import table_iii
     from sim.trainset import TABLE_PLANE, GraspTrainSet, table_admissible_mask
 
-    if precision not in ("fp32", "bf16"):
-        raise ValueError(f"precision: expected fp32 or bf16, got {precision!r}")
     ev = GraspEvaluator.from_checkpoint(weights, device=device, precision=precision)
     src = GraspTrainSet(data, ev.n_points, ev.crop_radius, augment=False, grasps_per_crop=1 << 30,
                         progress=progress)
@@ -134,13 +132,15 @@ def _table(weights: list[Path], data: Path, json_out: Path | None, device: str, 
         raise typer.BadParameter("give at least one --weights checkpoint", param_hint="--weights")
     if data is None:
         raise typer.BadParameter("give the validation folder", param_hint="--data")
+    if precision not in ("fp32", "bf16"):
+        raise typer.BadParameter(f"expected fp32 or bf16, got {precision!r}", param_hint="--precision")
     rows = []
     for w in weights:
         try:
             rows.append(evaluate_checkpoint(w, data, device, progress=True, without_table=without_table,
                                             precision=precision))
         except ValueError as e:
-            raise typer.BadParameter(str(e), param_hint="--precision" if str(e).startswith("precision") else None) from e
+            raise typer.BadParameter(str(e)) from e
     typer.echo(format_table(rows))
     typer.echo("\nsupplementary: q on collision-free grasps only; the planners' score q(1-c) on all grasps")
     typer.echo(format_supplementary(rows))

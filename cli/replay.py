@@ -57,11 +57,11 @@ def run(
     cem_seeds: Optional[int] = typer.Option(None, help="seeds per crop (rank: candidates); default 256"),
     cem_stop_patience: Optional[int] = typer.Option(None, min=0, help="CEM early stop: rounds without a gain in a "
                                                     "crop's best score before it stops (default: the server's, 0 = off)"),
+    cem_stop_min_gain: Optional[float] = typer.Option(None, min=0.0, max=0.99, help="CEM early stop: the gain that "
+                                                      "counts (default: the server's, 0)"),
     cem_reselect_top: Optional[int] = typer.Option(None, min=0, help="robust final pick: candidates per crop "
                                                    "re-scored under the label protocol's pose noise (default: the "
                                                    "server's, 0 = off)"),
-    cem_stop_min_gain: Optional[float] = typer.Option(None, min=0.0, max=0.99, help="CEM early stop: the gain that "
-                                                      "counts (default: the server's, 0)"),
     admissibility: str = typer.Option("all", help="scene tests: all (server default) | none (the paper's planner) "
                                       "| table | free_space"),
     sampler: Optional[str] = typer.Option(None, help="seed sampler: image_antipodal (server default) | normal_pairs"),

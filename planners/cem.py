@@ -417,21 +417,25 @@ def plan_cem(
     dropped = {r: 0 for r in REASONS}
     timings_extra: dict[str, float] = {}
 
-    def score_fn(R: np.ndarray, t: np.ndarray, g: np.ndarray) -> np.ndarray:
-        if should_stop is not None:
-            should_stop()
+    def score_admissible(R: np.ndarray, t: np.ndarray, g: np.ndarray, ok: np.ndarray):
+        """(q, c, score) of the poses, the network run on the admissible ones only (0 elsewhere)."""
         q = np.zeros(len(R), dtype=np.float32)
         c = np.zeros(len(R), dtype=np.float32)
         sc = np.zeros(len(R), dtype=np.float32)
-        m = pending.pop() if pending else masks_of(R, t, g)
-        ok = m["ok"]
-        for r, v in count_reasons(m).items():
-            dropped[r] += v
         if ok.any():
             out = ev.score(enc, R[ok].astype(np.float32), t[ok].astype(np.float32), crop=g[ok])
             q[ok], c[ok], sc[ok] = out.quality, out.collision, out.score
             n_eval[0] += int(ok.sum())
-        qs.append(q), cs.append(c), oks.append(ok)
+        return q, c, sc
+
+    def score_fn(R: np.ndarray, t: np.ndarray, g: np.ndarray) -> np.ndarray:
+        if should_stop is not None:
+            should_stop()
+        m = pending.pop() if pending else masks_of(R, t, g)
+        for r, v in count_reasons(m).items():
+            dropped[r] += v
+        q, c, sc = score_admissible(R, t, g, m["ok"])
+        qs.append(q), cs.append(c), oks.append(m["ok"])
         return sc
 
     try:
@@ -450,18 +454,10 @@ def plan_cem(
         top = np.concatenate(top_per_crop(rank, trace.group, K, params.reselect_top))
         top = top[ok[top]]
         if len(top):
-            def score_poses(R, t, g):
-                m = masks_of(R, t, g)
-                sc = np.zeros(len(R), dtype=np.float64)
-                if m["ok"].any():
-                    sel = m["ok"]
-                    sc[sel] = ev.score(enc, R[sel].astype(np.float32), t[sel].astype(np.float32), crop=g[sel]).score
-                    n_eval[0] += int(sel.sum())
-                return sc
-
             t1 = time.perf_counter()
-            rob = robust_scores(score_poses, trace.rotations[top], trace.translations[top], trace.group[top],
-                                s_all[top], params, rng)
+            rob = robust_scores(lambda R, t, g: score_admissible(R, t, g, masks_of(R, t, g)["ok"])[2],
+                                trace.rotations[top], trace.translations[top], trace.group[top], s_all[top],
+                                params, rng)
             rank[top] = 1.0 + rob
             timings_extra = {"reselect": time.perf_counter() - t1}
     picks = top_per_crop(rank, trace.group, K, top_k)
@@ -471,14 +467,13 @@ def plan_cem(
     widths = estimate_widths(trace.rotations[flat], trace.translations[flat], width_pts, trace.group[flat])
     all_grasps = grasps_from_arrays(trace.rotations[flat], trace.translations[flat], q_all[flat], c_all[flat],
                                     s_all[flat], trace.group[flat], widths)
-    order = {id(gr): r for gr, r in zip(all_grasps, rank[flat])}
     per_crop: list[list[Grasp]] = []
     pos = 0
     for p in picks:
         per_crop.append(all_grasps[pos:pos + len(p)])
         pos += len(p)
     # by rank: the raw score, or the robust one for re-scored candidates; stable: crop order on ties
-    overall = sorted(all_grasps, key=lambda gr: -order[id(gr)])[:top_k]
+    overall = [all_grasps[i] for i in np.argsort(-rank[flat], kind="stable")[:top_k]]
 
     reasons = [r for r in [seeds.reason] if r]
     empty = [k for k, gk in enumerate(per_crop) if not gk]

@@ -232,11 +232,7 @@ def plan_on_worker(ev: Any, s: Session, req: PlanRequest, up: np.ndarray, crop_k
                   admissibility=req.admissibility.params(), sampler=req.sampler, instances=instances,
                   should_stop=getattr(ev, "check", None))
     if req.method == "cem":
-        params = CEMParams(iterations=p.iterations, samples=p.samples, elite_frac=p.elite_frac,
-                           seeds_per_crop=p.seeds_per_crop, seed_noise_deg=p.seed_noise_deg,
-                           stop_patience=p.stop_patience, stop_min_gain=p.stop_min_gain,
-                           reselect_top=p.reselect_top, reselect_samples=p.reselect_samples,
-                           reselect_sigma_m=p.reselect_sigma_m, reselect_sigma_deg=p.reselect_sigma_deg)
+        params = CEMParams(**p.model_dump())  # CEMParamsPublic has exactly CEMParams' fields
         res = plan_cem(ev, enc, params=params, top_k=req.top_k or 5, **common)
     else:
         res = rank_candidates(ev, enc, req.candidate_rotations, req.candidate_translations,
