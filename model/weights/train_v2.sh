@@ -32,15 +32,21 @@ BUDGET=${BUDGET:-1358550} BUDGET_C=${BUDGET_C:-460000} BUDGET_PUB=${BUDGET_PUB:-
 VAL_EVERY=${VAL_EVERY:-100000} PATIENCE=${PATIENCE:-4}
 PERSIST=${PERSIST:-model/weights/v2_progress}
 PY=${PY:-.venv/bin/python} EQ=${EQ:-.venv/bin/equigq}
-MODELS=(equigqnet pointnetgpd_published pointnetgpd_light graspgen early_fusion_c equigqnet_long)
+MODELS=(equigqnet pointnetgpd_published pointnetgpd_light graspgen early_fusion_c equigqnet_long equigqnet_full)
 declare -A LABEL=([equigqnet]=equigqnet [pointnetgpd_published]=pointnetgpd_published
                   [pointnetgpd_light]=pointnetgpd_light [graspgen]=late_fusion [early_fusion_c]=early_fusion_c
-                  [equigqnet_long]=equigqnet)
+                  [equigqnet_long]=equigqnet [equigqnet_full]=equigqnet)
 # equigqnet_long: the v2 EquiGQNet run continued (its validation loss was still falling at the end
 # of BUDGET): the paper's schedule restarted from its final checkpoint for another BUDGET samples,
 # seed 1 (new batch order and augmentation), same data; 2 x BUDGET in all, within the ~8 h cap.
-declare -A CONFIG=([equigqnet_long]=equigqnet)
-declare -A EXTRA=([equigqnet_long]="--init $RUNS/equigqnet/final.pt --seed 1")
+# equigqnet_full: the shipped weights (equigqnet_long's 500k checkpoint, which saw the 145-scene
+# snapshot) continued on the complete data v2 (410 scenes, 200k grasps: 2.9x the grasps, 2.8x the
+# household ones) with the same restarted schedule, seed 2, for BUDGET_FULL samples (2.5 passes).
+BUDGET_FULL=${BUDGET_FULL:-500000}
+declare -A CONFIG=([equigqnet_long]=equigqnet [equigqnet_full]=equigqnet)
+declare -A EXTRA=([equigqnet_long]="--init $RUNS/equigqnet/final.pt --seed 1"
+                  [equigqnet_full]="--init model/weights/equigqnet.pt --seed 2")
+declare -A DATA=([equigqnet_full]=$TRAIN)  # the others: the frozen snapshot RUNS/data/train
 STEPS=("$@"); [ ${#STEPS[@]} -eq 0 ] && STEPS=(freeze train select table map cell)
 want() { local s; for s in "${STEPS[@]}"; do [ "$s" = "$1" ] && return 0; done; return 1; }
 mkdir -p "$RUNS"
@@ -87,7 +93,7 @@ train() {  # train MODEL BUDGET [extra args]
   local npts=(--n-points "$NPTS")
   [ "$m" = pointnetgpd_published ] && npts=()  # its config's 2,048 crop points (model/config.py)
   local extra=(--seed 0); [ -n "${EXTRA[$m]:-}" ] && read -r -a extra <<< "${EXTRA[$m]}"
-  nice -n 10 $EQ train --config "${CONFIG[$m]:-$m}" --data "$RUNS/data/train" --val "$VAL" "${npts[@]}" \
+  nice -n 10 $EQ train --config "${CONFIG[$m]:-$m}" --data "${DATA[$m]:-$RUNS/data/train}" --val "$VAL" "${npts[@]}" \
     --budget-grasps "$b" --val-every-grasps "$VAL_EVERY" --patience "$PATIENCE" \
     --threads 1 "${extra[@]}" --no-progress --out "$RUNS/$m" "$@" >> "$RUNS/$m.log" 2>&1
 }
@@ -112,7 +118,8 @@ if [ "${STEPS[0]}" = persist ] || [ "${STEPS[0]}" = restore ]; then
   exit 0
 fi
 declare -A BUDGETS=([equigqnet]=$BUDGET [pointnetgpd_published]=$BUDGET_PUB [pointnetgpd_light]=$BUDGET
-                    [graspgen]=$BUDGET [early_fusion_c]=$BUDGET_C [equigqnet_long]=$BUDGET)
+                    [graspgen]=$BUDGET [early_fusion_c]=$BUDGET_C [equigqnet_long]=$BUDGET
+                    [equigqnet_full]=$BUDGET_FULL)
 if [ "${STEPS[0]}" = train ] && [ ${#STEPS[@]} -gt 1 ]; then  # train MODEL...: those runs only, in order
   freeze "$TRAIN" "$RUNS/data/train"
   for m in "${STEPS[@]:1}"; do train "$m" "${BUDGETS[$m]}"; [ "$m" = equigqnet ] && { select_one equigqnet || true; }; done
