@@ -45,7 +45,7 @@ declare -A LABEL=([equigqnet]=equigqnet [pointnetgpd_published]=pointnetgpd_publ
 BUDGET_FULL=${BUDGET_FULL:-500000}
 declare -A CONFIG=([equigqnet_long]=equigqnet [equigqnet_full]=equigqnet)
 declare -A EXTRA=([equigqnet_long]="--init $RUNS/equigqnet/final.pt --seed 1"
-                  [equigqnet_full]="--init model/weights/equigqnet.pt --seed 2")
+                  [equigqnet_full]="--init $PERSIST/equigqnet_long/candidates/step-0002497.pt --seed 2")  # = equigqnet.pt 3d53c10d4ba8, pinned
 declare -A DATA=([equigqnet_full]=$TRAIN)  # the others: the frozen snapshot RUNS/data/train
 STEPS=("$@"); [ ${#STEPS[@]} -eq 0 ] && STEPS=(freeze train select table map cell)
 want() { local s; for s in "${STEPS[@]}"; do [ "$s" = "$1" ] && return 0; done; return 1; }
