@@ -45,6 +45,11 @@ with the bench's time for the same model at the N_q nearest to the cell's crops 
 cell plans with its own settings (scene tests, image seeds, its thread count), so the two are
 context for each other, not the same measurement.
 
+A model may be benched under a variant label ``CONFIG@VARIANT`` (e.g. ``equigqnet@k64``) with its
+own checkpoint in ``weights``: two checkpoints of one config (the served EquiGQNet and a cheaper
+retrained one) then run side by side in one process. ``reference`` picks the model every ratio is
+taken against (default EquiGQNet).
+
 Run: ``equigq bench plan`` (the CLI calls :func:`main`).
 """
 from __future__ import annotations
@@ -169,9 +174,25 @@ def _time_cem(ev, pts, centers, params, seed, repeats) -> tuple[list[float], obj
     return totals, res, t_enc
 
 
+def model_label(label: str) -> str:
+    """``CONFIG`` or ``CONFIG@VARIANT`` with the config's alias resolved; ValueError naming
+    ``configs`` for an unknown config or an empty variant."""
+    from model.config import get_config
+
+    base, at, variant = str(label).partition("@")
+    if at and not variant.strip():
+        raise ValueError(f"configs: empty variant in {label!r} (give CONFIG@VARIANT)")
+    return get_config(base.strip()).name + (f"@{variant.strip()}" if at else "")
+
+
+def _base(label: str) -> str:
+    return label.partition("@")[0]
+
+
 def _check_weights(weights: Mapping[str, Any] | None, configs: Sequence[str]) -> dict[str, Path]:
-    """``{model name: checkpoint}`` validated before anything is timed: known model, one of
-    ``configs``, an existing ``.pt``/``.pth`` holding that model (aliases resolved)."""
+    """``{model label: checkpoint}`` validated before anything is timed: known model, one of
+    ``configs``, an existing ``.pt``/``.pth`` holding that model (aliases resolved); every variant
+    label (``CONFIG@VARIANT``) has one."""
     import torch
 
     from model.config import get_config
@@ -179,7 +200,7 @@ def _check_weights(weights: Mapping[str, Any] | None, configs: Sequence[str]) ->
     out: dict[str, Path] = {}
     for key, path in (weights or {}).items():
         try:
-            name = get_config(key).name
+            name = model_label(key)
         except ValueError:
             raise ValueError(f"weights: unknown model {key!r} (give NAME=PATH with NAME one of "
                              f"{list(configs)})") from None
@@ -200,9 +221,12 @@ def _check_weights(weights: Mapping[str, Any] | None, configs: Sequence[str]) ->
             held_name = get_config(held).name
         except ValueError:
             held_name = held
-        if held_name != name:
-            raise ValueError(f"weights: {str(path)!r} holds model {held!r}, not {name!r}")
+        if held_name != _base(name):
+            raise ValueError(f"weights: {str(path)!r} holds model {held!r}, not {_base(name)!r}")
         out[name] = path
+    missing = [c for c in configs if "@" in c and c not in out]
+    if missing:
+        raise ValueError(f"weights: the variant labels {missing} need a checkpoint each (give LABEL=PATH)")
     return out
 
 
@@ -265,7 +289,7 @@ def _load(cfg: str, weights: dict[str, Path], seed: int, device: str | None, pre
         return GraspEvaluator.from_checkpoint(weights[cfg], device=dev, precision=precision), str(weights[cfg])
     from model.evaluator import WEIGHTS_DIR
 
-    ev = GraspEvaluator.load(None, config=cfg, seed=seed, device=device, precision=precision)
+    ev = GraspEvaluator.load(None, config=_base(cfg), seed=seed, device=device, precision=precision)
     shipped = WEIGHTS_DIR / f"{cfg}.pt"
     src = (f"shipped {shipped.relative_to(WEIGHTS_DIR.parents[1])}" if not ev.is_random_init
            else f"RANDOM INIT (seed {seed}; no {shipped.name} ships): timing only")
@@ -291,14 +315,16 @@ def main(
     precision: str = "fp32",
     weights: Mapping[str, str | Path] | None = None,
     cells: Mapping[str, str | Path] | None = None,
+    reference: str = REFERENCE,
     seed: int = 0,
     out: str | Path = "bench/out/plan_latency",
     quiet: bool = False,
 ) -> dict:
     """Run both sweeps, print the table, write ``<out>.png``, ``<out>.json`` and ``<out>.md``.
 
-    configs: model configs to compare (EquiGQNet is the reference for extrapolation and ratios
-    when it is among them and fully timed, else the first fully timed one); n_q / n_g: sweep
+    configs: model configs (or ``CONFIG@VARIANT`` labels) to compare; reference: the model of
+    extrapolation and ratios when it is among them and fully timed (else the first fully timed
+    one; default EquiGQNet); n_q / n_g: sweep
     values; iterations, samples, seeds_per_crop: the CEM budget (paper 10, 128, 256); slow:
     configs timed on a reduced budget and extrapolated per evaluation (see module docstring);
     repeats: timed runs per point (p50/p95 over them); threads: torch intra-op threads (None =
@@ -316,11 +342,17 @@ def main(
         raise ValueError(f"precision: expected 'fp32' or 'bf16', got {precision!r}")
     if not configs:
         raise ValueError("configs: give at least one model config")
-    names = [get_config(c).name for c in configs]  # ValueError naming the unknown config
+    names = [model_label(c) for c in configs]  # ValueError naming the unknown config
     if len(set(names)) != len(names):
         raise ValueError(f"configs: a model is listed twice (aliases resolved): {names}")
     configs = names
-    slow = {get_config(c).name for c in slow}
+    slow = {model_label(c) for c in slow}
+    try:
+        reference = model_label(reference)
+    except ValueError as e:
+        raise ValueError(f"reference: {e}") from None
+    if reference not in configs and reference != REFERENCE:
+        raise ValueError(f"reference: {reference!r} is not among the benched configs {configs}")
     for name, vals in (("n_q", n_q), ("n_g", n_g)):
         if any(int(v) < 1 for v in vals):
             raise ValueError(f"{name}: values must be >= 1, got {list(vals)}")
@@ -341,7 +373,7 @@ def main(
     rows: list[Row] = []
     ref_evals: dict[tuple[str, int], int] = {}  # (part, x) -> evaluations of the reference model
     fast = [c for c in configs if c not in slow]
-    ref_name = REFERENCE if REFERENCE in fast else next(iter(fast), None)
+    ref_name = reference if reference in fast else next(iter(fast), None)
     # the reference runs first: the slow models are extrapolated to the evaluations it did
     order = ([ref_name] if ref_name else []) + [c for c in configs if c != ref_name]
     machine = None
@@ -352,7 +384,7 @@ def main(
         machine = machine or _machine(ev)
         models[cfg] = {"weights_id": ev.weights_id, "random_init": ev.is_random_init, "source": source,
                        "precision": ev.precision,
-                       "n_parameters": ev.n_parameters, "n_points": ev.n_points,
+                       "n_parameters": ev.n_parameters, "n_points": ev.n_points, "pool_k": ev.config.pool_k,
                        "shared_encoding": ev.config.shared_encoding}
         is_slow = cfg in slow
         params = reduced if is_slow else full
@@ -465,7 +497,7 @@ def _report(rows, configs, machine, full, reduced, slow, repeats, ref_name, n_q,
                 speed[c] = r.total_p50 / base
                 verdict = (f"{ref_name} is {speed[c]:.1f}x faster" if speed[c] >= 1
                            else f"{ref_name} is {1 / speed[c]:.1f}x slower")
-                aim = f" (aim >= {TARGETS[c]:g}x faster)" if ref_name == REFERENCE and c in TARGETS else ""
+                aim = f" (aim >= {TARGETS[c]:g}x faster)" if _base(ref_name) == REFERENCE and c in TARGETS else ""
                 head.append(f"CEM at N_q={q5}: {ref_name} {base:.3f} s vs {c} {r.total_p50:.3f} s ({r.mode}) -> "
                             f"{verdict}{aim}")
     ratio_md = []

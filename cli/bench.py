@@ -54,7 +54,9 @@ def _pairs(items: list[str], hint: str, what: str) -> dict[str, str]:
 @app.command("plan")
 def plan(
     configs: str = typer.Option(",".join(DEFAULT_CONFIGS),
-                                help="comma-separated models; equigqnet is the reference of every ratio"),
+                                help="comma-separated models; CONFIG@VARIANT benches another checkpoint of CONFIG "
+                                     "(give it with --weights CONFIG@VARIANT=PATH)"),
+    reference: str = typer.Option("equigqnet", help="the model every ratio is taken against (a name from --configs)"),
     n_q: str = typer.Option("1,2,5,10", help="numbers of crops N_q"),
     n_g: str = typer.Option("64,128,256,512,1024,2048", help="grasps per crop N_g"),
     precision: str = typer.Option("fp32", help="fp32 or bf16, the same for every model"),
@@ -87,7 +89,7 @@ def plan(
               seeds_per_crop=seeds_per_crop, slow=tuple(c.strip() for c in slow.split(",") if c.strip()),
               slow_seeds=budget[0], slow_iterations=budget[1], slow_samples=budget[2], slow_ng=budget[3],
               weights=_pairs(weights, "--weights", "NAME=PATH"), cells=_pairs(cell, "--cell", "LABEL=REPLAY_DIR"),
-              out=out)
+              reference=reference, out=out)
     try:
         main(**kw)
     except ValueError as e:
@@ -99,7 +101,7 @@ def plan(
 
 
 _PLAN_ARGS = {"precision": "--precision", "configs": "--configs", "config": "--configs", "weights": "--weights",
-              "cells": "--cell", "n_q": "--n-q", "n_g": "--n-g", "repeats": "--repeats", "threads": "--threads"}
+              "cells": "--cell", "reference": "--reference", "n_q": "--n-q", "n_g": "--n-g", "repeats": "--repeats", "threads": "--threads"}
 
 
 @app.command("admissibility")

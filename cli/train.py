@@ -25,6 +25,8 @@ def train(
                                         "(the plateau); default: run the whole budget"),
     lr: float | None = typer.Option(None, help="initial lr (default: the config's, paper 1e-3; GraspGen 1e-4)"),
     n_points: int | None = typer.Option(None, help="points per crop (paper 1024); lower only for a budget, say why"),
+    pool_k: int | None = typer.Option(None, min=0, help="MAF pools each grasp over the K crop points nearest its "
+                                      "closing region (ModelConfig.pool_k; 0: all points, the paper)"),
     support_band: float | None = typer.Option(None, min=0.0, max=0.05, help="leave points within this many metres "
                                               "of the table out of the crops (ModelConfig.support_band; 0: paper)"),
     grasps_per_crop: int = typer.Option(32, help="grasps sharing one crop encoding"),
@@ -49,9 +51,12 @@ def train(
     from model.train import TrainConfig, Trainer, resolve_precision
     from sim.trainset import GraspTrainSet
 
-    overrides = {**({"n_points": n_points} if n_points else {}),
+    overrides = {**({"n_points": n_points} if n_points else {}), **({"pool_k": pool_k} if pool_k is not None else {}),
                  **({"support_band": support_band} if support_band is not None else {})}
-    cfg = get_config(config, **overrides)
+    try:
+        cfg = get_config(config, **overrides)
+    except ValueError as e:  # e.g. pool_k above n_points, or on a model that does not pool per grasp
+        raise typer.BadParameter(str(e), param_hint="--pool-k" if "pool_k" in str(e) else "--config") from e
     try:
         precision, precision_why = resolve_precision(precision, device)
     except (ValueError, RuntimeError) as e:

@@ -48,6 +48,11 @@ class ModelConfig:
     maf_widths: tuple[int, ...] = (30, 30, 63, 126)
     #: point-wise projection before max+mean pooling (paper 512).
     proj_dim: int = 512
+    #: MAF pools each grasp over only the ``pool_k`` crop points nearest its closing-region centre
+    #: (model/fusion.py ``closing_neighbours``); 0: over all N points, the paper. The projection
+    #: is 97 % of the per-grasp FLOPs, so K = N/4 cuts scoring ~4x; a deviation (issue 17), and
+    #: the planner's admissibility tests already see the whole hand against the whole cloud.
+    pool_k: int = 0
     #: MLP head widths (paper 512-256), followed by the 2 logits (q, c).
     head_widths: tuple[int, ...] = (512, 256)
     #: negative slope of the scalar LeakyReLUs (DGCNN's choice).
@@ -78,6 +83,10 @@ class ModelConfig:
             raise ValueError("crop_radius, n_points and k must be positive")
         if not (0.0 <= self.support_band <= 0.05):
             raise ValueError(f"support_band: expected metres in [0, 0.05], got {self.support_band!r}")
+        if not (0 <= self.pool_k <= self.n_points):
+            raise ValueError(f"pool_k: expected 0 (all points) to n_points={self.n_points}, got {self.pool_k!r}")
+        if self.pool_k and not (self.kind == "gq" and self.trans_fusion == "maf"):
+            raise ValueError("pool_k: only MAF pools per grasp (kind 'gq' with trans_fusion 'maf')")
         if self.k > self.n_points:
             raise ValueError(f"k: {self.k} neighbours need at least as many points (n_points={self.n_points})")
 
@@ -97,6 +106,15 @@ class ModelConfig:
         if self.rot_fusion == "canon":
             return self.equivariant
         return True
+
+    #: fields that change what the weights compute but not which weights there are: a checkpoint
+    #: of one can start (fine-tune) a run of the other
+    WEIGHT_NEUTRAL = ("name", "description", "pool_k")
+
+    def same_parameters(self, other: "ModelConfig") -> bool:
+        """True when ``other`` builds the same parameter tensors with the same meaning at start."""
+        a, b = self.to_dict(), other.to_dict()
+        return all(a[k] == b[k] for k in a if k not in self.WEIGHT_NEUTRAL)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -7,7 +7,13 @@ from torch import nn
 
 from model.layers import MixConv
 
-__all__ = ["align_features", "aligned_translation", "pose9d", "max_projection", "MidLevelActionFusion", "QualityHead"]
+__all__ = ["align_features", "aligned_translation", "pose9d", "max_projection", "closing_neighbours", "gather_points",
+           "CLOSING_CENTRE_Z", "MidLevelActionFusion", "QualityHead"]
+
+#: metres along the approach axis from the TCP to the centre of the closing region
+#: (CONVENTIONS.md "Hand geometry": z in [-0.05, 0], finger depth 0.05 m; planners/hand.py holds
+#: the boxes, but model/ is imported by planners/ and cannot import it back)
+CLOSING_CENTRE_Z = -0.025
 
 
 def align_features(F_equiv: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
@@ -32,6 +38,24 @@ def aligned_translation(R: torch.Tensor, t_rel: torch.Tensor) -> torch.Tensor:
 def pose9d(R: torch.Tensor, t_rel: torch.Tensor) -> torch.Tensor:
     """The 9-D pose used by late fusion and by CEM: ``[t_rel, R[:, 0], R[:, 1]]``. (M, 9)."""
     return torch.cat([t_rel, R[:, :, 0], R[:, :, 1]], dim=-1)
+
+
+def closing_neighbours(points: torch.Tensor, R: torch.Tensor, t_rel: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices (M, k) of the k crop points nearest each grasp's closing-region centre
+    ``t_j - c_i + z_c R_j e_z`` (z_c = CLOSING_CENTRE_Z), by Euclidean distance.
+
+    points (M, N, 3) centred crop points per grasp, R (M, 3, 3), t_rel (M, 3), metres. Not an
+    equation of the paper: ``ModelConfig.pool_k`` restricts MAF's pooling to these points. The
+    ranking runs in fp32 whatever the scoring precision (bf16 positions would tie)."""
+    centre = (t_rel + CLOSING_CENTRE_Z * R[:, :, 2]).float()
+    d = (points.float() - centre.unsqueeze(1)).square().sum(-1)  # (M, N)
+    return torch.topk(d, k, dim=1, largest=False, sorted=False).indices
+
+
+def gather_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Rows ``x[m, idx[m]]`` of per-grasp point tensors: x (M, N, ...), idx (M, k) -> (M, k, ...)."""
+    tail = x.shape[2:]
+    return torch.gather(x, 1, idx.view(*idx.shape, *(1,) * len(tail)).expand(*idx.shape, *tail))
 
 
 #: grasps per chunk of the max-pooled projection in training: 8 x 512 points x 512 channels of

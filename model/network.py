@@ -17,7 +17,8 @@ from torch import nn
 
 from model.config import ModelConfig
 from model.encoder import build_encoder
-from model.fusion import MidLevelActionFusion, QualityHead, align_features, aligned_translation, pose9d
+from model.fusion import (MidLevelActionFusion, QualityHead, align_features, aligned_translation, closing_neighbours,
+                          gather_points, pose9d)
 
 __all__ = ["GraspQualityNet", "PointNetGPDNet", "GraspGenNet", "PointNet", "build_network"]
 
@@ -35,7 +36,7 @@ class GraspQualityNet(nn.Module):
         self.maf = MidLevelActionFusion(dims, self.d_action, cfg.maf_widths, cfg.proj_dim, cfg.leaky_slope)
         self.head = QualityHead(2 * cfg.proj_dim + self.d_late, cfg.head_widths, cfg.leaky_slope)
         #: the largest activation per grasp on the shared path (the N x proj projection): sizes chunks
-        self.floats_per_grasp = cfg.n_points * cfg.proj_dim
+        self.floats_per_grasp = (cfg.pool_k or cfg.n_points) * cfg.proj_dim
 
     def _pose_inputs(self, R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Split the grasp pose into what enters before pooling (MAF, broadcast per point) and what
@@ -58,15 +59,23 @@ class GraspQualityNet(nn.Module):
 
     # -- shared computation ---------------------------------------------------------------------
     def encode(self, points: torch.Tensor) -> list[torch.Tensor]:
-        """(K, N, 3) centred crops in metres -> L retained features (K, N, C_equiv, 3) (or (K, N, 3C))."""
+        """(K, N, 3) centred crops in metres -> L retained features (K, N, C_equiv, 3) (or (K, N, 3C)),
+        and the crop points themselves when MAF pools over each grasp's neighbours (``pool_k``)."""
         if not self.cfg.shared_encoding:
             return []
-        return [self._encode_all(points)]
+        return [self._encode_all(points)] + ([points] if self.cfg.pool_k else [])
 
-    def _fuse(self, feats: list[torch.Tensor], R: torch.Tensor, t_rel: torch.Tensor, canonical: bool) -> torch.Tensor:
+    def _fuse(self, feats: torch.Tensor, R: torch.Tensor, t_rel: torch.Tensor, canonical: bool,
+              points: torch.Tensor | None = None) -> torch.Tensor:
         """feats: every level's retained features concatenated along channels, per grasp:
-        (M, N, C, 3) vector or (M, N, D) scalar. ``canonical``: already in the grasp frame."""
+        (M, N, C, 3) vector or (M, N, D) scalar. ``canonical``: already in the grasp frame.
+        points (M, N, 3): the crop points in crop axes, in feats' order (needed with ``pool_k``)."""
         cfg = self.cfg
+        if cfg.pool_k and cfg.pool_k < feats.shape[1]:
+            if points is None:
+                raise RuntimeError("pool_k: the crop points must come with the features (encode's cache)")
+            # before alignment and MixConv: every later per-grasp step runs on k points, not N
+            feats = gather_points(feats, closing_neighbours(points, R, t_rel, cfg.pool_k))
         if cfg.rot_fusion == "canon" and not canonical:
             if not cfg.equivariant:
                 raise RuntimeError("aligning cached features to the grasp frame needs an equivariant encoder")
@@ -78,18 +87,18 @@ class GraspQualityNet(nn.Module):
         return self.head(h)
 
     def forward_cached(self, cache: list[torch.Tensor], R: torch.Tensor, t_rel: torch.Tensor) -> torch.Tensor:
-        return self._fuse(cache[0], R, t_rel, canonical=False)
+        return self._fuse(cache[0], R, t_rel, canonical=False, points=cache[1] if len(cache) > 1 else None)
 
     def forward_points(self, points: torch.Tensor, R: torch.Tensor, t_rel: torch.Tensor) -> torch.Tensor:
         """Re-encode each grasp's crop in its own frame: rows ``p_bar R_j`` (= R_j^T p_bar), plus
         ``a_ij`` when translation is canonicalised too (ablation d). points (M, N, 3)."""
         cfg = self.cfg
         if cfg.rot_fusion != "canon":
-            return self._fuse(self._encode_all(points), R, t_rel, canonical=False)
+            return self._fuse(self._encode_all(points), R, t_rel, canonical=False, points=points)
         x = torch.matmul(points, R)  # (M, N, 3): crop rotated into the grasp frame
         if cfg.trans_fusion == "canon":
             x = x + aligned_translation(R, t_rel).unsqueeze(1)
-        return self._fuse(self._encode_all(x), R, t_rel, canonical=True)
+        return self._fuse(self._encode_all(x), R, t_rel, canonical=True, points=points)
 
     def _encode_all(self, points: torch.Tensor) -> torch.Tensor:
         return torch.cat(self.encoder(points / self.cfg.crop_radius), dim=-2 if self.cfg.equivariant else -1)

@@ -287,8 +287,9 @@ class Trainer:
 
     def init_weights(self, path: str | Path) -> None:
         """Start from another run's weights (fine-tuning): the network's parameters only; the
-        optimizer, schedule, step count and RNG start fresh. The checkpoint must hold this model
-        config (points per crop included), so that its weights mean the same thing here."""
+        optimizer, schedule, step count and RNG start fresh. The checkpoint must hold the same
+        parameters (this config, points per crop included, but for ``ModelConfig.WEIGHT_NEUTRAL``
+        fields such as ``pool_k``), so that its weights mean the same thing here."""
         import hashlib
 
         path = Path(path)
@@ -298,7 +299,7 @@ class Trainer:
             cfg, state = ModelConfig.from_dict(ck["config"]), ck["state_dict"]
         except (OSError, KeyError, TypeError, ValueError, RuntimeError, EOFError) as e:
             raise ValueError(f"init: {path} is not a readable checkpoint ({e})") from e
-        if cfg != self.cfg:
+        if not cfg.same_parameters(self.cfg):
             raise ValueError(f"init: {path} holds model {cfg.name!r} with another config than {self.cfg.name!r}")
         self.net.load_state_dict(state)
         self.init_from = {"path": str(path), "weights_id": hashlib.sha256(blob).hexdigest()[:12],

@@ -1,4 +1,6 @@
 """The paper's central claims, numerically: equivariant encoding, score == re-encode, rigid invariance."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -6,6 +8,7 @@ import torch
 from model import GraspEvaluator
 from model.config import CONFIGS
 from model.encoder import EquivariantEncoder
+from model.network import build_network
 from model.pose import random_rotations
 from tests.model.conftest import shape_cloud
 from tests.model.equivariance import assert_equivariant
@@ -84,3 +87,71 @@ def test_rotation_changes_scores_of_world_frame_models(cloud):
     a = ev.score(ev.encode(cloud, c), R, t).logits
     b = ev.score(ev.encode(cloud @ R0.T, c), R0 @ R, t @ R0.T).logits
     assert np.abs(a - b).max() > 1e-2
+
+
+def _pooled(k: int) -> GraspEvaluator:
+    from model.config import get_config
+
+    return _sensitive(GraspEvaluator.load(config=get_config("equigqnet", n_points=256, pool_k=k), random_init=True))
+
+
+def test_pool_k_selects_the_points_nearest_the_closing_region():
+    """closing_neighbours returns exactly the k crop points nearest t - c + z_c R e_z (numpy argsort)."""
+    from model.fusion import CLOSING_CENTRE_Z, closing_neighbours
+
+    rng = np.random.default_rng(7)
+    pts = rng.normal(scale=0.04, size=(3, 200, 3)).astype(np.float32)
+    R = random_rotations(3, rng).astype(np.float32)
+    t = rng.normal(scale=0.02, size=(3, 3)).astype(np.float32)
+    got = closing_neighbours(torch.from_numpy(pts), torch.from_numpy(R), torch.from_numpy(t), 17).numpy()
+    for m in range(3):
+        centre = t[m] + CLOSING_CENTRE_Z * R[m][:, 2]
+        want = np.argsort(((pts[m] - centre) ** 2).sum(1))[:17]
+        assert set(got[m]) == set(want)
+
+
+def test_pool_k_equals_the_paper_at_n_and_differs_below(cloud):
+    """pool_k = N is the paper's MAF bit for bit; pool_k < N changes the scores (it is a different
+    model), and the shared path still equals re-encoding each grasp's crop."""
+    rng = np.random.default_rng(8)
+    centers = np.array([[0.0, 0.0, 0.0], [0.02, -0.01, 0.03]], np.float32)
+    R, t, crop = random_rotations(6, rng), rng.normal(scale=0.03, size=(6, 3)), np.array([0, 1, 0, 1, 1, 0])
+    torch.manual_seed(0)
+    full = _pooled(256)
+    paper = GraspEvaluator(build_network(replace(full.config, pool_k=0)), replace(full.config, pool_k=0), "paper")
+    paper.net.load_state_dict(full.net.state_dict())
+    a = full.score(full.encode(cloud, centers), R, t, crop).logits
+    b = paper.score(paper.encode(cloud, centers), R, t, crop).logits
+    np.testing.assert_array_equal(a, b)
+    local = GraspEvaluator(build_network(replace(full.config, pool_k=32)), replace(full.config, pool_k=32), "local")
+    local.net.load_state_dict(full.net.state_dict())
+    fast = local.score(local.encode(cloud, centers), R, t, crop)
+    assert np.abs(fast.logits - a).max() > 0.01 * np.abs(a).max()  # far above float noise (1e-6)
+    ref = local.score_reencode(cloud, centers, R, t, crop)
+    rel = np.abs(fast.logits - ref.logits).max() / np.abs(ref.logits).max()
+    assert rel < 1e-4, rel
+
+
+def test_pool_k_scores_are_invariant_under_a_rigid_motion(cloud):
+    ev = _pooled(48)
+    rng = np.random.default_rng(9)
+    centers = np.zeros((1, 3), np.float32)
+    R, t = random_rotations(5, rng), rng.normal(scale=0.03, size=(5, 3))
+    R0, t0 = random_rotations(1, rng)[0], np.array([0.4, -0.2, 0.7])
+    base = ev.score(ev.encode(cloud, centers), R, t)
+    moved = ev.score(ev.encode(cloud @ R0.T + t0, centers @ R0.T + t0), R0 @ R, t @ R0.T + t0)
+    assert np.ptp(base.logits, axis=0).min() > 0.05
+    assert np.abs(moved.logits - base.logits).max() / np.abs(base.logits).max() < 1e-4
+
+
+def test_pool_k_is_validated():
+    from model.config import get_config
+
+    with pytest.raises(ValueError, match="pool_k"):
+        get_config("equigqnet", n_points=256, pool_k=300)
+    with pytest.raises(ValueError, match="pool_k"):
+        get_config("pointnetgpd_light", pool_k=64)
+    with pytest.raises(ValueError, match="pool_k"):
+        get_config("equigqnet", pool_k=-1)
+    assert get_config("equigqnet", pool_k=64).same_parameters(get_config("equigqnet"))
+    assert not get_config("equigqnet", proj_dim=256).same_parameters(get_config("equigqnet"))

@@ -225,3 +225,34 @@ def test_cli_runs_with_weights_and_cell(tmp_path, cell_dir):
     assert res["models"]["equigqnet"]["source"] == str(ckpt)
     assert {c["evaluator"] for c in res["cells"]["c1"]} == {"equigqnet", "pointnetgpd_light"}
     assert set(res["speedup"]) == {"pointnetgpd_light"}
+
+
+def test_a_variant_label_benches_a_second_checkpoint_of_one_model(tmp_path):
+    """equigqnet@k16 runs its own checkpoint next to equigqnet's, ratios against the chosen reference."""
+    import dataclasses
+
+    import torch
+
+    from model.evaluator import GraspEvaluator
+    from model.network import build_network
+
+    full = tiny_equigqnet(tmp_path / "eq.pt")
+    ev = GraspEvaluator.from_checkpoint(full)
+    cfg = dataclasses.replace(ev.config, pool_k=16)
+    torch.manual_seed(1)
+    local = GraspEvaluator(build_network(cfg), cfg, "tiny-k16").save(tmp_path / "k16.pt")
+    res = main(configs=("equigqnet", "equigqnet@k16", "graspgen"), reference="equigqnet@k16",
+               weights={"equigqnet": full, "equigqnet@k16": local}, out=tmp_path / "p",
+               **{**TINY, "n_q": (1,), "n_g": (4,)})
+    assert res["reference"] == "equigqnet@k16"
+    assert res["models"]["equigqnet@k16"]["pool_k"] == 16 and res["models"]["equigqnet"]["pool_k"] == 0
+    assert res["models"]["equigqnet@k16"]["weights_id"] == hashlib.sha256(local.read_bytes()).hexdigest()[:12]
+    p50 = {r["config"]: r["total_p50"] for r in res["rows"] if r["part"] == "a" and r["x"] == 1}
+    assert set(p50) == {"equigqnet", "equigqnet@k16", "graspgen"}
+    assert res["speedup"]["equigqnet"]["a"]["1"] == pytest.approx(p50["equigqnet"] / p50["equigqnet@k16"])
+    with pytest.raises(ValueError, match="^weights: the variant labels"):
+        main(configs=("equigqnet@k16",), out=tmp_path / "x", quiet=True)
+    with pytest.raises(ValueError, match="^reference: 'graspgen' is not among"):
+        main(configs=("equigqnet",), reference="graspgen", out=tmp_path / "x", quiet=True)
+    with pytest.raises(ValueError, match="^configs: empty variant"):
+        main(configs=("equigqnet@",), out=tmp_path / "x", quiet=True)

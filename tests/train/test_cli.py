@@ -189,3 +189,22 @@ def test_robustness_maps_summary_pairs_models_on_the_same_maps():
     # paired over the two maps both have: differences 0.3 and 0.1
     assert b["paired_n"] == 2 and b["paired_minus_ref"] == pytest.approx(0.2) and b["paired_se"] == pytest.approx(0.1)
     assert "paired_minus_ref" not in a and s["reference"] == "a"
+
+
+def test_pool_k_run_starts_from_a_full_pool_checkpoint(toy_data, cache_dir, tmp_path, monkeypatch):
+    """--pool-k changes how MAF pools, not which weights exist: a full-pool EquiGQNet checkpoint
+    starts (--init) a pooled run, whose checkpoint records pool_k; a K above the crop is refused
+    naming --pool-k."""
+    monkeypatch.setenv("EQUIGQ_CACHE", str(cache_dir))
+    base = ["train", "--config", "equigqnet", "--data", str(toy_data), "--n-points", "64", "--threads", "1",
+            "--no-progress", "--epochs", "0.05"]
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "a")])
+    assert r.exit_code == 0, r.output
+    src = tmp_path / "a" / "final.pt"
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "b"), "--init", str(src), "--pool-k", "16"])
+    assert r.exit_code == 0, r.output
+    b = torch.load(tmp_path / "b" / "final.pt", weights_only=False)
+    assert b["config"]["pool_k"] == 16 and b["meta"]["init_from"]["path"] == str(src)
+    assert torch.load(src, weights_only=False)["config"]["pool_k"] == 0
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "c"), "--pool-k", "100"])
+    assert r.exit_code == 2 and "--pool-k" in r.output and "n_points=64" in r.output
