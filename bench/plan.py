@@ -522,14 +522,17 @@ def _report(rows, configs, machine, full, reduced, slow, repeats, ref_name, n_q,
             cells_out[label] = []
             for cr in crs:
                 q = _nearest(qs, cr["crops_p50"])
-                b = next((r for r in rows if r.part == "a" and r.config == cr["evaluator"] and r.x == q), None)
-                cr = {**cr, "bench_n_q": q, "bench_p50_s": b.total_p50 if b else None,
+                # the benched model with the cell's weights (a variant label), else the one of its name
+                same = [c for c, m in models.items() if m["weights_id"] == cr["weights_id"]]
+                benched = same[0] if same else cr["evaluator"]
+                b = next((r for r in rows if r.part == "a" and r.config == benched and r.x == q), None)
+                cr = {**cr, "bench_model": benched if b else None, "bench_n_q": q, "bench_p50_s": b.total_p50 if b else None,
                       "cell_over_bench": cr["plan_s_p50"] / b.total_p50 if b and b.total_p50 > 0 else None}
                 cells_out[label].append(cr)
                 bench_s = f"{b.total_p50:.3f}" if b else "- (not benched)"
                 over = f"{cr['cell_over_bench']:.2f}" if cr["cell_over_bench"] else "-"
                 cells_md.append(
-                    f"| {label} | {cr['evaluator']} | {cr['attempts']} | {cr['crops_p50']:g} | "
+                    f"| {label} | {benched if b else cr['evaluator']} | {cr['attempts']} | {cr['crops_p50']:g} | "
                     f"{cr['plan_s_p50']:.3f} / {cr['plan_s_mean']:.3f} / {cr['plan_s_p95']:.3f} | "
                     f"{cr['server_s_p50']:.3f} | {q if b else '-'} | {bench_s} | {over} |")
     md = "\n".join(head) + "\n\n" + "\n".join(lines) + "\n" + "\n".join(ratio_md + cells_md) + "\n"

@@ -241,9 +241,16 @@ def test_a_variant_label_benches_a_second_checkpoint_of_one_model(tmp_path):
     cfg = dataclasses.replace(ev.config, pool_k=16)
     torch.manual_seed(1)
     local = GraspEvaluator(build_network(cfg), cfg, "tiny-k16").save(tmp_path / "k16.pt")
+    from clients.replay.episode import save_log
+
+    log = cell_log(0, [(0.1, 0.5)], n_crops=1)  # a cell that served the k16 weights under the name equigqnet
+    log["server"]["weights_id"] = hashlib.sha256(local.read_bytes()).hexdigest()[:12]
+    save_log(log, tmp_path / "cell" / "cluttered-0.msgpack")
     res = main(configs=("equigqnet", "equigqnet@k16", "graspgen"), reference="equigqnet@k16",
-               weights={"equigqnet": full, "equigqnet@k16": local}, out=tmp_path / "p",
-               **{**TINY, "n_q": (1,), "n_g": (4,)})
+               weights={"equigqnet": full, "equigqnet@k16": local}, cells={"k16cell": tmp_path / "cell"},
+               out=tmp_path / "p", **{**TINY, "n_q": (1,), "n_g": (4,)})
+    (cell,) = res["cells"]["k16cell"]
+    assert cell["bench_model"] == "equigqnet@k16" and cell["evaluator"] == "equigqnet"
     assert res["reference"] == "equigqnet@k16"
     assert res["models"]["equigqnet@k16"]["pool_k"] == 16 and res["models"]["equigqnet"]["pool_k"] == 0
     assert res["models"]["equigqnet@k16"]["weights_id"] == hashlib.sha256(local.read_bytes()).hexdigest()[:12]
