@@ -155,3 +155,13 @@ def test_pool_k_is_validated():
         get_config("equigqnet", pool_k=-1)
     assert get_config("equigqnet", pool_k=64).same_parameters(get_config("equigqnet"))
     assert not get_config("equigqnet", proj_dim=256).same_parameters(get_config("equigqnet"))
+
+
+def test_closing_centre_matches_the_hand_geometry():
+    """model/ keeps its own copy of the closing region's centre (planners/ imports model/); it
+    must stay the centre of planners.hand.closing_region."""
+    from model.fusion import CLOSING_CENTRE_Z
+    from planners.hand import closing_region
+
+    lo, hi = closing_region()
+    assert CLOSING_CENTRE_Z == pytest.approx(0.5 * (lo[2] + hi[2])) and lo[0] == pytest.approx(-hi[0])
