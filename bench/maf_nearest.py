@@ -27,6 +27,9 @@ def nearest_max_logits(ev: GraspEvaluator, enc, R: np.ndarray, t: np.ndarray, id
     """Logits (M, 2) of EquiGQNet with ``max_n`` taken over the k crop points nearest ``t_j - c_i``."""
     net, dt = ev._scoring_net()
     cfg = net.cfg
+    if cfg.pool_k:
+        raise ValueError(f"weights: {ev.weights_id} already pools over pool_k={cfg.pool_k} points; this lever "
+                         "restricts an all-point MAF (pool_k 0)")
     per = max(1, _SHARED_CHUNK_FLOATS // net.floats_per_grasp)
     Rt, tt = ev._tensor(R).to(dt), ev._tensor(t - enc.centers[idx]).to(dt)
     it = torch.from_numpy(idx)
@@ -61,7 +64,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     from cli.evaluate import evaluate_checkpoint
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--weights", default="model/weights/equigqnet.pt")
+    # the weights this lever was measured on (3d53c10d4ba8, all-point MAF), pinned: the shipped file
+    # may pool over fewer points itself (ModelConfig.pool_k)
+    ap.add_argument("--weights", default="model/weights/v2_progress/equigqnet_long/candidates/step-0002497.pt")
     ap.add_argument("--data", required=True)
     ap.add_argument("--k", type=int, action="append", required=True)
     ap.add_argument("--precision", default="fp32", choices=("fp32", "bf16"))
