@@ -7,8 +7,8 @@ from torch import nn
 
 from model.layers import MixConv
 
-__all__ = ["align_features", "aligned_translation", "pose9d", "max_projection", "closing_neighbours", "gather_points",
-           "CLOSING_CENTRE_Z", "MidLevelActionFusion", "QualityHead"]
+__all__ = ["align_features", "aligned_translation", "pose9d", "max_projection", "closing_neighbours", "CLOSING_CENTRE_Z",
+           "MidLevelActionFusion", "QualityHead"]
 
 #: metres along the approach axis from the TCP to the centre of the closing region
 #: (CONVENTIONS.md "Hand geometry": z in [-0.05, 0], finger depth 0.05 m; planners/hand.py holds
@@ -50,12 +50,6 @@ def closing_neighbours(points: torch.Tensor, R: torch.Tensor, t_rel: torch.Tenso
     centre = (t_rel + CLOSING_CENTRE_Z * R[:, :, 2]).float()
     d = (points.float() - centre.unsqueeze(1)).square().sum(-1)  # (M, N)
     return torch.topk(d, k, dim=1, largest=False, sorted=False).indices
-
-
-def gather_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """Rows ``x[m, idx[m]]`` of per-grasp point tensors: x (M, N, ...), idx (M, k) -> (M, k, ...)."""
-    tail = x.shape[2:]
-    return torch.gather(x, 1, idx.view(*idx.shape, *(1,) * len(tail)).expand(*idx.shape, *tail))
 
 
 #: grasps per chunk of the max-pooled projection in training: 8 x 512 points x 512 channels of

@@ -18,7 +18,7 @@ from torch import nn
 from model.config import ModelConfig
 from model.encoder import build_encoder
 from model.fusion import (MidLevelActionFusion, QualityHead, align_features, aligned_translation, closing_neighbours,
-                          gather_points, pose9d)
+                          pose9d)
 
 __all__ = ["GraspQualityNet", "PointNetGPDNet", "GraspGenNet", "PointNet", "build_network"]
 
@@ -75,7 +75,8 @@ class GraspQualityNet(nn.Module):
             if points is None:
                 raise RuntimeError("pool_k: the crop points must come with the features (encode's cache)")
             # before alignment and MixConv: every later per-grasp step runs on k points, not N
-            feats = gather_points(feats, closing_neighbours(points, R, t_rel, cfg.pool_k))
+            idx = closing_neighbours(points, R, t_rel, cfg.pool_k)
+            feats = torch.take_along_dim(feats, idx.view(*idx.shape, *(1,) * (feats.dim() - 2)), dim=1)
         if cfg.rot_fusion == "canon" and not canonical:
             if not cfg.equivariant:
                 raise RuntimeError("aligning cached features to the grasp frame needs an equivariant encoder")
