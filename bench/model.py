@@ -6,7 +6,9 @@ For M poses on one crop it times
   every grasp frame and encode again). It is slow, so for large M it runs a subset of poses and
   scales linearly (the cost is per pose by construction); the table says so;
 * late fusion        -- the GraspGen-style discriminator (shared embedding + pose MLP);
-in fp32 and bf16, counts FLOPs per pose of each path (torch's FlopCounterMode), and reports the
+for the served EquiGQNet checkpoint (``model/weights/equigqnet.pt`` unless ``weights`` names
+another): its config -- points per crop, ``pool_k`` -- sets the cost, so a random initialisation
+of the paper's config would time a network the service does not run. In fp32 and bf16, counts FLOPs per pose of each path (torch's FlopCounterMode), and reports the
 MAF hot path's GFLOP/s next to this machine's measured GEMM peak.
 """
 from __future__ import annotations
@@ -49,7 +51,8 @@ def _where_time_goes(ev, enc, R, t) -> list[tuple[str, float]]:
 
 
 def main(sizes: tuple[int, ...] = (1, 128, 1536, 7680), precisions: tuple[str, ...] = ("fp32", "bf16"),
-         repeats: int = 5, reencode_max_poses: int = 64, out: str | None = None, seed: int = 0) -> dict:
+         repeats: int = 5, reencode_max_poses: int = 64, out: str | None = None, seed: int = 0,
+         weights: str | None = None) -> dict:
     from rich.console import Console
 
     from model import GraspEvaluator
@@ -61,6 +64,10 @@ def main(sizes: tuple[int, ...] = (1, 128, 1536, 7680), precisions: tuple[str, .
     rng = np.random.default_rng(seed)
     pts = _cloud(20_000, rng)
     center = np.zeros((1, 3), np.float32)
+    served = GraspEvaluator.load(weights) if weights else GraspEvaluator.load(config="equigqnet")
+    cfg = served.config
+    info.update(weights_id=served.weights_id, n_points=cfg.n_points, pool_k=cfg.pool_k)
+    console.print(f"EquiGQNet {served.weights_id}: {cfg.n_points} points per crop, pool_k {cfg.pool_k}")
     gemm = {p: gemm_peak(p) for p in precisions}
     peaks = {p: g["peak"] for p, g in gemm.items()}
     for p, g in gemm.items():
@@ -68,7 +75,7 @@ def main(sizes: tuple[int, ...] = (1, 128, 1536, 7680), precisions: tuple[str, .
 
     rows, result = [], {"machine": info, "gemm_gflops": gemm, "rows": []}
     for prec in precisions:
-        ev = GraspEvaluator.load(config="equigqnet", random_init=True, seed=seed, precision=prec)
+        ev = GraspEvaluator(served.net, cfg, served.weights_id, precision=prec)
         lf = GraspEvaluator.load(config="graspgen", random_init=True, seed=seed, precision=prec)
         enc, enc_lf = ev.encode(pts, center), lf.encode(pts, center)
         t_enc = timeit(lambda: ev.encode(pts, center), repeats=3)

@@ -23,6 +23,8 @@ def model(
     reencode_max_poses: int = typer.Option(64, min=1, help="re-encode at most this many poses, then scale per pose"),
     out: Optional[str] = typer.Option(None, help="write the full result as JSON"),
     threads: Optional[int] = typer.Option(None, min=1, help="torch intra-op threads (default: torch's)"),
+    weights: Optional[str] = typer.Option(None, help="EquiGQNet checkpoint to time (default: the shipped "
+                                                     "model/weights/equigqnet.pt; its config sets the cost)"),
 ) -> None:
     """score (encode once, rotate features) vs score_reencode vs late fusion; FLOPs and GFLOP/s."""
     if threads:
@@ -35,7 +37,11 @@ def model(
     bad = [p for p in precs if p not in ("fp32", "bf16")]
     if bad:
         raise typer.BadParameter(f"unknown precision {bad}", param_hint="--precision")
-    main(sizes=_ints(sizes), precisions=precs, repeats=repeats, reencode_max_poses=reencode_max_poses, out=out)
+    try:
+        main(sizes=_ints(sizes), precisions=precs, repeats=repeats, reencode_max_poses=reencode_max_poses, out=out,
+             weights=weights)
+    except ValueError as e:  # a missing or unreadable checkpoint names path_or_name
+        raise typer.BadParameter(str(e), param_hint="--weights") from None
 
 
 def _pairs(items: list[str], hint: str, what: str) -> dict[str, str]:
