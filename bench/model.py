@@ -7,9 +7,10 @@ For M poses on one crop it times
   scales linearly (the cost is per pose by construction); the table says so;
 * late fusion        -- the GraspGen-style discriminator (shared embedding + pose MLP);
 for the served EquiGQNet checkpoint (``model/weights/equigqnet.pt`` unless ``weights`` names
-another): its config -- points per crop, ``pool_k`` -- sets the cost, so a random initialisation
-of the paper's config would time a network the service does not run. In fp32 and bf16, counts FLOPs per pose of each path (torch's FlopCounterMode), and reports the
-MAF hot path's GFLOP/s next to this machine's measured GEMM peak.
+another): its config (points per crop, ``pool_k``) sets the cost, so timing a random
+initialisation of the paper's config would time a network the service does not run. In fp32 and
+bf16 it counts FLOPs per pose of each path (torch's FlopCounterMode) and reports the MAF hot
+path's GFLOP/s next to this machine's measured GEMM peak.
 """
 from __future__ import annotations
 
@@ -66,6 +67,8 @@ def main(sizes: tuple[int, ...] = (1, 128, 1536, 7680), precisions: tuple[str, .
     center = np.zeros((1, 3), np.float32)
     served = GraspEvaluator.load(weights) if weights else GraspEvaluator.load(config="equigqnet")
     cfg = served.config
+    if cfg.kind != "gq" or cfg.trans_fusion != "maf":
+        raise ValueError(f"weights: {weights!r} is a {cfg.name!r} checkpoint; bench model times EquiGQNet (MAF)")
     info.update(weights_id=served.weights_id, n_points=cfg.n_points, pool_k=cfg.pool_k)
     console.print(f"EquiGQNet {served.weights_id}: {cfg.n_points} points per crop, pool_k {cfg.pool_k}")
     gemm = {p: gemm_peak(p) for p in precisions}

@@ -29,8 +29,11 @@ def test_bench_model_times_the_given_checkpoints_config(tmp_path):
     assert row["M"] == 4 and row["score_ms_p50"] > 0 and 0 < row["pct_of_gemm_peak"] < 100
 
 
-def test_bench_model_names_a_missing_checkpoint():
+def test_bench_model_names_a_missing_or_foreign_checkpoint(tmp_path):
     from bench.model import main
 
     with pytest.raises(ValueError, match="path_or_name"):
         main(sizes=(1,), precisions=("fp32",), weights="no/such/file.pt")
+    light = GraspEvaluator.load(config="pointnetgpd_light", random_init=True).save(tmp_path / "light.pt")
+    with pytest.raises(ValueError, match="weights: .*pointnetgpd_light"):
+        main(sizes=(1,), precisions=("fp32",), weights=str(light))
