@@ -57,6 +57,7 @@ def main(sizes: tuple[int, ...] = (1, 128, 1536, 7680), precisions: tuple[str, .
     from rich.console import Console
 
     from model import GraspEvaluator
+    from model.precision import with_precision
     from model.pose import random_rotations
 
     console = Console(width=200)
@@ -78,7 +79,7 @@ def main(sizes: tuple[int, ...] = (1, 128, 1536, 7680), precisions: tuple[str, .
 
     rows, result = [], {"machine": info, "gemm_gflops": gemm, "rows": []}
     for prec in precisions:
-        ev = GraspEvaluator(served.net, cfg, served.weights_id, precision=prec)
+        ev = with_precision(served, prec)
         lf = GraspEvaluator.load(config="graspgen", random_init=True, seed=seed, precision=prec)
         enc, enc_lf = ev.encode(pts, center), lf.encode(pts, center)
         t_enc = timeit(lambda: ev.encode(pts, center), repeats=3)

@@ -40,7 +40,7 @@ def model(
     try:
         main(sizes=_ints(sizes), precisions=precs, repeats=repeats, reencode_max_poses=reencode_max_poses, out=out,
              weights=weights)
-    except ValueError as e:  # a missing or unreadable checkpoint names path_or_name
+    except ValueError as e:  # a missing checkpoint (path_or_name) or one that is not EquiGQNet (weights)
         raise typer.BadParameter(str(e), param_hint="--weights") from None
 
 
