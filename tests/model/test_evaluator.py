@@ -24,9 +24,23 @@ def _poses(m, seed=0):
     return random_rotations(m, rng), rng.normal(scale=0.03, size=(m, 3))
 
 
-@pytest.mark.parametrize("m, precision", [(1, "fp32"), (100, "fp32"), (10_000, "bf16")])
-def test_shapes_dtypes_and_ranges(ev, enc, m, precision):
-    """Batch sizes 1 and 10,000 (the service's limit; bf16 as a CPU deployment runs it)."""
+@pytest.fixture(scope="module")
+def served():
+    """The shape the service runs (MODEL_CARD.md: 512 points per crop, MAF pooled over 64)."""
+    from tests.model.conftest import shape_cloud
+
+    sev = GraspEvaluator.load(config=get_config("equigqnet", n_points=512, pool_k=64), random_init=True)
+    return sev, sev.encode(shape_cloud(6000, np.random.default_rng(1)), [[0, 0, 0], [0.03, 0, 0]])
+
+
+# 10,000 poses (the service's limit) on the served shape in fp32; bf16 on 100 poses of the paper's
+# shape, 13 scoring chunks of 8. On a CPU without native bf16 (AVX2 only) bf16 is emulated, and
+# 10,000 bf16 poses of the paper's shape alone took 389 s of the suite.
+@pytest.mark.parametrize("m, precision, shape", [(1, "fp32", "paper"), (100, "fp32", "paper"),
+                                                 (100, "bf16", "paper"), (10_000, "fp32", "served")])
+def test_shapes_dtypes_and_ranges(ev, enc, served, m, precision, shape):
+    """Batch sizes 1 to 10,000, fp32 and bf16 (as a CPU deployment with native bf16 runs it)."""
+    ev, enc = (ev, enc) if shape == "paper" else served
     ev.precision = precision
     try:
         R, t = _poses(m)

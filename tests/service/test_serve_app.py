@@ -80,7 +80,7 @@ def serve_app(tmp_path_factory, tiny_weights):
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)  # serve run: serve.shutdown(), then the local Ray with it
             try:
-                proc.wait(60)
+                proc.wait(20)  # alone it stops in ~6 s; a loaded suite must not spend a minute here
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()

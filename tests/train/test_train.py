@@ -33,7 +33,11 @@ def _loss(net, cfg, src) -> float:
 @pytest.mark.parametrize("name, epochs", [("equigqnet", 6), ("early_fusion_c", 4), ("pointnetgpd_light", 12),
                                           ("pointnetgpd_published", 12), ("graspgen", 6)])
 def test_tiny_training_run_reduces_the_loss(toy_data, cache_dir, tmp_path, name, epochs):
-    cfg = get_config(name, n_points=N_POINTS)
+    # The published PointNetGPD draws 750 closing-region points; from a 64-point crop any 750 are
+    # cyclic repeats of at most 64, which max-pool to the same features as those 64, at 1/12 the cost
+    # (299-328 s of the suite's run time on 2 cores otherwise).
+    over = {"gpd_points": N_POINTS} if name == "pointnetgpd_published" else {}
+    cfg = get_config(name, n_points=N_POINTS, **over)
     train, fixed = _sources(toy_data, cache_dir, cfg)
     assert 150 <= train.n_grasps <= 600  # "a few hundred grasps"
     tr = Trainer(cfg, TrainConfig(epochs=epochs, lr=1e-3, checkpoint_every_s=1e9), train, tmp_path / name,
