@@ -22,13 +22,15 @@
 # VAL_EVERY grasps); one torch thread per run, two runs side by side on the 2-core machine.
 # Two models cannot reach BUDGET inside the ~8 h of one core the issue allows, so they get what
 # fits 8 h at their measured training rates (1 thread, 512 points, this CPU; MODEL_CARD.md):
-# early fusion (c) 16.7 grasps/s -> BUDGET_C, published PointNetGPD 29 grasps/s -> BUDGET_PUB
+# early fusion (c) -> BUDGET_C, published PointNetGPD 29 grasps/s -> BUDGET_PUB (and STOP_PUB below).
+# (c): 7.8 grasps/s on the 2-core AVX2-only AMD EPYC it trains on (2026-12-22, the other core busy),
+# so 8 h give ~225k; the 460k first planned assumed 16.7 grasps/s on a faster EPYC with native bf16
 # (EquiGQNet 106 grasps/s: 3.6 h for BUDGET; light PointNetGPD ~540, late fusion ~1,800).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 TRAIN=${TRAIN:-data/v2/train} VAL=${VAL:-data/v2/val} VAL_V1=${VAL_V1:-data/val} RUNS=${RUNS:-runs/v2}
 NPTS=${NPTS:-512}            # EquiGQNet / (c) / light / late fusion crop size: MODEL_CARD.md "Points per crop"
-BUDGET=${BUDGET:-1358550} BUDGET_C=${BUDGET_C:-460000} BUDGET_PUB=${BUDGET_PUB:-800000}
+BUDGET=${BUDGET:-1358550} BUDGET_C=${BUDGET_C:-230000} BUDGET_PUB=${BUDGET_PUB:-800000}
 VAL_EVERY=${VAL_EVERY:-100000} PATIENCE=${PATIENCE:-4}
 PERSIST=${PERSIST:-model/weights/v2_progress}
 PY=${PY:-.venv/bin/python} EQ=${EQ:-.venv/bin/equigq}
@@ -53,6 +55,11 @@ BUDGET_FULL=${BUDGET_FULL:-500000}
 # equigqnet_k64c: equigqnet_k64b (shipped 2026-12-20) continued the same way, seed 5: its validation
 # loss still fell (0.650 -> 0.627 over its 300k).
 BUDGET_LOCAL=${BUDGET_LOCAL:-300000}
+# The published PointNetGPD hit the ~8 h cap first: at 376k samples it had trained 9.5 h of one
+# core (train_seconds; 11 grasps/s on average over three machines, not the 29 planned). So it stops
+# at STOP_PUB, its next validation point, with the lr schedule of the BUDGET_PUB plan unchanged
+# (--lr-decay-every pinned to that plan's epochs / 25, so the resumed run is the same run, truncated).
+STOP_PUB=${STOP_PUB:-400000}
 declare -A CONFIG=([equigqnet_long]=equigqnet [equigqnet_full]=equigqnet [equigqnet_k64]=equigqnet
                    [equigqnet_k128]=equigqnet [equigqnet_k64b]=equigqnet [equigqnet_k64c]=equigqnet)
 declare -A EXTRA=([equigqnet_long]="--init $RUNS/equigqnet/final.pt --seed 1"
@@ -108,6 +115,11 @@ train() {  # train MODEL BUDGET [extra args]
   local npts=(--n-points "$NPTS")
   [ "$m" = pointnetgpd_published ] && npts=()  # its config's 2,048 crop points (model/config.py)
   local extra=(--seed 0); [ -n "${EXTRA[$m]:-}" ] && read -r -a extra <<< "${EXTRA[$m]}"
+  if [ "$m" = pointnetgpd_published ]; then  # the 8 h cap above: BUDGET_PUB's schedule, stopped at STOP_PUB
+    local n; n=$($PY -c "import json,sys; print(sum(e['n_grasps'] for e in json.load(open(sys.argv[1]))['shards'].values()))" \
+      "$RUNS/data/train/manifest.json")
+    extra+=(--lr-decay-every "$($PY -c "print(repr($BUDGET_PUB / $n / 25))")"); b=$STOP_PUB
+  fi
   nice -n 10 $EQ train --config "${CONFIG[$m]:-$m}" --data "${DATA[$m]:-$RUNS/data/train}" --val "$VAL" "${npts[@]}" \
     --budget-grasps "$b" --val-every-grasps "$VAL_EVERY" --patience "$PATIENCE" \
     --threads 1 "${extra[@]}" --no-progress --out "$RUNS/$m" "$@" >> "$RUNS/$m.log" 2>&1
