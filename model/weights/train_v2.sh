@@ -9,7 +9,8 @@
 #   model/weights/train_v2.sh persist [MODEL...]   copy the runs' resumable state into PERSIST (tracked)
 #   model/weights/train_v2.sh restore [MODEL...]   the reverse, for runs missing from RUNS (train does it too)
 #   model/weights/train_v2.sh keep [MINUTES]       loop: persist every run and commit PERSIST and the verified
-#                                                  TRAIN folder by path (never -a), every MINUTES (35)
+#                                                  TRAIN folder by path (never -a), every MINUTES (60), while
+#                                                  the diffs since KEEP_BASE stay under KEEP_MAX_MIB (120)
 #
 # runs/ is not tracked, and a fresh clone (a new session, another machine) starts without it: the
 # training state lives on in PERSIST (model/weights/v2_progress/<model>/: last.pt, candidates/,
@@ -130,13 +131,23 @@ select_one() {  # select MODEL: the cell picks among its candidates (logs reused
 }
 
 if [ "${STEPS[0]}" = keep ]; then  # keep [MINUTES]: the session's safety net while runs go on
-  every=$(( ${STEPS[1]:-35} * 60 ))
+  # A session may submit at most 256 MiB of diffs, all its commits added up (a binary file's diff
+  # is its base85 text, ~1.25x its size, each time it changes): session 18 persisted a 19 MB
+  # last.pt every 30 min and none of its work landed. So every commit is sized first and none is
+  # made past KEEP_MAX_MIB of diffs since KEEP_BASE (default: HEAD when keep started).
+  every=$(( ${STEPS[1]:-60} * 60 )) base=${KEEP_BASE:-$(git rev-parse HEAD)} max=$(( ${KEEP_MAX_MIB:-120} << 20 ))
   while sleep "$every"; do
     for m in "${MODELS[@]}"; do persist "$m"; done
     paths=("$PERSIST")
     $EQ data verify "$TRAIN" >/dev/null 2>&1 && paths+=("$TRAIN")  # a shard half-written is not committed
     git add "${paths[@]}"
-    git commit -q -m "v2 progress: run states persisted; $TRAIN verified" -- "${paths[@]}" && echo "$(date -u) committed ${paths[*]}"
+    spent=0; for c in $(git rev-list "$base..HEAD"); do spent=$(( spent + $(git show --binary --format= "$c" | wc -c) )); done
+    next=$(git diff --cached --binary -- "${paths[@]}" | wc -c)
+    if [ $(( spent + next )) -gt "$max" ]; then
+      echo "$(date -u) not committed: $(( (spent + next) >> 20 )) MiB of diffs since $base would pass KEEP_MAX_MIB"
+      git reset -q -- "${paths[@]}"; continue
+    fi
+    git commit -q -m "v2 progress: run states persisted; $TRAIN verified" -- "${paths[@]}" && echo "$(date -u) committed ${paths[*]} ($(( next >> 20 )) MiB; $(( (spent + next) >> 20 )) MiB since $base)"
   done
 fi
 if [ "${STEPS[0]}" = persist ] || [ "${STEPS[0]}" = restore ]; then
