@@ -10,7 +10,8 @@
 #   model/weights/train_v2.sh restore [MODEL...]   the reverse, for runs missing from RUNS (train does it too)
 #   model/weights/train_v2.sh keep [MINUTES]       loop: persist every run and commit PERSIST and the verified
 #                                                  TRAIN folder by path (never -a), every MINUTES (60), while
-#                                                  the diffs since KEEP_BASE stay under KEEP_MAX_MIB (120)
+#                                                  the diffs since KEEP_BASE stay under KEEP_MAX_MIB (120);
+#                                                  keep 0: once, now
 #
 # runs/ is not tracked, and a fresh clone (a new session, another machine) starts without it: the
 # training state lives on in PERSIST (model/weights/v2_progress/<model>/: last.pt, candidates/,
@@ -135,8 +136,11 @@ if [ "${STEPS[0]}" = keep ]; then  # keep [MINUTES]: the session's safety net wh
   # is its base85 text, ~1.25x its size, each time it changes): session 18 persisted a 19 MB
   # last.pt every 30 min and none of its work landed. So every commit is sized first and none is
   # made past KEEP_MAX_MIB of diffs since KEEP_BASE (default: HEAD when keep started).
+  # keep 0: persist and commit once, now, under the same rule.
   every=$(( ${STEPS[1]:-60} * 60 )) base=${KEEP_BASE:-$(git rev-parse HEAD)} max=$(( ${KEEP_MAX_MIB:-120} << 20 ))
-  while sleep "$every"; do
+  first=1
+  while { [ "$every" -gt 0 ] && sleep "$every"; } || { [ "$every" -eq 0 ] && [ $first = 1 ]; }; do
+    first=0
     for m in "${MODELS[@]}"; do persist "$m"; done
     paths=("$PERSIST")
     $EQ data verify "$TRAIN" >/dev/null 2>&1 && paths+=("$TRAIN")  # a shard half-written is not committed
@@ -149,6 +153,7 @@ if [ "${STEPS[0]}" = keep ]; then  # keep [MINUTES]: the session's safety net wh
     fi
     git commit -q -m "v2 progress: run states persisted; $TRAIN verified" -- "${paths[@]}" && echo "$(date -u) committed ${paths[*]} ($(( next >> 20 )) MiB; $(( (spent + next) >> 20 )) MiB since $base)"
   done
+  exit 0
 fi
 if [ "${STEPS[0]}" = persist ] || [ "${STEPS[0]}" = restore ]; then
   P=("${STEPS[@]:1}"); [ ${#P[@]} -eq 0 ] && P=("${MODELS[@]}")

@@ -1,8 +1,12 @@
 """model/weights/train_v2.sh keeps a run resumable across fresh clones: ``persist`` copies a run's
 resumable state into the tracked folder, ``restore`` brings it back where ``runs/`` is missing,
 and never overwrites a run that is there."""
+import os
+import shutil
 import subprocess
 from pathlib import Path
+
+import numpy as np
 
 SCRIPT = Path(__file__).resolve().parents[2] / "model" / "weights" / "train_v2.sh"
 
@@ -42,3 +46,43 @@ def test_persist_then_restore_on_a_fresh_clone(tmp_path):
     r = _run(tmp_path, "restore", "equigqnet")
     assert r.returncode == 0 and "restored" not in r.stdout
     assert (run / "last.pt").read_bytes() == b"state-at-step-60"
+
+
+def test_keep_commits_the_persisted_state_until_the_size_limit(tmp_path):
+    """`keep 0` persists and commits once; it refuses a commit that would take the diffs since
+    KEEP_BASE past KEEP_MAX_MIB (a session's submission is refused whole past 256 MiB)."""
+    repo = tmp_path / "clone"
+    (repo / "model" / "weights").mkdir(parents=True)
+    shutil.copy(SCRIPT, repo / "model" / "weights" / "train_v2.sh")
+    ident = {"GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@example.org", "GIT_COMMITTER_NAME": "t",
+             "GIT_COMMITTER_EMAIL": "t@example.org"}
+    env = {"PATH": os.environ["PATH"], "HOME": str(tmp_path), **ident, "RUNS": str(tmp_path / "runs"),
+           "PERSIST": "model/weights/v2_progress", "EQ": "false", "KEEP_MAX_MIB": "1"}
+
+    def git(*a):
+        return subprocess.run(["git", *a], cwd=repo, env=env, check=True, capture_output=True, text=True).stdout
+
+    git("init", "-q")
+    git("add", "-A")
+    git("commit", "-qm", "base")
+    base = git("rev-parse", "HEAD").strip()
+    run = tmp_path / "runs" / "pointnetgpd_published"
+    run.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    (run / "last.pt").write_bytes(rng.bytes(300_000))  # incompressible, like a state dict
+
+    keep = ["bash", str(repo / "model" / "weights" / "train_v2.sh"), "keep", "0"]
+    r = subprocess.run(keep, env={**env, "KEEP_BASE": base}, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "committed" in r.stdout and "not committed" not in r.stdout, r.stdout + r.stderr
+    kept = repo / "model" / "weights" / "v2_progress" / "pointnetgpd_published" / "last.pt"
+    git("cat-file", "-e", "HEAD:model/weights/v2_progress/pointnetgpd_published/last.pt")  # raises if absent
+    head = git("rev-parse", "HEAD").strip()
+    assert head != base
+
+    # a new state: its binary diff carries both versions (~0.75 MB), past the 1 MiB since base
+    (run / "last.pt").write_bytes(rng.bytes(300_000))
+    r = subprocess.run(keep, env={**env, "KEEP_BASE": base}, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "not committed: 1 MiB" in r.stdout, r.stdout + r.stderr
+    assert git("rev-parse", "HEAD").strip() == head  # nothing committed
+    assert git("diff", "--cached", "--name-only") == ""  # and nothing left staged
+    assert kept.read_bytes() == (run / "last.pt").read_bytes()  # the copy is persisted on disk all the same
