@@ -57,9 +57,9 @@ BUDGET_FULL=${BUDGET_FULL:-500000}
 # equigqnet_k64c: equigqnet_k64b (shipped 2026-12-20) continued the same way, seed 5: its validation
 # loss still fell (0.650 -> 0.627 over its 300k).
 BUDGET_LOCAL=${BUDGET_LOCAL:-300000}
-# The published PointNetGPD hit the ~8 h cap first: at 376k samples it had trained 9.5 h of one
-# core (train_seconds; 11 grasps/s on average over three machines, not the 29 planned). So it stops
-# at STOP_PUB, its next validation point, with the lr schedule of the BUDGET_PUB plan unchanged
+# The published PointNetGPD hit the ~8 h cap first: 14-15 grasps/s alone on a core of the 2-core
+# AVX2-only EPYC (not the 29 planned) put 8 h at ~400-430k samples, and at 376k its train_seconds
+# (wall time on one thread) read 9.5 h. So it stops at STOP_PUB, its next validation point, with the lr schedule of the BUDGET_PUB plan unchanged
 # (--lr-decay-every pinned to that plan's epochs / 25, so the resumed run is the same run, truncated).
 STOP_PUB=${STOP_PUB:-400000}
 declare -A CONFIG=([equigqnet_long]=equigqnet [equigqnet_full]=equigqnet [equigqnet_k64]=equigqnet
