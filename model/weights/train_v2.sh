@@ -107,6 +107,7 @@ persist() {  # persist MODEL: what a fresh clone needs to resume it (weights-onl
   for e in "$RUNS/$m/selection/"*; do  # not the servers' logs
     [ -e "$e" ] && [ "${e##*/}" != server-logs ] && mkdir -p "$PERSIST/$m/selection" && cp -ru "$e" "$PERSIST/$m/selection/"
   done
+  rm -rf "$PERSIST/$m/selection/"*/server-logs  # a round played on its own (--out RUN/selection/final-seedN) logs there too
   return 0
 }
 
