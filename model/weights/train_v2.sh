@@ -59,8 +59,9 @@ BUDGET_FULL=${BUDGET_FULL:-500000}
 BUDGET_LOCAL=${BUDGET_LOCAL:-300000}
 # The published PointNetGPD hit the ~8 h cap first: 14-15 grasps/s alone on a core of the 2-core
 # AVX2-only EPYC (not the 29 planned) put 8 h at ~400-430k samples, and at 376k its train_seconds
-# (wall time on one thread) read 9.5 h. So it stops at STOP_PUB, its next validation point, with the lr schedule of the BUDGET_PUB plan unchanged
-# (--lr-decay-every pinned to that plan's epochs / 25, so the resumed run is the same run, truncated).
+# (wall time on one thread) read 9.5 h. So it stops at STOP_PUB, its next validation point, with
+# the lr schedule of the BUDGET_PUB plan unchanged (--lr-decay-every pinned to that plan's
+# epochs / 25, so the resumed run is the same run, truncated).
 STOP_PUB=${STOP_PUB:-400000}
 declare -A CONFIG=([equigqnet_long]=equigqnet [equigqnet_full]=equigqnet [equigqnet_k64]=equigqnet
                    [equigqnet_k128]=equigqnet [equigqnet_k64b]=equigqnet [equigqnet_k64c]=equigqnet)
@@ -132,28 +133,29 @@ select_one() {  # select MODEL: the cell picks among its candidates (logs reused
   nice -n 10 $EQ replay select "$RUNS/$1" --out "$RUNS/$1/selection" | tee "$RUNS/$1.select.txt"
 }
 
+keep_once() {  # persist every run, then commit PERSIST (and TRAIN when verified) unless over the size rule
+  local m c spent=0 next paths=("$PERSIST")
+  for m in "${MODELS[@]}"; do persist "$m"; done
+  $EQ data verify "$TRAIN" >/dev/null 2>&1 && paths+=("$TRAIN")  # a shard half-written is not committed
+  git add "${paths[@]}"
+  for c in $(git rev-list "$base..HEAD"); do spent=$(( spent + $(git show --binary --format= "$c" | wc -c) )); done
+  next=$(git diff --cached --binary -- "${paths[@]}" | wc -c)
+  if [ $(( spent + next )) -gt "$max" ]; then
+    echo "$(date -u) not committed: $(( (spent + next) >> 20 )) MiB of diffs since $base would pass KEEP_MAX_MIB"
+    git reset -q -- "${paths[@]}"; return 0
+  fi
+  git commit -q -m "v2 progress: run states persisted; $TRAIN verified" -- "${paths[@]}" && \
+    echo "$(date -u) committed ${paths[*]} ($(( next >> 20 )) MiB; $(( (spent + next) >> 20 )) MiB since $base)"
+  return 0
+}
+
 if [ "${STEPS[0]}" = keep ]; then  # keep [MINUTES]: the session's safety net while runs go on
-  # A session may submit at most 256 MiB of diffs, all its commits added up (a binary file's diff
-  # is its base85 text, ~1.25x its size, each time it changes): session 18 persisted a 19 MB
-  # last.pt every 30 min and none of its work landed. So every commit is sized first and none is
-  # made past KEEP_MAX_MIB of diffs since KEEP_BASE (default: HEAD when keep started).
-  # keep 0: persist and commit once, now, under the same rule.
+  # A session may submit at most 256 MiB of diffs, all its commits added up. A changed binary file's
+  # diff carries both versions in base85 (a 19 MB last.pt: 46 MB): session 18 persisted one every
+  # 30 min and none of its work landed. So every commit is sized first, and none is made past
+  # KEEP_MAX_MIB of diffs since KEEP_BASE (default: HEAD when keep started). keep 0: once, now.
   every=$(( ${STEPS[1]:-60} * 60 )) base=${KEEP_BASE:-$(git rev-parse HEAD)} max=$(( ${KEEP_MAX_MIB:-120} << 20 ))
-  first=1
-  while { [ "$every" -gt 0 ] && sleep "$every"; } || { [ "$every" -eq 0 ] && [ $first = 1 ]; }; do
-    first=0
-    for m in "${MODELS[@]}"; do persist "$m"; done
-    paths=("$PERSIST")
-    $EQ data verify "$TRAIN" >/dev/null 2>&1 && paths+=("$TRAIN")  # a shard half-written is not committed
-    git add "${paths[@]}"
-    spent=0; for c in $(git rev-list "$base..HEAD"); do spent=$(( spent + $(git show --binary --format= "$c" | wc -c) )); done
-    next=$(git diff --cached --binary -- "${paths[@]}" | wc -c)
-    if [ $(( spent + next )) -gt "$max" ]; then
-      echo "$(date -u) not committed: $(( (spent + next) >> 20 )) MiB of diffs since $base would pass KEEP_MAX_MIB"
-      git reset -q -- "${paths[@]}"; continue
-    fi
-    git commit -q -m "v2 progress: run states persisted; $TRAIN verified" -- "${paths[@]}" && echo "$(date -u) committed ${paths[*]} ($(( next >> 20 )) MiB; $(( (spent + next) >> 20 )) MiB since $base)"
-  done
+  if [ "$every" -eq 0 ]; then keep_once; else while sleep "$every"; do keep_once; done; fi
   exit 0
 fi
 if [ "${STEPS[0]}" = persist ] || [ "${STEPS[0]}" = restore ]; then
