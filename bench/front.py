@@ -6,7 +6,11 @@
         --cell pointnetgpd_light=runs/unseen/hhtest-light-viewpoint --out bench/out/front_household_test.png
 
 Each ``--cell LABEL=DIR`` names a benched model (a label of the bench run) and the replay folder
-whose ``report.json`` holds its GSR; error bars are the reports' cluster-bootstrap SEs. The plot
+whose ``report.json`` holds its GSR, or that report itself (the copies kept in
+clients/replay/results, so a clean clone redraws the picture); error bars are the reports'
+cluster-bootstrap SEs. A point is on the front when no other model of its panel is at least as fast
+and at least as successful, and strictly better in one of the two (means; the SEs are drawn, not
+used, so "on the front" is the optimistic reading for a model within noise of a dominating one). The plot
 is the picture of a measurement, not a new one: both inputs keep their own commands.
 """
 from __future__ import annotations
@@ -23,14 +27,22 @@ def front_points(bench: dict, cells: dict[str, Path], n_q: int = 5) -> list[dict
     for label, folder in cells.items():
         if label not in p50:
             raise ValueError(f"cell: {label!r} is not a model of the bench run (have {sorted(p50)})")
-        report = Path(folder) / "report.json"
+        report = Path(folder) if Path(folder).is_file() else Path(folder) / "report.json"
         if not report.is_file():
             raise ValueError(f"cell: no report.json in {str(folder)!r} (equigq replay run writes it)")
         for row in json.loads(report.read_text())["rows"]:
             pts.append({"label": label, "setting": row["setting"], "objects": row["object_set"],
                         "plan_s": p50[label], "gsr": row["gsr"], "gsr_se": row["gsr_se"],
                         "weights_id": row["weights_id"]})
+    for p in pts:
+        p["on_front"] = not any(dominates(q, p) for q in pts if q["setting"] == p["setting"])
     return pts
+
+
+def dominates(q: dict, p: dict) -> bool:
+    """q is at least as fast and as successful as p, and strictly better in one of the two."""
+    return (q["plan_s"] <= p["plan_s"] and q["gsr"] >= p["gsr"]
+            and (q["plan_s"] < p["plan_s"] or q["gsr"] > p["gsr"]))
 
 
 def plot(pts: list[dict], path: Path, title: str) -> None:
@@ -44,9 +56,15 @@ def plot(pts: list[dict], path: Path, title: str) -> None:
     labels = list(dict.fromkeys(p["label"] for p in pts))
     colors = dict(zip(labels, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
     for ax, s in zip(axes[0], settings):
-        for p in (p for p in pts if p["setting"] == s):
+        panel = [p for p in pts if p["setting"] == s]
+        for p in panel:
+            # hollow marker: dominated (another model is at least as fast and as successful)
             ax.errorbar(p["plan_s"], 100 * p["gsr"], yerr=100 * p["gsr_se"], fmt="o", capsize=3,
-                        color=colors[p["label"]], label=f"{p['label']} ({p['weights_id']})")
+                        color=colors[p["label"]], mfc=colors[p["label"]] if p["on_front"] else "none",
+                        label=f"{p['label']} ({p['weights_id']})")
+        front = sorted((p for p in panel if p["on_front"]), key=lambda p: p["plan_s"])
+        ax.step([p["plan_s"] for p in front], [100 * p["gsr"] for p in front], where="post",
+                color="0.5", lw=0.8, zorder=0)
         ax.set_xscale("log")
         ax.set_xlabel("CEM planning time at N_q = 5 (s, bench)")
         ax.set_ylabel("GSR % (cell, ± SE)")

@@ -27,6 +27,23 @@ def test_front_points_take_the_bench_p50_at_n_q_and_the_reports_gsr(tmp_path):
     pts = main(["--bench", str(tmp_path / "bench.json"), "--cell", f"equigqnet@k64={cell}", "--out",
                 str(tmp_path / "f.png")])
     assert (tmp_path / "f.png").stat().st_size > 10_000 and json.loads((tmp_path / "f.json").read_text())["points"] == pts
+    # a kept copy of the report (clients/replay/results/*.json) serves as well as its folder
+    assert front_points(bench, {"equigqnet@k64": cell / "report.json"}) == pts
+
+
+def test_a_point_is_on_the_front_unless_another_model_is_as_fast_and_as_good(tmp_path):
+    bench, cell = _inputs(tmp_path)
+    slower_worse = tmp_path / "slow"
+    slower_worse.mkdir()
+    rows = [{"setting": "isolated", "object_set": "household", "gsr": g, "gsr_se": 0.04, "weights_id": "3d53c10d4ba8"}
+            for g in (0.80,)] + [{"setting": "cluttered", "object_set": "household", "gsr": 0.90, "gsr_se": 0.04,
+                                  "weights_id": "3d53c10d4ba8"}]
+    (slower_worse / "report.json").write_text(json.dumps({"rows": rows}))
+    pts = front_points(bench, {"equigqnet@k64": cell, "equigqnet": slower_worse})
+    on = {(p["label"], p["setting"]): p["on_front"] for p in pts}
+    # isolated: 9.7 s at 80 % is beaten by 1.6 s at 82 %; cluttered: 90 % buys its 9.7 s
+    assert on == {("equigqnet@k64", "isolated"): True, ("equigqnet@k64", "cluttered"): True,
+                  ("equigqnet", "isolated"): False, ("equigqnet", "cluttered"): True}
 
 
 def test_front_refuses_a_label_the_bench_did_not_run_and_a_folder_without_report(tmp_path):
