@@ -114,8 +114,25 @@ def _http_stats(wall: list[float], base_p50: float, transport: list[float], comp
     return st
 
 
+def _paired_overhead(http_ms: list[float], inproc_ms: list[float], seed: int = 0) -> dict[str, Any]:
+    """What HTTP adds, round by round: the median of the per-round ratios SDK / in-process, with a
+    bootstrap 90 % interval over rounds, and the ratio of the two minima. On a VM whose speed drifts
+    by more than the 10 % aim between rounds, pairing each SDK call with the in-process call next to
+    it (order alternating) cancels the drift that the ratio of two p50s keeps."""
+    h, b = np.asarray(http_ms, np.float64), np.asarray(inproc_ms, np.float64)
+    ratio = h / b
+    rng = np.random.default_rng(seed)
+    boot = np.median(ratio[rng.integers(0, len(ratio), size=(2000, len(ratio)))], axis=1)
+    lo, hi = np.percentile(boot, [5, 95])
+    return {"paired_overhead_pct": float(100.0 * (np.median(ratio) - 1.0)),
+            "paired_overhead_ci90_pct": [float(100.0 * (lo - 1.0)), float(100.0 * (hi - 1.0))],
+            "min_overhead_pct": float(100.0 * (h.min() / b.min() - 1.0)),
+            "ratios": [float(x) for x in ratio]}
+
+
 def _plan_rounds(ev, client, n_crops: int, rounds: int, warmup: int, say) -> dict[str, Any]:
-    """/plan through the SDK vs ``plan_cloud`` in process, alternating, on one N_q-crop scene."""
+    """/plan through the SDK vs ``plan_cloud`` in process on one N_q-crop scene, in pairs whose
+    order alternates (in-process first on even rounds, SDK first on odd ones)."""
     from bench.admissibility import VIEWPOINT
     from bench.plan import bench_scene
     from planners import plan_cloud
@@ -124,15 +141,25 @@ def _plan_rounds(ev, client, n_crops: int, rounds: int, warmup: int, say) -> dic
     plane = np.array([0.0, 0.0, 1.0, 0.0])
     wall = {"plan_inproc": [], "plan_binary": []}
     server, evals = [], {"plan_inproc": [], "plan_binary": []}
-    for r in range(warmup + rounds):
-        record = r >= warmup
+
+    def inproc():
         t0 = time.perf_counter()
         res = plan_cloud(ev, pts, labels=labels, plane=plane, viewpoint=VIEWPOINT, max_crops=n_crops)
-        dt = time.perf_counter() - t0
+        return res, time.perf_counter() - t0
+
+    def http():
         t0 = time.perf_counter()
         plan = client.plan(points=pts, labels=labels, plane=plane, viewpoint=VIEWPOINT)
-        dt_http = time.perf_counter() - t0
+        dt = time.perf_counter() - t0
         client.delete_session(plan.session)
+        return plan, dt
+
+    for r in range(warmup + rounds):
+        record = r >= warmup
+        if r % 2 == 0:
+            (res, dt), (plan, dt_http) = inproc(), http()
+        else:
+            (plan, dt_http), (res, dt) = http(), inproc()
         if record:
             wall["plan_inproc"].append(1e3 * dt)
             wall["plan_binary"].append(1e3 * dt_http)
@@ -143,6 +170,7 @@ def _plan_rounds(ev, client, n_crops: int, rounds: int, warmup: int, say) -> dic
             f"SDK {dt_http:.2f} s")
     base = _pct(wall["plan_inproc"])
     st = _http_stats(wall["plan_binary"], base["p50_ms"], list(np.subtract(wall["plan_binary"], server)), server)
+    st.update(_paired_overhead(wall["plan_binary"], wall["plan_inproc"]))
     base["evaluations"], st["evaluations"] = evals["plan_inproc"], evals["plan_binary"]
     base["n_crops"] = st["n_crops"] = n_crops
     return {"plan_inproc": base, "plan_binary": st}
@@ -255,6 +283,11 @@ def main(*, poses: int = 1536, points: int = 20_000, repeats: int = 5, warmup: i
         say(f"{name:<16}{st['p50_ms']:>10.1f}{st['p95_ms']:>10.1f}{st['overhead_pct']:>+9.1f}%"
             f"{st['transport_p50_ms']:>12.1f} ms{st['transport_p95_ms']:>9.1f}{st['server_compute_p50_ms']:>12.1f}"
             f"{st['transport_vs_compute_pct']:>18.2f}%")
+    if "plan_binary" in results["modes"]:
+        pb = results["modes"]["plan_binary"]
+        lo, hi = pb["paired_overhead_ci90_pct"]
+        say(f"/plan paired (median of per-round SDK / in-process): {pb['paired_overhead_pct']:+.1f} % "
+            f"(90 % CI {lo:+.1f} .. {hi:+.1f} %), minima {pb['min_overhead_pct']:+.1f} %")
     if out:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(json.dumps(results, indent=2))
