@@ -34,6 +34,10 @@ TRAIN=${TRAIN:-data/v2/train} VAL=${VAL:-data/v2/val} VAL_V1=${VAL_V1:-data/val}
 NPTS=${NPTS:-512}            # EquiGQNet / (c) / light / late fusion crop size: MODEL_CARD.md "Points per crop"
 BUDGET=${BUDGET:-1358550} BUDGET_C=${BUDGET_C:-230000} BUDGET_PUB=${BUDGET_PUB:-800000}
 VAL_EVERY=${VAL_EVERY:-100000} PATIENCE=${PATIENCE:-4}
+# torch threads per run: 1 (the budget rules' measuring condition); THREADS=2 lets a run that has the
+# machine to itself use both cores. Same batches, order and schedule; only float reduction order
+# differs, so a run resumed with another count continues statistically, not bit-exactly.
+THREADS=${THREADS:-1}
 PERSIST=${PERSIST:-model/weights/v2_progress}
 PY=${PY:-.venv/bin/python} EQ=${EQ:-.venv/bin/equigq}
 MODELS=(equigqnet pointnetgpd_published pointnetgpd_light graspgen early_fusion_c equigqnet_long equigqnet_full
@@ -126,7 +130,7 @@ train() {  # train MODEL BUDGET [extra args]
   fi
   nice -n 10 $EQ train --config "${CONFIG[$m]:-$m}" --data "${DATA[$m]:-$RUNS/data/train}" --val "$VAL" "${npts[@]}" \
     --budget-grasps "$b" --val-every-grasps "$VAL_EVERY" --patience "$PATIENCE" \
-    --threads 1 "${extra[@]}" --no-progress --out "$RUNS/$m" "$@" >> "$RUNS/$m.log" 2>&1
+    --threads "$THREADS" "${extra[@]}" --no-progress --out "$RUNS/$m" "$@" >> "$RUNS/$m.log" 2>&1
 }
 
 select_one() {  # select MODEL: the cell picks among its candidates (logs reused, so cheap to rerun)
