@@ -22,6 +22,18 @@ ADMISSIBILITY = {"all": None, "none": {"table": False, "free_space": False, "uns
                  "free_space": {"table": False, "free_space": True, "unseen": False}}
 
 
+def _client_timeout(job_budget: float | None):
+    """The SDK's default timeout, or one that outlasts a raised job budget: the server answers 504
+    when the budget runs out, so the client must not give up first."""
+    if not job_budget:
+        from clients._base import DEFAULT_TIMEOUT
+
+        return DEFAULT_TIMEOUT
+    import httpx
+
+    return httpx.Timeout(float(job_budget) + 60.0, connect=5.0)
+
+
 def _planner(method: str, iterations: int | None, samples: int | None, seeds: int | None,
              admissibility: str = "all", sampler: str | None = None, finger_margin: float | None = None,
              stop_patience: int | None = None, stop_min_gain: float | None = None, reselect_top: int | None = None):
@@ -77,6 +89,9 @@ def run(
     clouds: bool = typer.Option(True, help="store every cloud in the logs (resend then needs no re-render)"),
     torch_threads: Optional[int] = typer.Option(None, help="EQUIGQ_TORCH_THREADS of the local server"),
     server_nice: int = typer.Option(0, help="nice level of the local server process"),
+    job_budget: Optional[float] = typer.Option(None, min=1.0, help="EQUIGQ_JOB_TIME_BUDGET_S of the local server "
+                                               "(s; default: the server's, 120) and the client's read timeout "
+                                               "(+60 s): re-encoders such as early_fusion_c plan longer than that"),
     precision: Optional[str] = typer.Option(None, help="EQUIGQ_PRECISION of the local server: auto | fp32 | bf16 "
                                             "(default: the server's, auto); the log records what it served"),
     api_key: Optional[str] = typer.Option(None, envvar="EQUIGQ_API_KEY", help="X-API-Key for --url"),
@@ -127,10 +142,12 @@ def run(
                 env["EQUIGQ_RANDOM_INIT"] = "true"
             if precision:
                 env["EQUIGQ_PRECISION"] = precision
+            if job_budget:
+                env["EQUIGQ_JOB_TIME_BUDGET_S"] = repr(float(job_budget))
             ctx = local_server(env, nice=server_nice, log_dir=out / "server-logs")
         else:
             ctx = contextlib.nullcontext(SimpleNamespace(url=url))
-        with ctx as srv, GraspClient(srv.url, api_key=api_key) as client:
+        with ctx as srv, GraspClient(srv.url, api_key=api_key, timeout=_client_timeout(job_budget)) as client:
             info = client.info()
             label = ev or info.name
             served = (info.precision or {}).get("precision", "unknown")
@@ -415,6 +432,8 @@ def select(
     copy: bool = typer.Option(True, help="copy the winner to RUN/selected.pt"),
     torch_threads: int = typer.Option(1, help="EQUIGQ_TORCH_THREADS of each candidate's server"),
     server_nice: int = typer.Option(0, help="nice level of the servers"),
+    job_budget: Optional[float] = typer.Option(None, min=1.0, help="EQUIGQ_JOB_TIME_BUDGET_S of the servers (s; "
+                                               "default: the server's, 120) and the client's read timeout (+60 s)"),
     viewpoint: bool = typer.Option(True, help="send the camera's position (admissibility `unseen`); "
                                    "--no-viewpoint: as selections before 2026-12-20 were played"),
 ) -> None:
@@ -444,12 +463,15 @@ def select(
 
     def play(ck: Path, episodes, folder: Path) -> list[dict]:
         env = {"EQUIGQ_WEIGHTS": str(ck.resolve()), "EQUIGQ_WARMUP": "true", "EQUIGQ_TORCH_THREADS": str(torch_threads)}
+        if job_budget:
+            env["EQUIGQ_JOB_TIME_BUDGET_S"] = repr(float(job_budget))
         done = [folder / f"{e.episode_id}.msgpack" for e in episodes]
         if all(p.exists() or skipped_marker(p).exists() for p in done):  # resumed selection: no server needed
             from clients.replay.episode import load_log
 
             return [load_log(p) for p in done if p.exists()]
-        with local_server(env, nice=server_nice, log_dir=out / "server-logs") as srv, GraspClient(srv.url) as client:
+        with (local_server(env, nice=server_nice, log_dir=out / "server-logs") as srv,
+              GraspClient(srv.url, timeout=_client_timeout(job_budget)) as client):
             cfg = lambda kind: EpisodeConfig(kind, PlannerConfig(method="cem"), store_clouds=False, plane=TABLE_PLANE,
                                              viewpoint=viewpoint)
             logs = list(run_suite(client, episodes, cfg, folder, extra={"evaluator": ck.stem}))

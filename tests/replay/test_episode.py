@@ -216,3 +216,24 @@ def test_label_the_cells_picks_with_the_dataset_protocol(episode, tmp_path):
         label_attempts(log, protocol="slow")
     with pytest.raises(ValueError, match="n_trials"):
         label_attempts(log, n_trials=0)
+
+
+def test_replay_cli_job_budget_reaches_the_server_and_the_client(tmp_path):
+    """--job-budget sets the local server's EQUIGQ_JOB_TIME_BUDGET_S (a 1 s budget stops the
+    re-encoding early-fusion plan, which the default 120 s would let run) and outlasts it on the
+    client side, so the server's 504 is what the run reports."""
+    from cli.replay import _client_timeout
+    from clients._base import DEFAULT_TIMEOUT
+
+    assert _client_timeout(None) is DEFAULT_TIMEOUT and _client_timeout(600.0).read == 660.0
+    out = tmp_path / "r"
+    cmd = [sys.executable, "-c", "from cli import app; app()", "replay", "run", "--setting", "isolated",
+           "--n-objects", "1", "--poses", "1", "--split", "val", "--evaluator", "early_fusion_c", "--random-init",
+           "--torch-threads", "1", "--job-budget", "1", "--out", str(out)]
+    import time
+
+    t0 = time.monotonic()
+    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode != 0 and "EQUIGQ_JOB_TIME_BUDGET_S" in res.stdout + res.stderr, res.stdout[-2000:]
+    assert time.monotonic() - t0 < 100  # stopped at 1 s, not at the default 120 s
+    assert not list(out.glob("**/isolated-*.msgpack"))  # no episode logged from a stopped plan
