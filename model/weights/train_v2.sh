@@ -8,6 +8,8 @@
 #   model/weights/train_v2.sh train MODEL...      train those runs only, one after the other
 #   model/weights/train_v2.sh persist [MODEL...]   copy the runs' resumable state into PERSIST (tracked)
 #   model/weights/train_v2.sh restore [MODEL...]   the reverse, for runs missing from RUNS (train does it too)
+#   model/weights/train_v2.sh c_eval              early fusion (c)'s reduced evaluation (RESULTS O): val-loss pick,
+#                                                  Table III, isolated test cell (resumable; persist keeps it)
 #   model/weights/train_v2.sh keep [MINUTES]       loop: persist every run and commit PERSIST and the verified
 #                                                  TRAIN folder by path (never -a), every MINUTES (60), while
 #                                                  the diffs since KEEP_BASE stay under KEEP_MAX_MIB (120);
@@ -113,6 +115,10 @@ persist() {  # persist MODEL: what a fresh clone needs to resume it (weights-onl
     [ -e "$e" ] && [ "${e##*/}" != server-logs ] && mkdir -p "$PERSIST/$m/selection" && cp -ru "$e" "$PERSIST/$m/selection/"
   done
   rm -rf "$PERSIST/$m/selection/"*/server-logs  # a round played on its own (--out RUN/selection/final-seedN) logs there too
+  if [ -d "$RUNS/$m/cell" ]; then  # c_eval's cell episodes (no clouds, ~2 KB each): a cell that spans sessions
+    mkdir -p "$PERSIST/$m/cell" && cp -ru "$RUNS/$m/cell/." "$PERSIST/$m/cell/"
+    find "$PERSIST/$m/cell" -name server-logs -type d -prune -exec rm -rf {} +
+  fi
   return 0
 }
 
@@ -185,6 +191,31 @@ if want train; then
     train early_fusion_c "$BUDGET_C" ) &
   ( train pointnetgpd_published "$BUDGET_PUB"; train graspgen "$BUDGET" ) &
   wait
+fi
+if [ "${STEPS[0]}" = c_eval ]; then
+  # early fusion (c) under clients/replay/RESULTS.md O's reduced protocol (~150 s a cell attempt here):
+  # the lowest v2 validation loss picks the checkpoint (not the cell); Table III on both val sets; the
+  # isolated test cell on the project's test objects, episodes without clouds in RUNS/$m/cell (persist
+  # keeps them, so the cell resumes on the next clone), paired with the shipped EquiGQNet's same episodes.
+  m=early_fusion_c; restore "$m"
+  [ -f "$RUNS/$m/final.pt" ] || { echo "$m has not finished training (no $RUNS/$m/final.pt)"; exit 1; }
+  best=$($PY -c "
+import json, sys
+rows = [json.loads(l) for l in open(sys.argv[1] + '/metrics.jsonl') if l.strip()]
+r = min(rows, key=lambda r: r['val_loss'])
+print(sys.argv[1] + '/candidates/step-%07d.pt' % r['step'])" "$RUNS/$m")
+  cp "$best" "$RUNS/$m/selected.pt" && echo "$m: selected $best (lowest v2 val loss)"
+  $EQ eval --data "$VAL" --json "$RUNS/$m/table3_v2val.json" -w "$RUNS/$m/selected.pt" | tee "$RUNS/$m/table3_v2val.txt"
+  $EQ eval --data "$VAL_V1" --json "$RUNS/$m/table3_v1val.json" -w "$RUNS/$m/selected.pt" | tee "$RUNS/$m/table3_v1val.txt"
+  ISO=(--setting isolated --n-objects 20 --poses 5 --split test --seed 0 --server-nice 10 --viewpoint --precision fp32
+       --objects pybullet --no-clouds)
+  $EQ replay run "${ISO[@]}" --torch-threads 1 --evaluator equigqnet --weights model/weights/equigqnet.pt \
+    --out "$RUNS/cell/pybullet-iso/shipped"
+  $EQ replay run "${ISO[@]}" --torch-threads "$THREADS" --evaluator early_fusion_c --weights "$RUNS/$m/selected.pt" \
+    --job-budget 1200 --out "$RUNS/$m/cell/pybullet"
+  $EQ replay paired "equigqnet=$RUNS/cell/pybullet-iso/shipped" "early_fusion_c=$RUNS/$m/cell/pybullet" \
+    --json "$RUNS/$m/cell/paired.json" | tee "$RUNS/$m/cell/paired.md"
+  exit 0
 fi
 if want select; then
   for m in "${MODELS[@]}"; do select_one "$m"; done

@@ -26,12 +26,19 @@ def test_persist_then_restore_on_a_fresh_clone(tmp_path):
     (run / "selection" / "step-0000020" / "isolated-a-000.msgpack").write_bytes(b"episode")
     (run / "selection" / "server-logs").mkdir()
     (run / "selection" / "server-logs" / "server-1.log").write_text("uvicorn ...")
+    (run / "cell" / "pybullet" / "early_fusion_c" / "cem").mkdir(parents=True)  # c_eval's cell episodes
+    (run / "cell" / "pybullet" / "early_fusion_c" / "cem" / "isolated-b-000.msgpack").write_bytes(b"cell-episode")
+    (run / "cell" / "pybullet" / "server-logs").mkdir()
+    (run / "cell" / "pybullet" / "server-logs" / "server-2.log").write_text("uvicorn ...")
     assert _run(tmp_path, "persist", "equigqnet", "graspgen").returncode == 0
     kept = tmp_path / "persist" / "equigqnet"
     assert (kept / "last.pt").read_bytes() == b"state-at-step-40"
     assert (kept / "candidates" / "step-0000020.pt").read_bytes() == b"weights-20"
     assert (kept / "selection" / "step-0000020" / "isolated-a-000.msgpack").read_bytes() == b"episode"
     assert not (kept / "selection" / "server-logs").exists()  # servers' logs are not state
+    assert (kept / "cell" / "pybullet" / "early_fusion_c" / "cem" / "isolated-b-000.msgpack").read_bytes() == \
+        b"cell-episode"
+    assert not (kept / "cell" / "pybullet" / "server-logs").exists()
     assert not (tmp_path / "persist" / "graspgen").exists()  # a model with no run persists nothing
 
     subprocess.run(["rm", "-r", str(tmp_path / "runs")], check=True)  # the fresh clone
@@ -86,3 +93,26 @@ def test_keep_commits_the_persisted_state_until_the_size_limit(tmp_path):
     assert git("rev-parse", "HEAD").strip() == head  # nothing committed
     assert git("diff", "--cached", "--name-only") == ""  # and nothing left staged
     assert kept.read_bytes() == (run / "last.pt").read_bytes()  # the copy is persisted on disk all the same
+
+
+def test_c_eval_refuses_an_unfinished_run_and_picks_the_lowest_val_loss(tmp_path):
+    """`c_eval` stops with a message while (c) has no final.pt; once it has, it copies the candidate
+    of the lowest v2 validation loss to selected.pt before it evaluates (EQ=false stops it there)."""
+    import sys
+
+    run = tmp_path / "runs" / "early_fusion_c"
+    (run / "candidates").mkdir(parents=True)
+    (run / "last.pt").write_bytes(b"state")
+    env = {"PATH": "/usr/bin:/bin", "RUNS": str(tmp_path / "runs"), "PERSIST": str(tmp_path / "persist"),
+           "PY": sys.executable, "EQ": "false"}
+    r = subprocess.run(["bash", str(SCRIPT), "c_eval"], env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "has not finished training" in r.stdout and not (run / "selected.pt").exists()
+    for step, loss in ((499, 0.61), (999, 0.55), (1148, 0.58)):
+        (run / "candidates" / f"step-{step:07d}.pt").write_bytes(f"weights-{step}".encode())
+        with open(run / "metrics.jsonl", "a") as fh:
+            fh.write(f'{{"step": {step}, "val_loss": {loss}, "auroc": 0.9}}\n')
+    (run / "final.pt").write_bytes(b"weights-1148")
+    r = subprocess.run(["bash", str(SCRIPT), "c_eval"], env=env, capture_output=True, text=True, timeout=60)
+    assert "selected" in r.stdout and "step-0000999.pt" in r.stdout, r.stdout + r.stderr
+    assert (run / "selected.pt").read_bytes() == b"weights-999"
+    assert r.returncode != 0  # EQ=false: the evaluation after the pick fails, as a missing equigq would
