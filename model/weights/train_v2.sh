@@ -9,7 +9,8 @@
 #   model/weights/train_v2.sh persist [MODEL...]   copy the runs' resumable state into PERSIST (tracked)
 #   model/weights/train_v2.sh restore [MODEL...]   the reverse, for runs missing from RUNS (train does it too)
 #   model/weights/train_v2.sh c_eval              early fusion (c)'s reduced evaluation (RESULTS O): val-loss pick,
-#                                                  Table III, isolated test cell (resumable; persist keeps it)
+#                                                  Table III, isolated test + household cells (resumable;
+#                                                  persist keeps them)
 #   model/weights/train_v2.sh keep [MINUTES]       loop: persist every run and commit PERSIST and the verified
 #                                                  TRAIN folder by path (never -a), every MINUTES (60), while
 #                                                  the diffs since KEEP_BASE stay under KEEP_MAX_MIB (120);
@@ -193,10 +194,11 @@ if want train; then
   wait
 fi
 if [ "${STEPS[0]}" = c_eval ]; then
-  # early fusion (c) under clients/replay/RESULTS.md O's reduced protocol (~150 s a cell attempt here):
-  # the lowest v2 validation loss picks the checkpoint (not the cell); Table III on both val sets; the
-  # isolated test cell on the project's test objects, episodes without clouds in RUNS/$m/cell (persist
-  # keeps them, so the cell resumes on the next clone), paired with the shipped EquiGQNet's same episodes.
+  # early fusion (c) under clients/replay/RESULTS.md O's reduced protocol (21 s a cell attempt at 2 threads
+  # here, up to ~190 s on household objects at 1 thread): the lowest v2 validation loss picks the
+  # checkpoint (not the cell); Table III on both val sets; the isolated suite on the project's test
+  # objects, then on the household ones, episodes without clouds in RUNS/$m/cell (persist keeps them,
+  # so a cell resumes on the next clone), each paired with the shipped EquiGQNet's same episodes.
   m=early_fusion_c; restore "$m"
   [ -f "$RUNS/$m/final.pt" ] || { echo "$m has not finished training (no $RUNS/$m/final.pt)"; exit 1; }
   best=$($PY -c "
@@ -205,16 +207,27 @@ rows = [json.loads(l) for l in open(sys.argv[1] + '/metrics.jsonl') if l.strip()
 r = min(rows, key=lambda r: r['val_loss'])
 print(sys.argv[1] + '/candidates/step-%07d.pt' % r['step'])" "$RUNS/$m")
   cp "$best" "$RUNS/$m/selected.pt" && echo "$m: selected $best (lowest v2 val loss)"
-  $EQ eval --data "$VAL" --json "$RUNS/$m/table3_v2val.json" -w "$RUNS/$m/selected.pt" | tee "$RUNS/$m/table3_v2val.txt"
-  $EQ eval --data "$VAL_V1" --json "$RUNS/$m/table3_v1val.json" -w "$RUNS/$m/selected.pt" | tee "$RUNS/$m/table3_v1val.txt"
-  ISO=(--setting isolated --n-objects 20 --poses 5 --split test --seed 0 --server-nice 10 --viewpoint --precision fp32
-       --objects pybullet --no-clouds)
+  for v in v2 v1; do  # ~15 + 6 min at 2 threads; a rerun on the same machine skips what it wrote
+    d=$VAL; [ "$v" = v1 ] && d=$VAL_V1
+    [ -f "$RUNS/$m/table3_${v}val.json" ] || \
+      $EQ eval --data "$d" --json "$RUNS/$m/table3_${v}val.json" -w "$RUNS/$m/selected.pt" | tee "$RUNS/$m/table3_${v}val.txt"
+  done
+  SUITE=(--setting isolated --n-objects 20 --poses 5 --split test --seed 0 --server-nice 10 --viewpoint --precision fp32
+         --no-clouds)
+  ISO=("${SUITE[@]}" --objects pybullet) HH=("${SUITE[@]}" --objects household)
   $EQ replay run "${ISO[@]}" --torch-threads 1 --evaluator equigqnet --weights model/weights/equigqnet.pt \
     --out "$RUNS/cell/pybullet-iso/shipped"
   $EQ replay run "${ISO[@]}" --torch-threads "$THREADS" --evaluator early_fusion_c --weights "$RUNS/$m/selected.pt" \
     --job-budget 1200 --out "$RUNS/$m/cell/pybullet"
   $EQ replay paired "equigqnet=$RUNS/cell/pybullet-iso/shipped" "early_fusion_c=$RUNS/$m/cell/pybullet" \
     --json "$RUNS/$m/cell/paired.json" | tee "$RUNS/$m/cell/paired.md"
+  # then the same isolated suite on the held-out household objects (RESULTS O: ~35 min here)
+  $EQ replay run "${HH[@]}" --torch-threads 1 --evaluator equigqnet --weights model/weights/equigqnet.pt \
+    --out "$RUNS/cell/household-iso/shipped"
+  $EQ replay run "${HH[@]}" --torch-threads "$THREADS" --evaluator early_fusion_c --weights "$RUNS/$m/selected.pt" \
+    --job-budget 1200 --out "$RUNS/$m/cell/household"
+  $EQ replay paired "equigqnet=$RUNS/cell/household-iso/shipped" "early_fusion_c=$RUNS/$m/cell/household" \
+    --json "$RUNS/$m/cell/household-paired.json" | tee "$RUNS/$m/cell/household-paired.md"
   exit 0
 fi
 if want select; then
