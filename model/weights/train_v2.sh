@@ -108,7 +108,8 @@ persist() {  # persist MODEL: what a fresh clone needs to resume it (weights-onl
   [ -f "$RUNS/$m/last.pt" ] || return 0
   mkdir -p "$PERSIST/$m/candidates"
   cp "$RUNS/$m/last.pt" "$PERSIST/$m/last.pt.tmp" && mv "$PERSIST/$m/last.pt.tmp" "$PERSIST/$m/last.pt"
-  for f in metrics.jsonl log.jsonl final.pt; do [ -f "$RUNS/$m/$f" ] && cp "$RUNS/$m/$f" "$PERSIST/$m/$f"; done
+  # the last two: c_eval's Table III, so that c_eval on a fresh clone does not evaluate again
+  for f in metrics.jsonl log.jsonl final.pt table3_v2val.json table3_v1val.json; do [ -f "$RUNS/$m/$f" ] && cp "$RUNS/$m/$f" "$PERSIST/$m/$f"; done
   [ -d "$RUNS/$m/candidates" ] && cp -n "$RUNS/$m/candidates/"*.pt "$PERSIST/$m/candidates/" 2>/dev/null || true
   # the cell's episode logs of selection (~4 MB), so that `select` on a fresh clone replays nothing
   local e
@@ -207,7 +208,7 @@ rows = [json.loads(l) for l in open(sys.argv[1] + '/metrics.jsonl') if l.strip()
 r = min(rows, key=lambda r: r['val_loss'])
 print(sys.argv[1] + '/candidates/step-%07d.pt' % r['step'])" "$RUNS/$m")
   cp "$best" "$RUNS/$m/selected.pt" && echo "$m: selected $best (lowest v2 val loss)"
-  for v in v2 v1; do  # ~15 + 6 min at 2 threads; a rerun on the same machine skips what it wrote
+  for v in v2 v1; do  # ~15 + 6 min at 2 threads; a rerun (persist keeps the JSON) skips what it wrote
     d=$VAL; [ "$v" = v1 ] && d=$VAL_V1
     [ -f "$RUNS/$m/table3_${v}val.json" ] || \
       $EQ eval --data "$d" --json "$RUNS/$m/table3_${v}val.json" -w "$RUNS/$m/selected.pt" | tee "$RUNS/$m/table3_${v}val.txt"

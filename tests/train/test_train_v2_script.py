@@ -22,6 +22,7 @@ def test_persist_then_restore_on_a_fresh_clone(tmp_path):
     (run / "last.pt").write_bytes(b"state-at-step-40")
     (run / "candidates" / "step-0000020.pt").write_bytes(b"weights-20")
     (run / "metrics.jsonl").write_text('{"seen_grasps": 4000}\n')
+    (run / "table3_v2val.json").write_text('[{"auroc": 0.8}]')  # c_eval's, so a fresh clone skips the eval
     (run / "selection" / "step-0000020").mkdir(parents=True)  # the cell's episode logs of selection
     (run / "selection" / "step-0000020" / "isolated-a-000.msgpack").write_bytes(b"episode")
     (run / "selection" / "server-logs").mkdir()
@@ -46,6 +47,7 @@ def test_persist_then_restore_on_a_fresh_clone(tmp_path):
     assert r.returncode == 0 and "restored equigqnet" in r.stdout
     assert (run / "last.pt").read_bytes() == b"state-at-step-40"
     assert (run / "metrics.jsonl").read_text() == '{"seen_grasps": 4000}\n'
+    assert (run / "table3_v2val.json").read_text() == '[{"auroc": 0.8}]'
     assert (run / "selection" / "step-0000020" / "isolated-a-000.msgpack").read_bytes() == b"episode"
 
     # a run that exists is newer than the persisted copy: restore leaves it alone
