@@ -215,20 +215,15 @@ print(sys.argv[1] + '/candidates/step-%07d.pt' % r['step'])" "$RUNS/$m")
   done
   SUITE=(--setting isolated --n-objects 20 --poses 5 --split test --seed 0 --server-nice 10 --viewpoint --precision fp32
          --no-clouds)
-  ISO=("${SUITE[@]}" --objects pybullet) HH=("${SUITE[@]}" --objects household)
-  $EQ replay run "${ISO[@]}" --torch-threads 1 --evaluator equigqnet --weights model/weights/equigqnet.pt \
-    --out "$RUNS/cell/pybullet-iso/shipped"
-  $EQ replay run "${ISO[@]}" --torch-threads "$THREADS" --evaluator early_fusion_c --weights "$RUNS/$m/selected.pt" \
-    --job-budget 1200 --out "$RUNS/$m/cell/pybullet"
-  $EQ replay paired "equigqnet=$RUNS/cell/pybullet-iso/shipped" "early_fusion_c=$RUNS/$m/cell/pybullet" \
-    --json "$RUNS/$m/cell/paired.json" | tee "$RUNS/$m/cell/paired.md"
-  # then the same isolated suite on the held-out household objects (RESULTS O: ~35 min here)
-  $EQ replay run "${HH[@]}" --torch-threads 1 --evaluator equigqnet --weights model/weights/equigqnet.pt \
-    --out "$RUNS/cell/household-iso/shipped"
-  $EQ replay run "${HH[@]}" --torch-threads "$THREADS" --evaluator early_fusion_c --weights "$RUNS/$m/selected.pt" \
-    --job-budget 1200 --out "$RUNS/$m/cell/household"
-  $EQ replay paired "equigqnet=$RUNS/cell/household-iso/shipped" "early_fusion_c=$RUNS/$m/cell/household" \
-    --json "$RUNS/$m/cell/household-paired.json" | tee "$RUNS/$m/cell/household-paired.md"
+  for objs in pybullet household; do  # the project's test objects, then the held-out household ones (~35 min)
+    pre=; [ "$objs" = household ] && pre=household-  # cell/paired.json is the test objects' (it came first)
+    $EQ replay run "${SUITE[@]}" --objects "$objs" --torch-threads 1 --evaluator equigqnet \
+      --weights model/weights/equigqnet.pt --out "$RUNS/cell/$objs-iso/shipped"
+    $EQ replay run "${SUITE[@]}" --objects "$objs" --torch-threads "$THREADS" --evaluator early_fusion_c \
+      --weights "$RUNS/$m/selected.pt" --job-budget 1200 --out "$RUNS/$m/cell/$objs"
+    $EQ replay paired "equigqnet=$RUNS/cell/$objs-iso/shipped" "early_fusion_c=$RUNS/$m/cell/$objs" \
+      --json "$RUNS/$m/cell/${pre}paired.json" | tee "$RUNS/$m/cell/${pre}paired.md"
+  done
   exit 0
 fi
 if want select; then
