@@ -102,3 +102,46 @@ def train(
     typer.echo(json.dumps({"final": str(out / "final.pt"), "train_seconds": meta["train_seconds"],
                            "seen_grasps": meta["seen_grasps"], "stop_reason": meta["stop_reason"], "val": last},
                           indent=1))
+
+
+def average(
+    checkpoints: list[Path] = typer.Argument(..., help="finished checkpoints of one model (final.pt or candidates), "
+                                                      "e.g. the ends of restarted-lr cycles"),
+    data: Path = typer.Option(..., help="training dataset folder: the BatchNorm statistics are re-estimated on it"),
+    out: Path = typer.Option(..., help="the averaged checkpoint (the evaluator's format)"),
+    bn_batches: int = typer.Option(200, min=1, help="training batches for the BatchNorm statistics"),
+    seed: int = typer.Option(0, help="seed of the training batches"),
+    threads: int | None = typer.Option(None, help="torch intra-op threads"),
+    progress: bool = typer.Option(True),
+) -> None:
+    """Stochastic weight averaging (model/averaging.py): the mean of the checkpoints' weights, then
+    BatchNorm statistics recomputed on training batches."""
+    import hashlib
+    import time
+
+    import torch
+
+    from model.averaging import average_checkpoints, recompute_batchnorm
+    from sim.trainset import GraspTrainSet
+
+    if threads:
+        torch.set_num_threads(threads)
+    try:
+        cfg, net, sources = average_checkpoints(checkpoints)
+    except ValueError as e:
+        raise typer.BadParameter(str(e), param_hint="CHECKPOINTS") from e
+    try:
+        src = GraspTrainSet(data, cfg.n_points, cfg.crop_radius, augment=True, seed=seed, progress=progress,
+                            support_band=cfg.support_band)
+    except ValueError as e:
+        raise typer.BadParameter(str(e), param_hint="--data") from e
+    t0 = time.perf_counter()
+    n = recompute_batchnorm(net, cfg, src, bn_batches)
+    meta = {"swa": {"sources": sources, "bn_batches": n, "bn_seed": seed, "bn_data": src.describe(),
+                    "bn_seconds": round(time.perf_counter() - t0, 1)}}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"config": cfg.to_dict(), "state_dict": net.state_dict(), "meta": meta}, out)
+    wid = hashlib.sha256(out.read_bytes()).hexdigest()[:12]
+    typer.echo(f"{out}: {cfg.name}, mean of {len(sources)} checkpoints "
+               f"({', '.join(s['weights_id'] for s in sources)}), BatchNorm from {n} batches "
+               f"in {meta['swa']['bn_seconds']} s; weights {wid}")
