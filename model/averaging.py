@@ -45,6 +45,7 @@ def average_checkpoints(paths: list[str | Path]) -> tuple[ModelConfig, torch.nn.
     net = build_network(cfg)
     net.load_state_dict(state)
     swa = AveragedModel(net)
+    swa.update_parameters(net)  # the constructor copies but does not count: the first update does
     sources = [{"path": str(paths[0]), "weights_id": wid}]
     for p in paths[1:]:
         c, s, w = _load(Path(p))

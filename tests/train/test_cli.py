@@ -208,3 +208,42 @@ def test_pool_k_run_starts_from_a_full_pool_checkpoint(toy_data, cache_dir, tmp_
     assert torch.load(src, weights_only=False)["config"]["pool_k"] == 0
     r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "c"), "--pool-k", "100"])
     assert r.exit_code == 2 and "--pool-k" in r.output and "n_points=64" in r.output
+
+
+def test_average_is_the_mean_of_the_weights_with_batchnorm_re_estimated(toy_data, cache_dir, tmp_path, monkeypatch):
+    """equigq average: every parameter is the mean of the checkpoints'; BatchNorm's running
+    statistics are re-estimated on training batches (not copied from either); the output scores
+    like a checkpoint; one checkpoint, or two of different models, are refused naming the argument."""
+    monkeypatch.setenv("EQUIGQ_CACHE", str(cache_dir))
+    base = ["train", "--config", "equigqnet", "--data", str(toy_data), "--n-points", "64", "--threads", "1",
+            "--no-progress", "--epochs", "1"]
+    for name, seed in (("a", 1), ("b", 2)):
+        r = CliRunner().invoke(app, base + ["--out", str(tmp_path / name), "--seed", str(seed)])
+        assert r.exit_code == 0, r.output
+    paths = [str(tmp_path / n / "final.pt") for n in "ab"]
+    out = tmp_path / "swa.pt"
+    r = CliRunner().invoke(app, ["average", *paths, "--data", str(toy_data), "--out", str(out), "--bn-batches", "1",
+                                 "--threads", "1", "--no-progress"])
+    assert r.exit_code == 0, r.output
+    a, b, s = (torch.load(p, weights_only=False) for p in (*paths, out))
+    params = [k for k in s["state_dict"] if s["state_dict"][k].is_floating_point() and "running_" not in k]
+    assert params and all(torch.allclose(s["state_dict"][k], (a["state_dict"][k] + b["state_dict"][k]) / 2, atol=1e-7)
+                          for k in params)
+    stats = [k for k in s["state_dict"] if k.endswith("running_var")]
+    assert stats
+    for k in stats:  # neither checkpoint's statistics nor their mean: estimated afresh
+        for ref in (a["state_dict"][k], b["state_dict"][k], (a["state_dict"][k] + b["state_dict"][k]) / 2):
+            assert not torch.allclose(s["state_dict"][k], ref)
+    assert s["meta"]["swa"]["bn_batches"] == 1 and [x["path"] for x in s["meta"]["swa"]["sources"]] == paths
+    from model.evaluator import GraspEvaluator
+
+    ev = GraspEvaluator.load(out)
+    assert ev.config.name == "equigqnet" and not ev.is_random_init
+    r = CliRunner().invoke(app, ["average", paths[0], "--data", str(toy_data), "--out", str(tmp_path / "x.pt")])
+    assert r.exit_code != 0 and "CHECKPOINTS" in r.output and "at least 2" in r.output
+    r = CliRunner().invoke(app, ["train", "--config", "graspgen", "--data", str(toy_data), "--n-points", "64",
+                                 "--threads", "1", "--no-progress", "--epochs", "0.01", "--out", str(tmp_path / "g")])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(app, ["average", paths[0], str(tmp_path / "g" / "final.pt"), "--data", str(toy_data),
+                                 "--out", str(tmp_path / "x.pt")])
+    assert r.exit_code != 0 and "other parameters" in r.output
