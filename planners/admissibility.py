@@ -62,6 +62,9 @@ class AdmissibilityParams:
     finger_margin: float = 0.004  # m the fingers are grown by for the collision_points test
     unseen: bool = True  # fingers in space the camera saw (needs the session's viewpoint)
     max_unseen_fraction: float = 0.0  # share of a finger's volume tolerated behind observed surfaces
+    #: ``unseen`` on the fingers swept along the straight approach, not at the grasp only: most of the
+    #: cell's household collisions happen on the approach, the hand stopped 2-14 mm short (RESULTS P)
+    unseen_approach: bool = False
 
     def __post_init__(self) -> None:
         for name in ("table", "free_space", "unseen"):
@@ -182,7 +185,8 @@ def check_admissibility(R: np.ndarray, t: np.ndarray, scene, params: Admissibili
         out.collision_points[live] = hand_n > params.max_hand_points
         live = live[hand_n <= params.max_hand_points]
     if params.unseen and live.size and scene.viewpoint is not None:
-        frac = unseen_fraction(R[live], t[live], scene, keep)
+        frac = unseen_fraction(R[live], t[live], scene, keep,
+                               pre_grasp=float(params.pre_grasp) if params.unseen_approach else 0.0)
         out.unseen_fraction[live] = frac
         out.unseen[live] = frac > params.max_unseen_fraction
         live = live[frac <= params.max_unseen_fraction]
@@ -205,22 +209,36 @@ FINGER_SAMPLES = (4, 4, 8)
 UNSEEN_TOL = SCENE_VOXEL
 
 
-def finger_samples() -> list[np.ndarray]:
-    """Per finger box (``hand.finger_boxes`` at the full opening), (S, 3) points filling it."""
+def finger_samples(pre_grasp: float = 0.0) -> list[np.ndarray]:
+    """Per finger box (``hand.finger_boxes`` at the full opening), (S, 3) points filling it; with
+    ``pre_grasp`` > 0 the box the finger sweeps on its straight approach from that far back, at the
+    same sample spacing along z."""
     n = np.asarray(FINGER_SAMPLES)
+    n[2] = int(np.ceil(n[2] * (hand.FINGER_LENGTH + pre_grasp) / hand.FINGER_LENGTH - 1e-9))
     grid = np.stack(np.meshgrid(*[(np.arange(k) + 0.5) / k for k in n], indexing="ij"), -1).reshape(-1, 3)
-    return [lo + grid * (hi - lo) for lo, hi in hand.finger_boxes(hand.MAX_OPENING)]
+    out = []
+    for lo, hi in hand.finger_boxes(hand.MAX_OPENING):
+        lo = lo - np.array([0.0, 0.0, pre_grasp])
+        out.append(lo + grid * (hi - lo))
+    return out
 
 
-#: (3, S) float32 per finger: what ``unseen_fraction`` multiplies on every CEM round.
-_FINGER_SAMPLES_T = [np.ascontiguousarray(s.T, dtype=np.float32) for s in finger_samples()]
+#: pre_grasp -> (3, S) float32 per finger: what ``unseen_fraction`` multiplies on every CEM round.
+_FINGER_SAMPLES_T: dict[float, list[np.ndarray]] = {}
 
 
-def unseen_fraction(R: np.ndarray, t: np.ndarray, scene, keep: float | None = None) -> np.ndarray:
-    """(M,) per pose, the larger of the two fingers' shares of sample points (``finger_samples``)
-    that lie more than ``UNSEEN_TOL`` behind the surface the camera at ``scene.viewpoint`` saw
-    (``ObservedScene.range_image``). Samples within ``keep`` m of the support plane are left to
-    the table test (the table hides what is under it)."""
+def _finger_samples_t(pre_grasp: float) -> list[np.ndarray]:
+    if pre_grasp not in _FINGER_SAMPLES_T:
+        _FINGER_SAMPLES_T[pre_grasp] = [np.ascontiguousarray(s.T, dtype=np.float32) for s in finger_samples(pre_grasp)]
+    return _FINGER_SAMPLES_T[pre_grasp]
+
+
+def unseen_fraction(R: np.ndarray, t: np.ndarray, scene, keep: float | None = None, pre_grasp: float = 0.0
+                    ) -> np.ndarray:
+    """(M,) per pose, the larger of the two fingers' shares of sample points (``finger_samples``;
+    swept back ``pre_grasp`` m along the approach when > 0) that lie more than ``UNSEEN_TOL`` behind
+    the surface the camera at ``scene.viewpoint`` saw (``ObservedScene.range_image``). Samples within
+    ``keep`` m of the support plane are left to the table test (the table hides what is under it)."""
     img = scene.range_image()
     M = len(R)
     if img is None or M == 0:
@@ -234,7 +252,7 @@ def unseen_fraction(R: np.ndarray, t: np.ndarray, scene, keep: float | None = No
         h0 = (t @ n - float(scene.plane[3])).astype(np.float32)  # (M,) TCP height
         Rn = np.einsum("mij,i->mj", R, n).astype(np.float32)  # (M, 3) R^T n
     worst = np.zeros(M)
-    for S in _FINGER_SAMPLES_T:
+    for S in _finger_samples_t(float(pre_grasp)):
         cam = np.matmul(B, S).transpose(0, 2, 1) + c0[:, None, :]  # (M, S, 3)
         occ = img.occluded_cam(cam, UNSEEN_TOL)
         if by_table:

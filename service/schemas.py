@@ -266,6 +266,8 @@ class AdmissibilityPublic(BaseModel):
                          "observation's `viewpoint` (no viewpoint: the test is skipped)")
     max_unseen_fraction: float = Field(0.0, ge=0, le=1, description="share of a finger's volume tolerated "
                                        "behind observed surfaces")
+    unseen_approach: bool = Field(False, description="apply `unseen` to the fingers swept along the straight "
+                                  "approach from `pre_grasp_m` back, not at the grasp only")
 
     def params(self):
         from planners.admissibility import AdmissibilityParams
@@ -274,7 +276,7 @@ class AdmissibilityPublic(BaseModel):
                                    max_hand_points=self.max_hand_points, min_closing_points=self.min_closing_points,
                                    min_depth=self.min_depth_m, pre_grasp=self.pre_grasp_m,
                                    finger_margin=self.finger_margin_m, unseen=self.unseen,
-                                   max_unseen_fraction=self.max_unseen_fraction)
+                                   max_unseen_fraction=self.max_unseen_fraction, unseen_approach=self.unseen_approach)
 
 
 class _Schema(BaseModel):
