@@ -310,6 +310,28 @@ def test_unseen_switches_and_needs_a_viewpoint():
     assert count_reasons(m)["unseen"] == 1 and not m["ok"][0]
 
 
+def test_unseen_approach_tests_the_fingers_along_the_whole_approach():
+    """A shelf at 10 cm seen from above hides the space under it. A horizontal grasp whose fingers
+    end just beside the shelf is seen at the grasp, but its 5 cm approach runs under it: only
+    ``unseen_approach`` rejects it, as unseen (at the grasp only, the pose goes on to the next test)."""
+    g = np.arange(-0.1, 0.0, 0.003)
+    X, Y = np.meshgrid(g, np.arange(-0.1, 0.1, 0.003))
+    shelf = np.c_[X.ravel(), Y.ravel(), np.full(X.size, 0.10)]
+    sc = observe_scene(shelf, np.zeros(len(shelf), int), plane=TABLE, viewpoint=(0.0, 0.0, 0.8))
+    # approach +x (hand z), closing along y (hand x), TCP 6 cm beyond the shelf's edge
+    R = np.array([[[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]])
+    assert np.isclose(np.linalg.det(R[0]), 1.0)
+    t = np.array([[0.06, 0.0, 0.05]])
+    at_grasp = check_admissibility(R, t, sc)
+    swept = check_admissibility(R, t, sc, AdmissibilityParams(unseen_approach=True))
+    assert at_grasp.unseen_fraction[0] == 0.0 and at_grasp.first_failure() == ["empty"]  # nothing to close on
+    # the finger's sweep reaches 5.2 cm under the shelf of its 10.4 cm: about half its samples
+    assert 0.4 < swept.unseen_fraction[0] < 0.6 and swept.first_failure() == ["unseen"]
+    # moved 6 cm further from the shelf, the sweep stays in the open: both pass the test
+    t2 = t + [0.06, 0.0, 0.0]
+    assert check_admissibility(R, t2, sc, AdmissibilityParams(unseen_approach=True)).unseen_fraction[0] == 0.0
+
+
 @pytest.mark.parametrize("kw, name", [({"max_unseen_fraction": 1.5}, "max_unseen_fraction"),
                                       ({"max_unseen_fraction": float("nan")}, "max_unseen_fraction"),
                                       ({"unseen": "yes"}, "unseen")])
