@@ -26,7 +26,10 @@ def hand_contacts(logs: Iterable[dict[str, Any]], object_set=None) -> list[dict[
     grasp pose already intersects the scene: the dataset's collision label), ``stopped_mm`` (how far
     before the grasp the approach touched; None when the pre-grasp pose itself collides),
     ``hits`` {"link/body": count} with body ``object`` or ``table``, and ``seen_mm``: the distance
-    from the contact to the nearest observed point (small: the camera saw what was hit)."""
+    from the contact to the nearest observed point (small: the camera saw what was hit);
+    ``gap_mm``: the smallest of the contacts' signed distances (PyBullet's ``contactDistance``:
+    negative = penetration; positive = the approach stopped on a contact point Bullet made within
+    its contact threshold, before the surfaces met)."""
     from scipy.spatial import cKDTree
 
     from clients.replay.episode import attempt_cells
@@ -57,9 +60,11 @@ def hand_contacts(logs: Iterable[dict[str, Any]], object_set=None) -> list[dict[
                 link = p.getJointInfo(g.body.uid, c[3])[12].decode() if c[3] >= 0 else "palm"
                 hits[f"{link}/{'object' if c[2] in objects else 'table'}"] += 1
             seen = cKDTree(points).query(np.asarray([c[6] for c in contacts]))[0] if contacts else []
+            gap = min((float(c[8]) for c in contacts), default=None)
             rows.append({"episode": log["episode"], "attempt": k, "at_grasp": bool(at_grasp),
                          "stopped_mm": None if stopped is None else round(1e3 * stopped, 1), "hits": dict(hits),
-                         "seen_mm": round(1e3 * float(np.min(seen)), 1) if len(seen) else None})
+                         "seen_mm": round(1e3 * float(np.min(seen)), 1) if len(seen) else None,
+                         "gap_mm": None if gap is None else round(1e3 * gap, 2)})
     return rows
 
 
