@@ -9,8 +9,6 @@ so the BatchNorm statistics are recomputed over training batches afterwards (the
 """
 from __future__ import annotations
 
-import hashlib
-import io
 from pathlib import Path
 from typing import Iterator
 
@@ -19,18 +17,9 @@ from torch.optim.swa_utils import AveragedModel, update_bn
 
 from model.config import ModelConfig
 from model.network import build_network
-from model.train import BatchSource, _to_tensors, batch_logits
+from model.train import BatchSource, _to_tensors, batch_logits, read_checkpoint
 
 __all__ = ["average_checkpoints", "recompute_batchnorm"]
-
-
-def _load(path: Path) -> tuple[ModelConfig, dict, str]:
-    try:
-        blob = path.read_bytes()
-        ck = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=False)
-        return ModelConfig.from_dict(ck["config"]), ck["state_dict"], hashlib.sha256(blob).hexdigest()[:12]
-    except (OSError, KeyError, TypeError, ValueError, RuntimeError, EOFError) as e:
-        raise ValueError(f"paths: {path} is not a readable checkpoint ({e})") from e
 
 
 def average_checkpoints(paths: list[str | Path]) -> tuple[ModelConfig, torch.nn.Module, list[dict]]:
@@ -41,22 +30,20 @@ def average_checkpoints(paths: list[str | Path]) -> tuple[ModelConfig, torch.nn.
     :func:`recompute_batchnorm` before using it. Returns (config, network, sources)."""
     if len(paths) < 2:
         raise ValueError(f"paths: expected at least 2 checkpoints to average, got {len(paths)}")
-    cfg, state, wid = _load(Path(paths[0]))
+    cfg, state, wid, _ = read_checkpoint(paths[0], "paths")
     net = build_network(cfg)
     net.load_state_dict(state)
     swa = AveragedModel(net)
     swa.update_parameters(net)  # the constructor copies but does not count: the first update does
     sources = [{"path": str(paths[0]), "weights_id": wid}]
     for p in paths[1:]:
-        c, s, w = _load(Path(p))
+        c, s, w, _ = read_checkpoint(p, "paths")
         if not c.same_parameters(cfg):
             raise ValueError(f"paths: {p} holds model {c.name!r} with other parameters than {cfg.name!r}")
         net.load_state_dict(s)
         swa.update_parameters(net)
         sources.append({"path": str(p), "weights_id": w})
-    out = build_network(cfg)
-    out.load_state_dict(swa.module.state_dict())
-    return cfg, out, sources
+    return cfg, swa.module, sources  # AveragedModel keeps its own copy of the network
 
 
 class _Logits(torch.nn.Module):

@@ -38,7 +38,7 @@ from model.network import build_network
 from model.precision import native_bf16
 
 __all__ = ["GraspBatch", "BatchSource", "TrainConfig", "Trainer", "plateaued", "grasp_loss", "batch_logits", "predict",
-           "load_training_checkpoint"]
+           "load_training_checkpoint", "read_checkpoint"]
 
 log = logging.getLogger(__name__)
 
@@ -221,6 +221,21 @@ def load_training_checkpoint(path: str | Path) -> dict:
     return torch.load(Path(path), map_location="cpu", weights_only=True)
 
 
+def read_checkpoint(path: str | Path, arg: str) -> tuple[ModelConfig, dict, str, dict]:
+    """(config, state_dict, weights_id, meta) of a checkpoint file, read once (hashed and loaded
+    from the same bytes); an unreadable file is a ``ValueError`` naming the argument ``arg``."""
+    import hashlib
+
+    path = Path(path)
+    try:
+        blob = path.read_bytes()
+        ck = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=False)
+        return (ModelConfig.from_dict(ck["config"]), ck["state_dict"], hashlib.sha256(blob).hexdigest()[:12],
+                ck.get("meta") or {})
+    except (OSError, KeyError, TypeError, ValueError, RuntimeError, EOFError) as e:
+        raise ValueError(f"{arg}: {path} is not a readable checkpoint ({e})") from e
+
+
 class Trainer:
     """One training run in ``out``: ``last.pt`` (resumable), ``final.pt`` (weights only, the
     evaluator's format), ``log.jsonl`` (per logged step), ``metrics.jsonl`` (per validation)."""
@@ -290,20 +305,12 @@ class Trainer:
         optimizer, schedule, step count and RNG start fresh. The checkpoint must hold the same
         parameters (this config, points per crop included, but for ``ModelConfig.WEIGHT_NEUTRAL``
         fields such as ``pool_k``), so that its weights mean the same thing here."""
-        import hashlib
-
         path = Path(path)
-        try:
-            blob = path.read_bytes()
-            ck = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=False)  # one read: hashed and loaded
-            cfg, state = ModelConfig.from_dict(ck["config"]), ck["state_dict"]
-        except (OSError, KeyError, TypeError, ValueError, RuntimeError, EOFError) as e:
-            raise ValueError(f"init: {path} is not a readable checkpoint ({e})") from e
+        cfg, state, wid, meta = read_checkpoint(path, "init")
         if not cfg.same_parameters(self.cfg):
             raise ValueError(f"init: {path} holds model {cfg.name!r} with another config than {self.cfg.name!r}")
         self.net.load_state_dict(state)
-        self.init_from = {"path": str(path), "weights_id": hashlib.sha256(blob).hexdigest()[:12],
-                          "seen_grasps": int(ck.get("meta", {}).get("seen_grasps", 0) or 0)}
+        self.init_from = {"path": str(path), "weights_id": wid, "seen_grasps": int(meta.get("seen_grasps", 0) or 0)}
 
     def resume(self, path: str | Path) -> None:
         ck = load_training_checkpoint(path)

@@ -32,6 +32,7 @@ bench/RESULTS.md).
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -62,8 +63,8 @@ class AdmissibilityParams:
     finger_margin: float = 0.004  # m the fingers are grown by for the collision_points test
     unseen: bool = True  # fingers in space the camera saw (needs the session's viewpoint)
     max_unseen_fraction: float = 0.0  # share of a finger's volume tolerated behind observed surfaces
-    #: ``unseen`` on the fingers swept along the straight approach, not at the grasp only: most of the
-    #: cell's household collisions happen on the approach, the hand stopped 2-14 mm short (RESULTS P)
+    #: ``unseen`` on the fingers swept along the straight approach, not at the grasp only. Off: on val
+    #: it removed no collision and cost clutter successes (clients/replay/RESULTS.md P)
     unseen_approach: bool = False
 
     def __post_init__(self) -> None:
@@ -223,14 +224,10 @@ def finger_samples(pre_grasp: float = 0.0) -> list[np.ndarray]:
     return out
 
 
-#: pre_grasp -> (3, S) float32 per finger: what ``unseen_fraction`` multiplies on every CEM round.
-_FINGER_SAMPLES_T: dict[float, list[np.ndarray]] = {}
-
-
-def _finger_samples_t(pre_grasp: float) -> list[np.ndarray]:
-    if pre_grasp not in _FINGER_SAMPLES_T:
-        _FINGER_SAMPLES_T[pre_grasp] = [np.ascontiguousarray(s.T, dtype=np.float32) for s in finger_samples(pre_grasp)]
-    return _FINGER_SAMPLES_T[pre_grasp]
+@functools.lru_cache(maxsize=8)
+def _finger_samples_t(pre_grasp: float) -> tuple[np.ndarray, ...]:
+    """(3, S) float32 per finger: what ``unseen_fraction`` multiplies on every CEM round."""
+    return tuple(np.ascontiguousarray(s.T, dtype=np.float32) for s in finger_samples(pre_grasp))
 
 
 def unseen_fraction(R: np.ndarray, t: np.ndarray, scene, keep: float | None = None, pre_grasp: float = 0.0
