@@ -37,7 +37,7 @@ def _client_timeout(job_budget: float | None):
 def _planner(method: str, iterations: int | None, samples: int | None, seeds: int | None,
              admissibility: str = "all", sampler: str | None = None, finger_margin: float | None = None,
              stop_patience: int | None = None, stop_min_gain: float | None = None, reselect_top: int | None = None,
-             unseen_approach: bool | None = None):
+             unseen_approach: bool | None = None, unseen_dilation: int | None = None):
     from clients.replay import PlannerConfig
 
     cem = {k: v for k, v in (("iterations", iterations), ("samples", samples), ("seeds_per_crop", seeds),
@@ -49,6 +49,8 @@ def _planner(method: str, iterations: int | None, samples: int | None, seeds: in
         adm = {**(adm or {}), "finger_margin_m": float(finger_margin)}
     if unseen_approach is not None:
         adm = {**(adm or {}), "unseen_approach": bool(unseen_approach)}
+    if unseen_dilation is not None:
+        adm = {**(adm or {}), "unseen_dilation_px": int(unseen_dilation)}
     return PlannerConfig(method=method, cem=cem or None, admissibility=adm, sampler=sampler)
 
 
@@ -84,6 +86,8 @@ def run(
                                                   "default: the server's"),
     unseen_approach: Optional[bool] = typer.Option(None, "--unseen-approach/--no-unseen-approach",
                                                    help="admissibility.unseen_approach; default: the server's"),
+    unseen_dilation: Optional[int] = typer.Option(None, "--unseen-dilation", min=0, max=5,
+                                                  help="admissibility.unseen_dilation_px; default: the server's"),
     plane: str = typer.Option("table", help="table: send the cell's table plane z = 0 with each cloud; none: let "
                               "the server fit it or fall back"),
     viewpoint: bool = typer.Option(True, help="send the camera's position with each cloud (admissibility `unseen`: "
@@ -160,7 +164,8 @@ def run(
                        f"{', RANDOM INIT' if info.random_init else ''})")
             for method in planner:
                 pcfg = _planner(method, cem_iterations, cem_samples, cem_seeds, admissibility, sampler, finger_margin,
-                                cem_stop_patience, cem_stop_min_gain, cem_reselect_top, unseen_approach)
+                                cem_stop_patience, cem_stop_min_gain, cem_reselect_top, unseen_approach,
+                                unseen_dilation)
                 folder = out / label / method
                 t0, n = time.perf_counter(), 0
 

@@ -66,6 +66,9 @@ class AdmissibilityParams:
     #: ``unseen`` on the fingers swept along the straight approach, not at the grasp only. Off: on val
     #: it removed no collision and cost clutter successes (clients/replay/RESULTS.md P)
     unseen_approach: bool = False
+    #: range-image pixels (about one voxel each) every observed surface is grown sideways by for
+    #: ``unseen``: the fingers keep off silhouettes the camera sampled edge-on (RESULTS.md Q)
+    unseen_dilation_px: int = 0
 
     def __post_init__(self) -> None:
         for name in ("table", "free_space", "unseen"):
@@ -76,7 +79,7 @@ class AdmissibilityParams:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)) or not (np.isfinite(v) and lo <= v <= hi):
                 raise ValueError(f"{name}: expected metres in [{lo}, {hi}], got {v!r}")
-        for name in ("max_hand_points", "min_closing_points"):
+        for name in ("max_hand_points", "min_closing_points", "unseen_dilation_px"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
                 raise ValueError(f"{name}: expected an integer >= 0, got {v!r}")
@@ -187,7 +190,8 @@ def check_admissibility(R: np.ndarray, t: np.ndarray, scene, params: Admissibili
         live = live[hand_n <= params.max_hand_points]
     if params.unseen and live.size and scene.viewpoint is not None:
         frac = unseen_fraction(R[live], t[live], scene, keep,
-                               pre_grasp=float(params.pre_grasp) if params.unseen_approach else 0.0)
+                               pre_grasp=float(params.pre_grasp) if params.unseen_approach else 0.0,
+                               dilation=int(params.unseen_dilation_px))
         out.unseen_fraction[live] = frac
         out.unseen[live] = frac > params.max_unseen_fraction
         live = live[frac <= params.max_unseen_fraction]
@@ -230,13 +234,15 @@ def _finger_samples_t(pre_grasp: float) -> tuple[np.ndarray, ...]:
     return tuple(np.ascontiguousarray(s.T, dtype=np.float32) for s in finger_samples(pre_grasp))
 
 
-def unseen_fraction(R: np.ndarray, t: np.ndarray, scene, keep: float | None = None, pre_grasp: float = 0.0
-                    ) -> np.ndarray:
+def unseen_fraction(R: np.ndarray, t: np.ndarray, scene, keep: float | None = None, pre_grasp: float = 0.0,
+                    dilation: int = 0) -> np.ndarray:
     """(M,) per pose, the larger of the two fingers' shares of sample points (``finger_samples``;
     swept back ``pre_grasp`` m along the approach when > 0) that lie more than ``UNSEEN_TOL`` behind
     the surface the camera at ``scene.viewpoint`` saw (``ObservedScene.range_image``). Samples within
-    ``keep`` m of the support plane are left to the table test (the table hides what is under it)."""
-    img = scene.range_image()
+    ``keep`` m of the support plane are left to the table test (the table hides what is under it).
+    ``dilation``: the observed surfaces grown sideways by that many pixels first
+    (``planners.scene.dilate_occluders``)."""
+    img = scene.range_image(dilation)
     M = len(R)
     if img is None or M == 0:
         return np.zeros(M)

@@ -115,6 +115,21 @@ def range_image(points: np.ndarray, origin: np.ndarray, voxel: float) -> RangeIm
     return RangeImage(o, R, f, c, img)
 
 
+def dilate_occluders(img: RangeImage, pixels: int) -> RangeImage:
+    """``img`` with every surface grown sideways by ``pixels`` (a (2k+1)^2 minimum filter: each pixel
+    takes the nearest range around it). A single view samples a surface it sees edge-on sparsely or
+    not at all, so an object reaches a few mm past its observed silhouette; one pixel is about one
+    voxel at the scene's median range."""
+    from scipy.ndimage import minimum_filter
+
+    if isinstance(pixels, bool) or not isinstance(pixels, (int, np.integer)) or pixels < 0:
+        raise ValueError(f"pixels: expected an integer >= 0, got {pixels!r}")
+    if pixels == 0:
+        return img
+    grown = minimum_filter(img.ranges, size=2 * int(pixels) + 1, mode="constant", cval=np.inf)
+    return RangeImage(img.origin, img.R, img.f, img.c, grown)
+
+
 @dataclass
 class ObservedScene:
     """points (N, 3) float32 world frame, voxel-downsampled; labels (N,) int32 instance ids (-1:
@@ -151,13 +166,17 @@ class ObservedScene:
             self._clouds[key] = (p, lab, cKDTree(p) if len(p) else None)
         return self._clouds[key]
 
-    def range_image(self) -> RangeImage | None:
-        """The voxel copy as seen from ``viewpoint`` (None without one); cached like :meth:`cloud`."""
+    def range_image(self, dilation: int = 0) -> RangeImage | None:
+        """The voxel copy as seen from ``viewpoint`` (None without one); cached like :meth:`cloud`.
+        ``dilation`` > 0: every pixel takes the nearest range within that many pixels
+        (:func:`dilate_occluders`)."""
         if self.viewpoint is None:
             return None
         if "range" not in self._clouds:
             self._clouds["range"] = range_image(self.points, self.viewpoint, self.voxel or SCENE_VOXEL)
-        return self._clouds["range"]
+        if dilation and ("range", dilation) not in self._clouds:
+            self._clouds["range", dilation] = dilate_occluders(self._clouds["range"], dilation)
+        return self._clouds["range", dilation] if dilation else self._clouds["range"]
 
     def release(self) -> None:
         """Drop the clouds and KD-trees :meth:`cloud` built (a few ms to rebuild)."""

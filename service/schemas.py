@@ -268,6 +268,8 @@ class AdmissibilityPublic(BaseModel):
                                        "behind observed surfaces")
     unseen_approach: bool = Field(False, description="apply `unseen` to the fingers swept along the straight "
                                   "approach from `pre_grasp_m` back, not at the grasp only")
+    unseen_dilation_px: int = Field(0, ge=0, le=5, description="for `unseen`, every observed surface grown "
+                                    "sideways by this many range-image pixels (about one 3 mm voxel each) first")
 
     def params(self):
         from planners.admissibility import AdmissibilityParams
@@ -276,7 +278,8 @@ class AdmissibilityPublic(BaseModel):
                                    max_hand_points=self.max_hand_points, min_closing_points=self.min_closing_points,
                                    min_depth=self.min_depth_m, pre_grasp=self.pre_grasp_m,
                                    finger_margin=self.finger_margin_m, unseen=self.unseen,
-                                   max_unseen_fraction=self.max_unseen_fraction, unseen_approach=self.unseen_approach)
+                                   max_unseen_fraction=self.max_unseen_fraction, unseen_approach=self.unseen_approach,
+                                   unseen_dilation_px=self.unseen_dilation_px)
 
 
 class _Schema(BaseModel):

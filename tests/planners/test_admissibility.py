@@ -332,9 +332,46 @@ def test_unseen_approach_tests_the_fingers_along_the_whole_approach():
     assert check_admissibility(R, t2, sc, AdmissibilityParams(unseen_approach=True)).unseen_fraction[0] == 0.0
 
 
+def test_unseen_dilation_keeps_the_fingers_off_a_silhouette_seen_edge_on():
+    """A 7 cm box on a table seen from straight above: its sides are edge-on, only the top and the
+    table are observed. Fingers 5 mm outside the sides (past the 4 mm margin) look into seen space;
+    with the surfaces grown by one pixel (about a voxel) they lie behind the top's range and are
+    unseen. 10 mm outside, one pixel does not reach them."""
+    from planners.scene import dilate_occluders
+
+    eye = (0.0, 0.0, 0.8)
+    g = np.arange(-0.15, 0.15, 0.003)
+    X, Y = np.meshgrid(g, g)
+    floor = np.c_[X.ravel(), Y.ravel(), np.zeros(X.size)]
+
+    def scene(half_x):
+        size = (2 * half_x, 0.06, 0.05)
+        p, lab = seen_from(*box_points(size=size), eye, size=size)
+        fl = floor[~((np.abs(floor[:, 0]) <= half_x) & (np.abs(floor[:, 1]) <= 0.03))]
+        return observe_scene(np.vstack([p, fl]), np.r_[lab, np.full(len(fl), -1)], plane=TABLE, viewpoint=eye)
+
+    R, t = grasp((1, 0, 0), (0.0, 0.0, 0.012))  # fingertips 12 mm above the table, pads at x = +-40 mm
+    near, far = scene(0.035), scene(0.030)
+    assert check_admissibility(R, t, near).ok[0] and check_admissibility(R, t, far).ok[0]
+    grown = check_admissibility(R, t, near, AdmissibilityParams(unseen_dilation_px=1))
+    assert grown.first_failure() == ["unseen"] and 0.05 < grown.unseen_fraction[0] < 0.3
+    assert check_admissibility(R, t, far, AdmissibilityParams(unseen_dilation_px=1)).ok[0]
+    # the filter itself: a lone return spreads to its 3 x 3 block at its own range, and no further
+    img = near.range_image()
+    one = type(img)(img.origin, img.R, img.f, img.c, np.full((7, 7), np.inf, np.float32))
+    one.ranges[3, 3] = 0.5
+    d = dilate_occluders(one, 1).ranges
+    assert np.all(d[2:5, 2:5] == 0.5) and np.isinf(d).sum() == 49 - 9
+    assert dilate_occluders(one, 0) is one
+    with pytest.raises(ValueError, match="pixels"):
+        dilate_occluders(one, -1)
+
+
 @pytest.mark.parametrize("kw, name", [({"max_unseen_fraction": 1.5}, "max_unseen_fraction"),
                                       ({"max_unseen_fraction": float("nan")}, "max_unseen_fraction"),
-                                      ({"unseen": "yes"}, "unseen")])
+                                      ({"unseen": "yes"}, "unseen"),
+                                      ({"unseen_dilation_px": -1}, "unseen_dilation_px"),
+                                      ({"unseen_dilation_px": 1.5}, "unseen_dilation_px")])
 def test_bad_unseen_parameters_name_the_argument(kw, name):
     with pytest.raises(ValueError, match=name):
         AdmissibilityParams(**kw)
