@@ -63,7 +63,8 @@ def run(
     url: Optional[str] = typer.Option(None, help="service to evaluate; default: start one per evaluator on a "
                                       "free loopback port"),
     weights: Optional[Path] = typer.Option(None, help="checkpoint for the local server (one evaluator)"),
-    objects: str = typer.Option("pybullet", help="object set: 'pybullet' or a folder of .obj/.stl meshes"),
+    objects: str = typer.Option("pybullet", help="object set: pybullet | household | mixed | household-collision (household rendered as its "
+                         "collision pieces: a diagnostic cell) or a folder of .obj/.stl meshes"),
     split: str = typer.Option("test", help="test | val | train | all (all: a mesh folder held out as a whole)"),
     n_objects: int = typer.Option(20, min=1, help="isolated: test objects"),
     poses: int = typer.Option(5, min=1, help="isolated: random poses per object (one grasp each)"),

@@ -14,6 +14,8 @@ Named sets (``load_object_set(name)``):
   1.0-2.7x the size, median 1.5x). Split by ``<name>`` (``hash_split``: 70 % train, 15 % val,
   15 % test; 217 / 41 / 45 items), so both sizes of an item always share a split. Each URDF's own convex collision pieces are used as they
   are (no V-HACD); its mass is a placeholder like every set's (scenes set density x volume).
+* ``"household-collision"``: ``"household"`` with each object rendered as its collision pieces, so
+  the camera sees the surface the fingers hit (``HouseholdCollisionSet``; a diagnostic cell).
 * ``"mixed"``: ``"pybullet"`` + ``"household"``, each id keeping its own set's split and scale (the
   data-generation set; drawing ids uniformly, about 30 % of train instances are household items).
 
@@ -48,7 +50,7 @@ from scipy.spatial import ConvexHull, QhullError
 
 from sim.world import DATA_PATH
 
-__all__ = ["ObjectInfo", "ObjectSet", "PybulletSet", "HouseholdSet", "MixedSet", "MeshFolderSet", "load_object_set",
+__all__ = ["ObjectInfo", "ObjectSet", "PybulletSet", "HouseholdSet", "HouseholdCollisionSet", "MixedSet", "MeshFolderSet", "load_object_set",
            "paper_scale", "hash_split", "convex_decomposition", "run_vhacd", "is_convex_pieces", "NAMED_OBJECTS",
            "SPLITS", "GRIPPER_OPENING", "HOUSEHOLD_DIR", "SET_NAMES"]
 
@@ -262,6 +264,43 @@ class HouseholdSet(ObjectSet):
             raise ValueError(f"object_id: {object_id!r} is not in object set 'household'")
         # By item, not by id: the packed copy of a validation item must not be a training object.
         return hash_split(self.item(object_id))
+
+
+class HouseholdCollisionSet(HouseholdSet):
+    """The household set with each object's convex collision pieces as its visual mesh too, so the
+    camera renders the surface the fingers hit, as it does for the pybullet set (whose URDFs name one
+    mesh for both). The VGN meshes' ``_collision.obj`` lies up to several mm outside the textured
+    ``_visual.obj`` in places, where no camera can see it (clients/replay/RESULTS.md R). Same ids,
+    splits, scales and scenes as ``household``: only what is rendered differs. The derived URDFs
+    live under ``cache_dir()``."""
+
+    name = "household-collision"
+
+    def __init__(self, root: str | os.PathLike = HOUSEHOLD_DIR):
+        super().__init__(root)
+        out = cache_dir() / "household-collision"
+        for oid, urdf in list(self._urdfs.items()):
+            self._urdfs[oid] = str(_collision_rendered(Path(urdf), out / oid.split("/")[1]))
+
+
+def _collision_rendered(urdf: Path, out_dir: Path) -> Path:
+    """A copy of ``urdf`` whose visual and collision meshes are both its collision mesh (absolute
+    paths); written once, atomically, so parallel runs can share the cache."""
+    text = urdf.read_text()
+    m = re.search(r'<collision>.*?<mesh[^>]*filename="([^"]+)"', text, re.S)
+    if m is None:
+        raise ValueError(f"urdf: no collision mesh in {urdf}")
+    col = m.group(1) if os.path.isabs(m.group(1)) else str((urdf.parent / m.group(1)).resolve())
+    swap = lambda tag: (lambda t: re.sub(rf'(<{tag}>.*?<mesh[^>]*filename=")[^"]+(")',
+                                         lambda k: k.group(1) + col + k.group(2), t, count=1, flags=re.S))
+    derived = swap("collision")(swap("visual")(text))
+    dst = out_dir / urdf.name
+    if not dst.exists() or dst.read_text() != derived:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        tmp = dst.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(derived)
+        os.replace(tmp, dst)
+    return dst
 
 
 class MixedSet(ObjectSet):
@@ -599,7 +638,7 @@ class MeshFolderSet(ObjectSet):
 
 
 #: names ``load_object_set`` resolves before treating its argument as a folder.
-SET_NAMES = ("pybullet", "household", "mixed")
+SET_NAMES = ("pybullet", "household", "mixed", "household-collision")
 
 
 @functools.lru_cache(maxsize=8)
@@ -611,4 +650,6 @@ def load_object_set(name: str = "pybullet") -> ObjectSet:
         return HouseholdSet()
     if name == "mixed":
         return MixedSet()
+    if name == "household-collision":
+        return HouseholdCollisionSet()
     return MeshFolderSet(name)

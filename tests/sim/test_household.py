@@ -104,3 +104,35 @@ def test_household_folder_keeps_its_attribution():
     readme = (HOUSEHOLD_DIR / "README.md").read_text()
     assert "Edge-Grasp-Network" in readme and "MIT" in readme and "split by `<name>`" in readme
     assert "MIT License" in (HOUSEHOLD_DIR / "LICENSE.edge-grasp-network").read_text()
+
+
+def test_household_collision_set_renders_what_the_fingers_hit(tmp_path, monkeypatch):
+    """Same ids, splits and scales as ``household``; each body's visual shape is its collision mesh,
+    and a pose whose physics is unchanged renders a silhouette at least as large (the convex pieces
+    enclose the textured mesh)."""
+    from sim.objects import HouseholdCollisionSet
+
+    monkeypatch.setenv("EQUIGQ_CACHE", str(tmp_path))
+    hh, hc = load_object_set("household"), HouseholdCollisionSet()
+    assert hc.ids() == hh.ids() and hc.ids("test") == hh.ids("test")
+    oid = "household/pile/jar_poisson_006"
+    assert hc.info(oid).scale == hh.info(oid).scale and hc.info(oid).extents == hh.info(oid).extents
+    col = re.search(r'<collision>.*?filename="([^"]+)"', Path(hh.info(oid).urdf).read_text(), re.S).group(1)
+    derived = Path(hc.info(oid).urdf).read_text()
+    assert derived.count(str((HOUSEHOLD_DIR / "pile_train" / col).resolve())) == 2
+    assert HouseholdCollisionSet().info(oid).urdf == hc.info(oid).urdf  # written once, found again
+    pixels = []
+    for s in (hh, hc):
+        spec = SceneSpec(0, "household", (ObjectSpec(oid, s.info(oid).scale, (0.0, 0.0, 0.06), (0.0, 0.0, 0.0, 1.0)),))
+        scene = build_scene(spec, object_set=s)
+        try:
+            p, uid = scene.world.p, scene.bodies[0].uid
+            shape = p.getVisualShapeData(uid)[0][4].decode()
+            assert (Path(shape).name == col) == (s is hc)
+            view = p.computeViewMatrix([0.3, 0.0, 0.3], [0.0, 0.0, 0.05], [0.0, 0.0, 1.0])
+            proj = p.computeProjectionMatrixFOV(45, 1.0, 0.1, 2.0)
+            seg = np.asarray(p.getCameraImage(160, 160, view, proj)[4]).reshape(160, 160)
+            pixels.append(int((seg == uid).sum()))
+        finally:
+            scene.world.close()
+    assert pixels[0] > 500 and pixels[1] > pixels[0]
