@@ -2,8 +2,9 @@
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 
@@ -154,6 +155,45 @@ def stats_cmd(
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(1)
     typer.echo(json.dumps(s, indent=1) if as_json else format_stats(s))
+
+
+@app.command("meshes")
+def meshes_cmd(
+    objects: Annotated[str, typer.Option(help="object set (pybullet | household | mixed | a folder)")] = "household",
+    split: Annotated[Optional[str], typer.Option(help="train | val | test; default: all")] = None,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="also write the rows here")] = None,
+) -> None:
+    """How far each object's collision geometry lies from the mesh the camera renders, at its scene
+    scale (sim.objects.render_mismatch): the cell's fingers hit the one, its camera sees the other."""
+    import numpy as np
+
+    from sim.objects import SPLITS, load_object_set, render_mismatch
+
+    if split is not None and split not in SPLITS:
+        raise typer.BadParameter(f"expected one of {SPLITS}, got {split!r}", param_hint="--split")
+    try:
+        oset = load_object_set(objects)
+    except ValueError as e:
+        raise typer.BadParameter(str(e), param_hint="--objects") from e
+    rows, t0 = [], time.perf_counter()
+    ids = oset.usable_ids(split)
+    for k, oid in enumerate(ids, 1):
+        try:
+            rows.append({"object_id": oid, **{key: round(1e3 * v, 2) for key, v in render_mismatch(oset, oid).items()}})
+        except ValueError as e:  # no visual mesh (a primitive shape): nothing to compare
+            typer.echo(f"skipped {oid}: {e}", err=True)
+        if k % 25 == 0 or k == len(ids):
+            rate = k / max(time.perf_counter() - t0, 1e-9)
+            typer.echo(f"{k}/{len(ids)} objects, {rate:.1f}/s, ETA {(len(ids) - k) / rate:.0f} s", err=True)
+    if not rows:
+        typer.echo(f"no usable objects in {objects!r} split {split!r}")
+        raise typer.Exit(1)
+    for key in ("median", "p95", "max"):
+        v = np.array([r[key] for r in rows])
+        typer.echo(f"per-object {key} mm over {len(rows)} objects: median {np.median(v):.2f}, p90 "
+                   f"{np.percentile(v, 90):.2f}, max {v.max():.2f}; objects over 2 mm: {int((v > 2).sum())}")
+    if json_out is not None:
+        json_out.write_text(json.dumps(rows, indent=1) + "\n")
 
 
 @app.command("verify")

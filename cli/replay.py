@@ -351,7 +351,7 @@ def contacts(logs: list[Path] = typer.Argument(..., exists=True, help="replay lo
     for r in rows:
         typer.echo(f"{r['episode']} #{r['attempt']}: {'in collision at the grasp' if r['at_grasp'] else 'approach only'}, "
                    f"stopped {r['stopped_mm']} mm before it, hits {r['hits']}, nearest observed point {r['seen_mm']} mm, "
-                   f"contact distance {r['gap_mm']} mm")
+                   f"contact distance {r['gap_mm']} mm, to the rendered mesh {r['visual_mm']} mm")
     at = sum(r["at_grasp"] for r in rows)
     typer.echo(f"{len(rows)} collisions: {at} in collision at the grasp pose, {len(rows) - at} on the approach only")
     counts = margin_counts(sel, mm)

@@ -52,7 +52,7 @@ from sim.world import DATA_PATH
 
 __all__ = ["ObjectInfo", "ObjectSet", "PybulletSet", "HouseholdSet", "HouseholdCollisionSet", "MixedSet", "MeshFolderSet", "load_object_set",
            "paper_scale", "hash_split", "convex_decomposition", "run_vhacd", "is_convex_pieces", "NAMED_OBJECTS",
-           "SPLITS", "GRIPPER_OPENING", "HOUSEHOLD_DIR", "SET_NAMES"]
+           "SPLITS", "GRIPPER_OPENING", "HOUSEHOLD_DIR", "SET_NAMES", "render_mismatch"]
 
 log = logging.getLogger(__name__)
 
@@ -635,6 +635,36 @@ class MeshFolderSet(ObjectSet):
 
     def split_of(self, object_id: str) -> str:
         return hash_split(object_id.split("/", 1)[-1])
+
+
+def render_mismatch(object_set: ObjectSet, object_id: str, n_rays: int = 2000) -> dict[str, float]:
+    """How far (m) an object's collision surface lies from the mesh the camera renders, at its scene
+    scale: ``n_rays`` rays from a sphere around it towards its centre hit the collision geometry
+    (PyBullet's ray test, the surface a finger meets from outside), and each hit is measured to the
+    visual meshes (``Body.visual_distance``). {"median", "p95", "max"}; zeros when the URDF names one
+    mesh for both (the pybullet set's random_urdfs)."""
+    from sim.world import World
+
+    info = object_set.info(object_id)
+    world = World()
+    try:
+        body = world.load_urdf(info.urdf, scale=info.scale)
+        lo, hi = body.aabb()
+        c, r = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
+        k = np.arange(n_rays) + 0.5  # a Fibonacci sphere: even directions, no random draw
+        z = 1 - 2 * k / n_rays
+        phi = np.pi * (1 + 5 ** 0.5) * k
+        d = np.c_[np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z]
+        hits = world.p.rayTestBatch((c + r * d).tolist(), np.repeat(c[None], n_rays, 0).tolist())
+        pts = np.array([h[3] for h in hits if h[0] == body.uid])
+        if len(pts) == 0:
+            raise ValueError(f"object_id: {object_id!r}: no ray hit its collision geometry")
+        dist = body.visual_distance(pts)
+        if not np.all(np.isfinite(dist)):
+            raise ValueError(f"object_id: {object_id!r} has no visual mesh")
+    finally:
+        world.close()
+    return {"median": float(np.median(dist)), "p95": float(np.percentile(dist, 95)), "max": float(dist.max())}
 
 
 #: names ``load_object_set`` resolves before treating its argument as a folder.

@@ -11,6 +11,7 @@ service reads depth frames in.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass, replace
 
@@ -157,6 +158,24 @@ class Body:
             lo, hi = np.minimum(lo, l2), np.maximum(hi, h2)
         return lo, hi
 
+    def visual_distance(self, points) -> np.ndarray:
+        """(N,) m from each world point (N, 3) to the nearest surface of the base link's visual
+        meshes, i.e. what the camera renders; collisions use the collision geometry, which a URDF
+        may give separately (the household meshes do). inf where the body has no visual mesh."""
+        p = self.world.p
+        pts = np.asarray(points, np.float64).reshape(-1, 3)
+        # the base pose is its inertial frame; visual frames are given in the link frame
+        info = p.getDynamicsInfo(self.uid, -1)
+        base = self.pose @ pq_to_pose(info[3], info[4]).inverse()
+        out = np.full(len(pts), np.inf)
+        for v in p.getVisualShapeData(self.uid):
+            if v[1] != -1 or v[2] != p.GEOM_MESH or not v[4]:
+                continue
+            T = base @ pq_to_pose(v[5], v[6])
+            q = (pts - T.t) @ T.R  # into the mesh's frame
+            out = np.minimum(out, _mesh_distances(v[4].decode(), tuple(float(x) for x in v[3]), q))
+        return out
+
     def dynamics(self) -> dict:
         info = self.world.p.getDynamicsInfo(self.uid, -1)
         return {"mass": info[0], "lateral_friction": info[1], "spinning_friction": info[7]}
@@ -164,6 +183,26 @@ class Body:
     def set_dynamics(self, **kw) -> None:
         """Keyword names as ``pybullet.changeDynamics`` (mass, lateralFriction, spinningFriction, ...)."""
         self.world.p.changeDynamics(self.uid, -1, **kw)
+
+
+@functools.lru_cache(maxsize=32)
+def _raycasting_scene(path: str, scale: tuple[float, float, float]):
+    import open3d as o3d
+
+    m = o3d.io.read_triangle_mesh(path)
+    t = o3d.t.geometry.TriangleMesh()
+    t.vertex.positions = o3d.core.Tensor((np.asarray(m.vertices) * np.asarray(scale)).astype(np.float32))
+    t.triangle.indices = o3d.core.Tensor(np.asarray(m.triangles).astype(np.int32))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(t)
+    return scene
+
+
+def _mesh_distances(path: str, scale: tuple[float, float, float], q: np.ndarray) -> np.ndarray:
+    import open3d as o3d
+
+    d = _raycasting_scene(path, scale).compute_distance(o3d.core.Tensor(q.astype(np.float32)))
+    return d.numpy().astype(np.float64)
 
 
 #: The work area every cloud is clipped to, (x_lo, y_lo, z_lo, x_hi, y_hi, z_hi) m in the world

@@ -41,6 +41,8 @@ def test_a_finger_on_the_object_is_a_contact_at_the_grasp_pose(finger_on_top_log
     assert row["seen_mm"] < 6.0  # the camera saw the top the finger came down on
     # the approach stops on the first contact point Bullet reports: within its contact threshold
     assert row["gap_mm"] is not None and -2.0 < row["gap_mm"] <= 1.0, row["gap_mm"]
+    # a random_urdfs object renders its collision mesh: the point hit lies on what the camera saw
+    assert row["visual_mm"] is not None and 0.0 <= row["visual_mm"] < 0.5, row["visual_mm"]
     counts = margin_counts([finger_on_top_log], [0.0, 0.004])
     assert counts["collision"].shape == (1, 2) and counts["collision"][0, 0] > 2  # inside the finger already
     assert counts["collision"][0, 1] >= counts["collision"][0, 0]

@@ -133,6 +133,30 @@ def test_household_collision_set_renders_what_the_fingers_hit(tmp_path, monkeypa
             proj = p.computeProjectionMatrixFOV(45, 1.0, 0.1, 2.0)
             seg = np.asarray(p.getCameraImage(160, 160, view, proj)[4]).reshape(160, 160)
             pixels.append(int((seg == uid).sum()))
+            # the collision mesh's vertices, in the world, measured to what the camera renders
+            import open3d as o3d
+
+            m = o3d.io.read_triangle_mesh(str(HOUSEHOLD_DIR / "pile_train" / col))
+            v = np.asarray(m.vertices)[np.asarray(m.triangles)].mean(1)  # face centres: where a hull bulges
+            body = scene.bodies[0]
+            T = body.pose
+            far = body.visual_distance(v * s.info(oid).scale @ T.R.T + T.t).max()
+            assert (far < 1e-4) if s is hc else (far > 0.003), far  # measured: 4.6 mm
         finally:
             scene.world.close()
     assert pixels[0] > 500 and pixels[1] > pixels[0]
+
+
+def test_render_mismatch_is_bullets_floor_where_one_mesh_serves_both(tmp_path, monkeypatch):
+    """Ray hits on the collision geometry lie within Bullet's ~2 mm ray-test floor of the rendered
+    mesh when the URDF names one mesh for both (a random_urdfs object, a household-collision
+    object); the jar's own collision pieces reach further out (measured: 7.3 mm at the most)."""
+    from sim.objects import HouseholdCollisionSet, render_mismatch
+
+    monkeypatch.setenv("EQUIGQ_CACHE", str(tmp_path))
+    oid = "household/pile/jar_poisson_006"
+    same = [render_mismatch(load_object_set("pybullet"), "random_urdfs/900"), render_mismatch(HouseholdCollisionSet(), oid)]
+    for m in same:
+        assert m["median"] <= m["p95"] <= m["max"] <= 0.0021, m
+    own = render_mismatch(load_object_set("household"), oid)
+    assert own["max"] > 0.004 and own["p95"] > max(m["p95"] for m in same), own
