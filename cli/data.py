@@ -289,6 +289,36 @@ def shortcut_agreement_cmd(
     typer.echo(json.dumps({k: res[k] for k in ("n_grasps", "rows", "by_sampler")}, indent=1))
 
 
+@app.command("approach-agreement")
+def approach_agreement_cmd(
+    objects: Annotated[str, typer.Option(help="object set of the scenes")] = "household",
+    split: Annotated[str, typer.Option(help="object split of the scenes")] = "val",
+    scenes: Annotated[int, typer.Option(help="fresh scenes to sample from")] = 10,
+    mix: Annotated[str, typer.Option(help="sampler mix the candidates are drawn with")] = "v2",
+    seed: Annotated[int, typer.Option(help="scene seed base")] = 45678,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="also write the result here")] = None,
+) -> None:
+    """The dataset's collision label (open hand placed at the grasp) against the cell's (the straight
+    approach from the pre-grasp pose): the share of label-free candidates the cell stops
+    (sim/agreement.py ``measure_approach_agreement``)."""
+    from tqdm import tqdm
+
+    from sim.agreement import measure_approach_agreement
+
+    if scenes < 1:
+        raise typer.BadParameter(f"expected >= 1, got {scenes}", param_hint="--scenes")
+    with tqdm(total=scenes, unit="scene", desc="label vs cell collision") as bar:
+        try:
+            res = measure_approach_agreement(split, scenes, seed, objects, mix,
+                                             progress=lambda i, n: bar.update(i - bar.n))
+        except ValueError as e:
+            raise typer.BadParameter(str(e)) from e
+    text = json.dumps(res, indent=1)
+    if json_out is not None:
+        json_out.write_text(text + "\n")
+    typer.echo(text)
+
+
 def _attach(folder: Path, res: dict) -> None:
     """Record an agreement result in a dataset manifest (do not run while that folder is generating)."""
     import os

@@ -20,7 +20,7 @@ from sim.trial import PROTOCOLS
 
 __all__ = ["trial_outcomes", "free_candidates", "measure_agreement", "summarise", "far_bodies", "compare_freeze",
            "ALL_DYNAMIC", "PHYSICS_SHORTCUTS", "apply_stops", "compare_shortcuts", "measure_shortcuts",
-           "measure_freeze_agreement"]
+           "measure_freeze_agreement", "measure_approach_agreement"]
 
 
 def trial_outcomes(scene, gripper, pose, target: int, rng: np.random.Generator, state: int, n: int = 25,
@@ -313,3 +313,36 @@ if __name__ == "__main__":  # python -m sim.agreement OUT.json [n_scenes] [max_g
     with open(sys.argv[1], "w") as f:
         json.dump(res, f, indent=1)
     print(json.dumps(res, indent=1))
+
+
+def measure_approach_agreement(split: str = "val", n_scenes: int = 10, seed: int = 45678, object_set: str = "household",
+                               mix: str = "v2", grasps_per_object: int = 20, n_objects: tuple[int, int] = (1, 12),
+                               progress: Callable[[int, int], None] | None = None) -> dict:
+    """The dataset's collision label against the cell's. A label calls a grasp collision-free when
+    the open hand placed at it intersects nothing (``label_grasp``); the replay cell counts a
+    collision when the hand, from the pre-grasp pose, meets anything on its straight approach
+    (``execute_grasp``: a contact point within Bullet's threshold stops it). For every candidate the
+    label calls free, of ``n_scenes`` fresh scenes, run the cell's approach and count the ones it
+    stops; per sampler kind too."""
+    from sim.grasps import Sampler
+    from sim.trial import PREGRASP_BACKOFF
+    from model.pose import Pose
+
+    back = Pose(np.eye(3), np.array([0.0, 0.0, -PREGRASP_BACKOFF]))
+    free, hit, kinds, t0 = 0, 0, {}, time.time()
+    for si, scene, gripper, c, rng, state in free_candidates(split, n_scenes, seed, grasps_per_object, n_objects,
+                                                             object_set, mix):
+        scene.world.restore_state(state)
+        gripper.reset(c.pose @ back)
+        stopped = gripper.in_collision() or not gripper.move_linear(c.pose, speed=0.2, abort_on_contact=True)
+        free += 1
+        hit += bool(stopped)
+        k = kinds.setdefault(Sampler(c.sampler).name.lower(), [0, 0])
+        k[0] += 1
+        k[1] += bool(stopped)
+        if progress is not None:
+            progress(si + 1, n_scenes)
+    return {"object_set": object_set, "split": split, "scenes": n_scenes, "seed": seed, "mix": mix,
+            "label_free": free, "cell_collision": hit, "share": round(hit / max(free, 1), 4),
+            "by_sampler": {k: {"label_free": v[0], "cell_collision": v[1], "share": round(v[1] / max(v[0], 1), 4)}
+                           for k, v in sorted(kinds.items())}, "seconds": round(time.time() - t0, 1)}

@@ -143,3 +143,17 @@ def test_compare_shortcuts_on_known_sequences():
     # 0: 5 of 5 -> stop at 5; 1: 9 of 10 -> stop at 10; 2: 2/5, 4/10, 7/15 -> all 25; 3: 0 of 5 -> 5
     assert fast["mean_trials"] == (5 + 10 + 25 + 5) / 4
     assert [k["sampler"] for k in res["by_sampler"]] == ["antipodal_free", "near_shallow", "cem_gaussian"]
+
+
+def test_the_cells_approach_stops_some_grasps_the_label_calls_free():
+    """One seeded household val scene: every candidate counted once, under its sampler kind; the
+    cell's approach stops some the label calls collision-free (measured: 3 of 34), never more than
+    it was given, and the same seed counts the same again."""
+    from sim.agreement import measure_approach_agreement
+
+    a = measure_approach_agreement("val", 1, 45678, "household", "v2")
+    assert a["label_free"] == sum(v["label_free"] for v in a["by_sampler"].values()) > 10
+    assert a["cell_collision"] == sum(v["cell_collision"] for v in a["by_sampler"].values())
+    assert 0 < a["cell_collision"] < a["label_free"]
+    b = measure_approach_agreement("val", 1, 45678, "household", "v2")
+    assert (b["label_free"], b["cell_collision"]) == (a["label_free"], a["cell_collision"])
