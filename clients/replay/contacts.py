@@ -29,7 +29,9 @@ def hand_contacts(logs: Iterable[dict[str, Any]], object_set=None) -> list[dict[
     from the contact to the nearest observed point (small: the camera saw what was hit);
     ``gap_mm``: the smallest of the contacts' signed distances (PyBullet's ``contactDistance``:
     negative = penetration; positive = the approach stopped on a contact point Bullet made within
-    its contact threshold, before the surfaces met)."""
+    its contact threshold, before the surfaces met); ``visual_mm``: from the contact point on the
+    object to the object's rendered (visual) mesh, None for table contacts (large: the fingers hit
+    collision geometry the camera does not render)."""
     from scipy.spatial import cKDTree
 
     from clients.replay.episode import attempt_cells
@@ -61,10 +63,14 @@ def hand_contacts(logs: Iterable[dict[str, Any]], object_set=None) -> list[dict[
                 hits[f"{link}/{'object' if c[2] in objects else 'table'}"] += 1
             seen = cKDTree(points).query(np.asarray([c[6] for c in contacts]))[0] if contacts else []
             gap = min((float(c[8]) for c in contacts), default=None)
+            # where on the object it hit, measured to the mesh the camera renders
+            body = {b.uid: b for b in cell.scene.bodies}
+            vis = [float(body[c[2]].visual_distance(c[6])[0]) for c in contacts if c[2] in body]
             rows.append({"episode": log["episode"], "attempt": k, "at_grasp": bool(at_grasp),
                          "stopped_mm": None if stopped is None else round(1e3 * stopped, 1), "hits": dict(hits),
                          "seen_mm": round(1e3 * float(np.min(seen)), 1) if len(seen) else None,
-                         "gap_mm": None if gap is None else round(1e3 * gap, 2)})
+                         "gap_mm": None if gap is None else round(1e3 * gap, 2),
+                         "visual_mm": round(1e3 * min(vis), 1) if vis else None})
     return rows
 
 
