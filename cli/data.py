@@ -319,6 +319,29 @@ def approach_agreement_cmd(
     typer.echo(text)
 
 
+@app.command("relabel")
+def relabel_cmd(
+    src: Annotated[Path, typer.Argument(help="dataset folder to read (kept as it is)")],
+    dst: Annotated[Path, typer.Argument(help="folder to write the relabelled copy to; rerun to resume")],
+    workers: Annotated[int, typer.Option(min=1, help="processes, one shard each")] = 1,
+) -> None:
+    """A copy of a dataset whose collision label is the cell's: every grasp the label calls free but
+    the cell's straight approach from the pre-grasp pose does not reach becomes a collision
+    (sim/relabel.py)."""
+    from sim.relabel import relabel_approach
+
+    def progress(done: int, n: int, seconds: float) -> None:
+        if done % 10 == 0 or done == n:
+            rate = done / max(seconds, 1e-9)
+            typer.echo(f"{done}/{n} shards, {rate * 60:.1f}/min, ETA {(n - done) / rate / 60:.1f} min", err=True)
+
+    try:
+        res = relabel_approach(src, dst, workers=workers, progress=progress)
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from e
+    typer.echo(json.dumps(res))
+
+
 def _attach(folder: Path, res: dict) -> None:
     """Record an agreement result in a dataset manifest (do not run while that folder is generating)."""
     import os
