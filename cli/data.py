@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -166,6 +165,7 @@ def meshes_cmd(
     """How far each object's collision geometry lies from the mesh the camera renders, at its scene
     scale (sim.objects.render_mismatch): the cell's fingers hit the one, its camera sees the other."""
     import numpy as np
+    from tqdm import tqdm
 
     from sim.objects import SPLITS, load_object_set, render_mismatch
 
@@ -175,16 +175,12 @@ def meshes_cmd(
         oset = load_object_set(objects)
     except ValueError as e:
         raise typer.BadParameter(str(e), param_hint="--objects") from e
-    rows, t0 = [], time.perf_counter()
-    ids = oset.usable_ids(split)
-    for k, oid in enumerate(ids, 1):
+    rows = []
+    for oid in tqdm(oset.usable_ids(split), unit="object", desc="collision vs rendered mesh"):
         try:
             rows.append({"object_id": oid, **{key: round(1e3 * v, 2) for key, v in render_mismatch(oset, oid).items()}})
         except ValueError as e:  # no visual mesh (a primitive shape): nothing to compare
-            typer.echo(f"skipped {oid}: {e}", err=True)
-        if k % 25 == 0 or k == len(ids):
-            rate = k / max(time.perf_counter() - t0, 1e-9)
-            typer.echo(f"{k}/{len(ids)} objects, {rate:.1f}/s, ETA {(len(ids) - k) / rate:.0f} s", err=True)
+            tqdm.write(f"skipped {oid}: {e}")
     if not rows:
         typer.echo(f"no usable objects in {objects!r} split {split!r}")
         raise typer.Exit(1)
@@ -328,17 +324,19 @@ def relabel_cmd(
     """A copy of a dataset whose collision label is the cell's: every grasp the label calls free but
     the cell's straight approach from the pre-grasp pose does not reach becomes a collision
     (sim/relabel.py)."""
+    from tqdm import tqdm
+
     from sim.relabel import relabel_approach
 
-    def progress(done: int, n: int, seconds: float) -> None:
-        if done % 10 == 0 or done == n:
-            rate = done / max(seconds, 1e-9)
-            typer.echo(f"{done}/{n} shards, {rate * 60:.1f}/min, ETA {(n - done) / rate / 60:.1f} min", err=True)
+    with tqdm(unit="shard", desc="relabel") as bar:
+        def progress(done: int, n: int) -> None:
+            bar.total = n
+            bar.update(done - bar.n)
 
-    try:
-        res = relabel_approach(src, dst, workers=workers, progress=progress)
-    except ValueError as e:
-        raise typer.BadParameter(str(e)) from e
+        try:
+            res = relabel_approach(src, dst, workers=workers, progress=progress)
+        except ValueError as e:
+            raise typer.BadParameter(str(e)) from e
     typer.echo(json.dumps(res))
 
 

@@ -174,9 +174,11 @@ class ObservedScene:
             return None
         if "range" not in self._clouds:
             self._clouds["range"] = range_image(self.points, self.viewpoint, self.voxel or SCENE_VOXEL)
-        if dilation and ("range", dilation) not in self._clouds:
+        if not dilation:
+            return self._clouds["range"]
+        if ("range", dilation) not in self._clouds:
             self._clouds["range", dilation] = dilate_occluders(self._clouds["range"], dilation)
-        return self._clouds["range", dilation] if dilation else self._clouds["range"]
+        return self._clouds["range", dilation]
 
     def release(self) -> None:
         """Drop the clouds and KD-trees :meth:`cloud` built (a few ms to rebuild)."""

@@ -304,16 +304,6 @@ def measure_shortcuts(split: str = "test", n_scenes: int = 12, seed: int = 34567
             "outcomes": arrays, "samplers": np.asarray(samplers, dtype=np.int8)}
 
 
-if __name__ == "__main__":  # python -m sim.agreement OUT.json [n_scenes] [max_grasps]
-    import sys
-
-    res = measure_agreement(n_scenes=int(sys.argv[2]) if len(sys.argv) > 2 else 4,
-                            max_grasps=int(sys.argv[3]) if len(sys.argv) > 3 else 200)
-    np.save(sys.argv[1].replace(".json", ".npy"), res.pop("outcomes"))
-    with open(sys.argv[1], "w") as f:
-        json.dump(res, f, indent=1)
-    print(json.dumps(res, indent=1))
-
 
 def measure_approach_agreement(split: str = "val", n_scenes: int = 10, seed: int = 45678, object_set: str = "household",
                                mix: str = "v2", grasps_per_object: int = 20, n_objects: tuple[int, int] = (1, 12),
@@ -325,16 +315,13 @@ def measure_approach_agreement(split: str = "val", n_scenes: int = 10, seed: int
     label calls free, of ``n_scenes`` fresh scenes, run the cell's approach and count the ones it
     stops; per sampler kind too."""
     from sim.grasps import Sampler
-    from sim.trial import PREGRASP_BACKOFF
-    from model.pose import Pose
+    from sim.trial import approach_blocked
 
-    back = Pose(np.eye(3), np.array([0.0, 0.0, -PREGRASP_BACKOFF]))
     free, hit, kinds, t0 = 0, 0, {}, time.time()
     for si, scene, gripper, c, rng, state in free_candidates(split, n_scenes, seed, grasps_per_object, n_objects,
                                                              object_set, mix):
         scene.world.restore_state(state)
-        gripper.reset(c.pose @ back)
-        stopped = gripper.in_collision() or not gripper.move_linear(c.pose, speed=0.2, abort_on_contact=True)
+        stopped = approach_blocked(gripper, c.pose)
         free += 1
         hit += bool(stopped)
         k = kinds.setdefault(Sampler(c.sampler).name.lower(), [0, 0])
@@ -346,3 +333,15 @@ def measure_approach_agreement(split: str = "val", n_scenes: int = 10, seed: int
             "label_free": free, "cell_collision": hit, "share": round(hit / max(free, 1), 4),
             "by_sampler": {k: {"label_free": v[0], "cell_collision": v[1], "share": round(v[1] / max(v[0], 1), 4)}
                            for k, v in sorted(kinds.items())}, "seconds": round(time.time() - t0, 1)}
+
+
+if __name__ == "__main__":  # python -m sim.agreement OUT.json [n_scenes] [max_grasps]
+    import sys
+
+    res = measure_agreement(n_scenes=int(sys.argv[2]) if len(sys.argv) > 2 else 4,
+                            max_grasps=int(sys.argv[3]) if len(sys.argv) > 3 else 200)
+    np.save(sys.argv[1].replace(".json", ".npy"), res.pop("outcomes"))
+    with open(sys.argv[1], "w") as f:
+        json.dump(res, f, indent=1)
+    print(json.dumps(res, indent=1))
+

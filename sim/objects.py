@@ -291,9 +291,10 @@ def _collision_rendered(urdf: Path, out_dir: Path) -> Path:
     if m is None:
         raise ValueError(f"urdf: no collision mesh in {urdf}")
     col = m.group(1) if os.path.isabs(m.group(1)) else str((urdf.parent / m.group(1)).resolve())
-    swap = lambda tag: (lambda t: re.sub(rf'(<{tag}>.*?<mesh[^>]*filename=")[^"]+(")',
-                                         lambda k: k.group(1) + col + k.group(2), t, count=1, flags=re.S))
-    derived = swap("collision")(swap("visual")(text))
+    derived = text
+    for tag in ("visual", "collision"):
+        derived = re.sub(rf'(<{tag}>.*?<mesh[^>]*filename=")[^"]+(")', lambda k: k.group(1) + col + k.group(2),
+                         derived, count=1, flags=re.S)
     dst = out_dir / urdf.name
     if not dst.exists() or dst.read_text() != derived:
         out_dir.mkdir(parents=True, exist_ok=True)

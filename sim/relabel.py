@@ -22,17 +22,14 @@ __all__ = ["approach_stopped", "relabel_shard", "relabel_approach"]
 
 
 def approach_stopped(scene, gripper, poses, state: int) -> np.ndarray:
-    """(M,) bool per ``Pose``: the cell's approach (pre-grasp, straight line, stop on contact) does
-    not reach it. The world is restored to ``state`` before each."""
-    from model.pose import Pose
-    from sim.trial import PREGRASP_BACKOFF
+    """(M,) bool per ``Pose``: the cell's approach (``sim.trial.approach_blocked``) does not reach it.
+    The world is restored to ``state`` before each."""
+    from sim.trial import approach_blocked
 
-    back = Pose(np.eye(3), np.array([0.0, 0.0, -PREGRASP_BACKOFF]))
     out = np.zeros(len(poses), dtype=bool)
     for i, T in enumerate(poses):
         scene.world.restore_state(state)
-        gripper.reset(T @ back)
-        out[i] = gripper.in_collision() or not gripper.move_linear(T, speed=0.2, abort_on_contact=True)
+        out[i] = approach_blocked(gripper, T)
     return out
 
 
@@ -67,7 +64,6 @@ def relabel_shard(src: Path, dst_dir: Path, entry: dict) -> tuple[dict, dict]:
     cols["collision"][stopped] = 1
     cols["successes"][stopped] = 0
     cols["trials"][stopped] = 0
-    meta["seconds"] = float(meta.get("seconds", 0.0))
     meta["relabel"] = {"rule": "approach", "stopped": int(stopped.sum()), "free_before": int(len(free)),
                        "seconds": round(time.time() - t0, 2), "cpu_seconds": round(time.process_time() - c0, 2)}
     extra = {k: d[k] for k in ("net_q", "net_c") if k in d} or None
@@ -86,7 +82,7 @@ def _job(args):
 
 
 def relabel_approach(src: str | os.PathLike, dst: str | os.PathLike, workers: int = 1,
-                     progress: Callable[[int, int, float], None] | None = None) -> dict:
+                     progress: Callable[[int, int], None] | None = None) -> dict:
     """``dst`` = ``src`` with approach collisions labelled (module docstring). Rerun to resume: shards
     already in ``dst``'s manifest are kept. Returns the counts over every shard done so far."""
     from concurrent.futures import ProcessPoolExecutor
@@ -109,7 +105,7 @@ def relabel_approach(src: str | os.PathLike, dst: str | os.PathLike, workers: in
     elif out.get("relabel", {}).get("from") != str(src):
         raise ValueError(f"dst: {dst} holds a relabel of {out.get('relabel', {}).get('from')!r}, not of {str(src)!r}")
     todo = [(src / e["file"], dst, e) for k, e in man["shards"].items() if k not in out["shards"]]
-    t0, done = time.time(), 0
+    done = 0
     with ProcessPoolExecutor(max_workers=workers) as pool:
         for name, entry, counts in pool.map(_job, todo):
             out["shards"][Path(name).stem] = entry
@@ -117,10 +113,9 @@ def relabel_approach(src: str | os.PathLike, dst: str | os.PathLike, workers: in
             _write_manifest(dst, out)  # after every shard: a kill loses at most the shards in flight
             done += 1
             if progress is not None:
-                progress(done, len(todo), time.time() - t0)
-    for f in ("README.md",):
-        if (src / f).exists() and not (dst / f).exists():
-            shutil.copy(src / f, dst / f)
+                progress(done, len(todo))
+    if (src / "README.md").exists() and not (dst / "README.md").exists():
+        shutil.copy(src / "README.md", dst / "README.md")
     c = out["relabel"]["counts"].values()
     free, stopped = sum(v["free"] for v in c), sum(v["stopped"] for v in c)
     return {"shards": len(out["shards"]), "of": len(man["shards"]), "free_before": free, "stopped": stopped,

@@ -30,6 +30,7 @@ from sim.gripper import Gripper
 from sim.scene import Scene
 
 __all__ = ["Outcome", "TrialResult", "Perturbation", "Label", "LabelProtocol", "PROTOCOLS", "run_trial", "execute_grasp",
+           "approach_blocked",
            "label_grasp", "frozen_bodies", "PREGRASP_BACKOFF", "LIFT", "LIFT_SUCCESS", "PERTURBATION"]
 
 PREGRASP_BACKOFF = PRE_GRASP_DISTANCE  # m behind the grasp along -z: clears the finger depth
@@ -152,15 +153,18 @@ def run_trial(scene: Scene, gripper: Gripper, T_world_grasp: Pose, target: int |
     return _close_and_lift(scene, gripper, target, lift_speed)
 
 
+def approach_blocked(gripper: Gripper, T_world_grasp: Pose) -> bool:
+    """The cell's approach: the open hand at the pre-grasp pose (``PREGRASP_BACKOFF`` behind, along
+    -z), then a straight line to the grasp. True when the pre-grasp pose is in collision or any
+    contact stops the line (the hand is left where it stopped)."""
+    gripper.reset(T_world_grasp @ Pose(np.eye(3), np.array([0.0, 0.0, -PREGRASP_BACKOFF])))
+    return gripper.in_collision() or not gripper.move_linear(T_world_grasp, speed=0.2, abort_on_contact=True)
+
+
 def execute_grasp(scene: Scene, gripper: Gripper, T_world_grasp: Pose, target: int | None = None) -> TrialResult:
     """Pre-grasp, straight approach, close, lift (what a robot does). ``lifted`` lists the objects
     that came up, so a clutter-removal loop can remove them."""
-    T_grasp_pregrasp = Pose(np.eye(3), np.array([0.0, 0.0, -PREGRASP_BACKOFF]))
-    T_world_pregrasp = T_world_grasp @ T_grasp_pregrasp
-    gripper.reset(T_world_pregrasp)
-    if gripper.in_collision():
-        return TrialResult(Outcome.COLLISION, float(gripper.width), (), 0.0)
-    if not gripper.move_linear(T_world_grasp, speed=0.2, abort_on_contact=True):
+    if approach_blocked(gripper, T_world_grasp):
         return TrialResult(Outcome.COLLISION, float(gripper.width), (), 0.0)
     return _close_and_lift(scene, gripper, target)
 

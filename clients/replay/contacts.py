@@ -56,7 +56,7 @@ def hand_contacts(logs: Iterable[dict[str, Any]], object_set=None) -> list[dict[
                 g.move_linear(T, speed=0.2, abort_on_contact=True)
                 contacts = p.getContactPoints(bodyA=g.body.uid)
                 stopped = float(np.dot(T.t - g.T_world_tcp.t, T.R[:, 2]))
-            objects = {b.uid for b in cell.scene.bodies}
+            objects = {b.uid: b for b in cell.scene.bodies}
             hits = Counter()
             for c in contacts:
                 link = p.getJointInfo(g.body.uid, c[3])[12].decode() if c[3] >= 0 else "palm"
@@ -64,8 +64,7 @@ def hand_contacts(logs: Iterable[dict[str, Any]], object_set=None) -> list[dict[
             seen = cKDTree(points).query(np.asarray([c[6] for c in contacts]))[0] if contacts else []
             gap = min((float(c[8]) for c in contacts), default=None)
             # where on the object it hit, measured to the mesh the camera renders
-            body = {b.uid: b for b in cell.scene.bodies}
-            vis = [float(body[c[2]].visual_distance(c[6])[0]) for c in contacts if c[2] in body]
+            vis = [float(objects[c[2]].visual_distance(c[6])[0]) for c in contacts if c[2] in objects]
             rows.append({"episode": log["episode"], "attempt": k, "at_grasp": bool(at_grasp),
                          "stopped_mm": None if stopped is None else round(1e3 * stopped, 1), "hits": dict(hits),
                          "seen_mm": round(1e3 * float(np.min(seen)), 1) if len(seen) else None,
