@@ -93,6 +93,9 @@ def run(
                               "the server fit it or fall back"),
     viewpoint: bool = typer.Option(True, help="send the camera's position with each cloud (admissibility `unseen`: "
                                    "fingers only in space the camera saw); --no-viewpoint: the server cannot tell"),
+    approach_stop: str = typer.Option("contact", help="what stops the hand's approach (a collision): contact (the "
+                                      "protocol: any contact point Bullet reports) | force (a contact that pushes); "
+                                      "sim.trial.APPROACH_STOPS, clients/replay/RESULTS.md T"),
     random_init: bool = typer.Option(False, help="serve a seeded random-init model (the planner-only baseline)"),
     seed: int = typer.Option(0, help="suite seed: which objects, poses and scenes"),
     out: Path = typer.Option(Path("runs/replay"), help="logs go to OUT/<evaluator>/<planner>/; report to OUT"),
@@ -122,6 +125,8 @@ def run(
 
     if admissibility not in ADMISSIBILITY:
         raise typer.BadParameter(f"expected one of {sorted(ADMISSIBILITY)}", param_hint="--admissibility")
+    if approach_stop not in ("contact", "force"):
+        raise typer.BadParameter("expected contact or force", param_hint="--approach-stop")
     if sampler not in (None, "image_antipodal", "normal_pairs"):
         raise typer.BadParameter("expected image_antipodal or normal_pairs", param_hint="--sampler")
     if plane not in ("table", "none"):
@@ -179,7 +184,8 @@ def run(
 
                 for rec in run_suite(client, episodes, lambda kind: EpisodeConfig(kind, pcfg, store_clouds=clouds,
                                                                          plane=TABLE_PLANE if plane == "table" else None,
-                                                                         viewpoint=viewpoint),
+                                                                         viewpoint=viewpoint,
+                                                                         approach_stop=approach_stop),
                                    folder, on_episode=show, extra={"evaluator": label}):
                     n += 1
                     page = folder / f"{rec['episode']}.html"  # next to run_suite's <episode>.msgpack
@@ -275,6 +281,37 @@ def check(logs: list[Path] = typer.Argument(..., exists=True, help="log files or
         typer.echo(f"{lg['episode']}: {'same' if ok else 'DIFFERS'} "
                    f"({', '.join(r['replayed'] for r in rows) or 'no attempts'})")
     raise typer.Exit(1 if bad else 0)
+
+
+@app.command("rejudge")
+def rejudge(src: Path = typer.Argument(..., exists=True, file_okay=False, help="folder of isolated logs"),
+            out: Path = typer.Option(..., help="where the rejudged logs go (same relative paths)"),
+            approach_stop: str = typer.Option("force", help="contact | force (sim.trial.APPROACH_STOPS)")) -> None:
+    """Execute each isolated log's grasp again with another approach-stop rule, without a server
+    (the plan does not depend on the rule), and write the logs as that run would have; then
+    `equigq replay report OUT` or `replay paired`. Cluttered logs are refused (run them again)."""
+    from tqdm import tqdm
+
+    from clients.replay import load_log, save_log
+    from clients.replay.episode import rejudge_episode
+
+    if approach_stop not in ("contact", "force"):
+        raise typer.BadParameter("expected contact or force", param_hint="--approach-stop")
+    files = sorted(src.rglob("*.msgpack"))
+    changed = 0
+    for f in tqdm(files, desc="rejudge", unit="episode"):
+        dst = out / f.relative_to(src)
+        if dst.exists():  # resumable
+            continue
+        log = load_log(f)
+        if log["kind"] != "isolated":
+            raise typer.BadParameter(f"{f}: a {log['kind']} episode; rejudge takes isolated logs only "
+                                     "(run cluttered suites again with --approach-stop)", param_hint="SRC")
+        new = rejudge_episode(log, approach_stop)
+        changed += [a["outcome"] for a in new["attempts"]] != [a["outcome"] for a in log["attempts"]]
+        save_log(new, dst)
+    typer.echo(f"{len(files)} logs, {changed} outcomes changed this call; written under {out}")
+    _report(out)
 
 
 @app.command("resend")

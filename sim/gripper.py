@@ -79,6 +79,12 @@ def _urdf_path() -> str:
     return path
 
 
+def _touches(contacts, min_force: float | None) -> bool:
+    if min_force is None:
+        return len(contacts) > 0
+    return sum(c[9] for c in contacts) > min_force  # c[9]: normalForce
+
+
 class Gripper:
     """``Gripper(world)`` loads the hand far above the workspace; ``reset(T_world_grasp)`` places it.
 
@@ -130,9 +136,15 @@ class Gripper:
         return len(self.world.p.getContactPoints(self.body.uid, body.uid)) > 0
 
     # -- motions (step the physics) ---------------------------------------------------------------
-    def move_linear(self, T_target: Pose, speed: float = 0.5, abort_on_contact: bool = False) -> bool:
+    def move_linear(self, T_target: Pose, speed: float = 0.5, abort_on_contact: bool = False,
+                    min_force: float | None = None) -> bool:
         """Move the TCP in a straight line at ``speed`` m/s. Returns False when ``abort_on_contact``
-        and the hand touched anything on the way (the motion stops there)."""
+        and the hand touched anything on the way (the motion stops there). What counts as a touch:
+        ``min_force`` None, any contact point Bullet reports, which includes speculative points
+        between surfaces still up to a few mm apart that carry no force; a number, contacts whose
+        normal forces sum to more than ``min_force`` N (the hand pushes on something)."""
+        if min_force is not None and min_force < 0:
+            raise ValueError(f"min_force: expected >= 0 N or None, got {min_force}")
         start = self.T_world_tcp
         dist = float(np.linalg.norm(T_target.t - start.t))
         n = max(1, int(np.ceil(dist / (speed * self.world.time_step))))
@@ -146,7 +158,7 @@ class Gripper:
         for pos in path:
             change(cid, pos, quat, maxForce=force)
             step()
-            if abort_on_contact and len(contacts(bodyA=uid)) > 0:
+            if abort_on_contact and _touches(contacts(bodyA=uid), min_force):
                 self.T_world_tcp = Pose(T_target.R, np.asarray(pos))
                 return False
         self.T_world_tcp = T_target

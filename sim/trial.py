@@ -4,8 +4,9 @@ Two ways to execute a grasp, sharing the close-and-lift part:
 
 * ``execute_grasp`` (replay harness, issue 7): the open hand appears at the pre-grasp pose
   ``T_world_pregrasp = T_world_grasp * T_grasp_pregrasp`` (``PREGRASP_BACKOFF`` behind, along -z),
-  moves in a straight line to the grasp (any contact on the way aborts: ``COLLISION``), closes,
-  lifts ``LIFT`` m and reports which object, if any, came up ``LIFT_SUCCESS`` m.
+  moves in a straight line to the grasp (a contact on the way aborts: ``COLLISION``; what counts
+  as one is the cell's ``approach_stop``, ``APPROACH_STOPS``), closes, lifts ``LIFT`` m and reports
+  which object, if any, came up ``LIFT_SUCCESS`` m.
 * ``run_trial`` (labels): the open hand is placed directly at the grasp (a placement in collision
   is a failed trial), then closes and lifts. Skipping the approach is the labelling protocol's
   choice (paper: success = lifted >= 0.15 m); the collision label covers the hand in the way.
@@ -30,7 +31,7 @@ from sim.gripper import Gripper
 from sim.scene import Scene
 
 __all__ = ["Outcome", "TrialResult", "Perturbation", "Label", "LabelProtocol", "PROTOCOLS", "run_trial", "execute_grasp",
-           "approach_blocked",
+           "approach_blocked", "APPROACH_STOPS",
            "label_grasp", "frozen_bodies", "PREGRASP_BACKOFF", "LIFT", "LIFT_SUCCESS", "PERTURBATION"]
 
 PREGRASP_BACKOFF = PRE_GRASP_DISTANCE  # m behind the grasp along -z: clears the finger depth
@@ -43,6 +44,11 @@ SPIN_PER_LATERAL = 0.01  # m; Bullet's spinning friction is a torque per newton,
 #: objects whose AABB is farther than this from the TCP are static during trials: the hand spans
 #: 0.21 m, so nothing beyond ~0.11 m of the TCP can be touched while closing and lifting.
 FREEZE_DISTANCE = 0.12
+#: What stops the cell's approach, as ``Gripper.move_linear``'s ``min_force``. "contact" (the
+#: protocol, VGN's rule): any contact point Bullet reports, speculative points included, which
+#: stop the hand with the surfaces still 0.3-3 mm apart and no force between them (clients/replay/
+#: RESULTS.md T). "force": a contact that carries normal force, i.e. the hand pushes on something.
+APPROACH_STOPS: dict[str, float | None] = {"contact": None, "force": 0.0}
 
 
 class Outcome(IntEnum):
@@ -153,18 +159,27 @@ def run_trial(scene: Scene, gripper: Gripper, T_world_grasp: Pose, target: int |
     return _close_and_lift(scene, gripper, target, lift_speed)
 
 
-def approach_blocked(gripper: Gripper, T_world_grasp: Pose) -> bool:
+def _stop_force(stop: str) -> float | None:
+    if stop not in APPROACH_STOPS:
+        raise ValueError(f"approach_stop: expected one of {sorted(APPROACH_STOPS)}, got {stop!r}")
+    return APPROACH_STOPS[stop]
+
+
+def approach_blocked(gripper: Gripper, T_world_grasp: Pose, stop: str = "contact") -> bool:
     """The cell's approach: the open hand at the pre-grasp pose (``PREGRASP_BACKOFF`` behind, along
-    -z), then a straight line to the grasp. True when the pre-grasp pose is in collision or any
-    contact stops the line (the hand is left where it stopped)."""
+    -z), then a straight line to the grasp. True when the pre-grasp pose is in collision or a
+    contact (``stop``, one of ``APPROACH_STOPS``) stops the line (the hand is left where it stopped)."""
+    min_force = _stop_force(stop)
     gripper.reset(T_world_grasp @ Pose(np.eye(3), np.array([0.0, 0.0, -PREGRASP_BACKOFF])))
-    return gripper.in_collision() or not gripper.move_linear(T_world_grasp, speed=0.2, abort_on_contact=True)
+    return gripper.in_collision() or not gripper.move_linear(T_world_grasp, speed=0.2, abort_on_contact=True,
+                                                             min_force=min_force)
 
 
-def execute_grasp(scene: Scene, gripper: Gripper, T_world_grasp: Pose, target: int | None = None) -> TrialResult:
+def execute_grasp(scene: Scene, gripper: Gripper, T_world_grasp: Pose, target: int | None = None,
+                  approach_stop: str = "contact") -> TrialResult:
     """Pre-grasp, straight approach, close, lift (what a robot does). ``lifted`` lists the objects
     that came up, so a clutter-removal loop can remove them."""
-    if approach_blocked(gripper, T_world_grasp):
+    if approach_blocked(gripper, T_world_grasp, approach_stop):
         return TrialResult(Outcome.COLLISION, float(gripper.width), (), 0.0)
     return _close_and_lift(scene, gripper, target)
 

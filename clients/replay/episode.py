@@ -33,7 +33,8 @@ import numpy as np
 from clients import GraspClient, wire
 
 __all__ = ["PlannerConfig", "EpisodeConfig", "run_episode", "save_log", "load_log", "replay_episode",
-           "resend_episode", "attempt_cells", "ReplayMismatch", "FORMAT", "OUTCOMES", "attempt_seed"]
+           "resend_episode", "rejudge_episode", "attempt_cells", "ReplayMismatch", "FORMAT", "OUTCOMES",
+           "attempt_seed"]
 
 FORMAT = "equigq-replay/1"
 #: ``sim.trial.Outcome`` names, plus the harness's own: the planner returned no grasp.
@@ -78,10 +79,16 @@ class EpisodeConfig:
     #: Send the camera's position with each observation (a calibrated cell knows where its camera
     #: is): the planner then keeps the fingers out of what the camera could not see.
     viewpoint: bool = True
+    #: What stops the hand's approach (``sim.trial.APPROACH_STOPS``): "contact", the protocol (any
+    #: contact point Bullet reports), or "force" (a contact that pushes). Recorded in the log, so a
+    #: replay executes the same way.
+    approach_stop: str = "contact"
 
     def __post_init__(self):
         if self.kind not in ("isolated", "cluttered"):
             raise ValueError(f"kind: expected 'isolated' or 'cluttered', got {self.kind!r}")
+        if self.approach_stop not in ("contact", "force"):
+            raise ValueError(f"approach_stop: expected 'contact' or 'force', got {self.approach_stop!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -93,6 +100,7 @@ class EpisodeConfig:
         # logs written before the plane was sent had none
         d["plane"] = tuple(d["plane"]) if d.get("plane") is not None else None
         d.setdefault("viewpoint", False)  # logs written before the camera position was sent
+        d.setdefault("approach_stop", "contact")  # logs written before the rule was a setting
         return cls(**d)
 
 
@@ -117,10 +125,11 @@ class _Cell:
     """The scene of one episode plus the hand; the only place that steps physics, so that running
     and replaying an episode perform the same simulator calls in the same order."""
 
-    def __init__(self, spec, object_set=None):
+    def __init__(self, spec, object_set=None, approach_stop: str = "contact"):
         from sim.gripper import Gripper
         from sim.scene import build_scene
 
+        self.approach_stop = approach_stop
         self.scene = build_scene(spec, object_set=object_set)
         self.gripper = Gripper(self.scene.world)
         self.initial = len(self.scene.bodies)
@@ -139,7 +148,7 @@ class _Cell:
 
         world = self.scene.world
         t0 = world.sim_time
-        res = execute_grasp(self.scene, self.gripper, Pose.from_matrix(T_world_grasp))
+        res = execute_grasp(self.scene, self.gripper, Pose.from_matrix(T_world_grasp), approach_stop=self.approach_stop)
         lifted = remove_lifted(self.scene, res)
         self.gripper.reset(Pose(np.eye(3), np.array([0.0, 0.0, PARK_Z])))
         world.step(int(round(SETTLE_S / world.time_step)))
@@ -205,7 +214,7 @@ def run_episode(client: GraspClient, spec, cfg: EpisodeConfig, episode_id: str =
     ``client``; returns its log (a dict; ``save_log`` writes it). ``cluster``: the bootstrap
     cluster (isolated: the object id; cluttered: the scene), default the episode id."""
     info = client.info()
-    cell = _Cell(spec, object_set)
+    cell = _Cell(spec, object_set, cfg.approach_stop)
     attempts: list[dict[str, Any]] = []
     end, failures = "max_attempts", 0
     try:
@@ -298,6 +307,12 @@ def _spec(log: dict[str, Any]):
     return SceneSpec.from_dict(log["spec"])
 
 
+def _log_cell(log: dict[str, Any], object_set=None, approach_stop: str | None = None) -> _Cell:
+    """The cell of a logged episode, executing as the log's run did unless ``approach_stop`` says otherwise."""
+    stop = approach_stop or (log.get("config") or {}).get("approach_stop", "contact")
+    return _Cell(_spec(log), object_set, stop)
+
+
 def attempt_cells(log: dict[str, Any], object_set=None):
     """For every executed attempt of a log: ``(k, attempt, cell, points, labels)`` with the cell's
     scene as that attempt saw it (a fresh scene, the logged grasps before it replayed; a restored
@@ -307,7 +322,7 @@ def attempt_cells(log: dict[str, Any], object_set=None):
     for k, att in enumerate(attempts):
         if att["grasp"] is None:
             continue
-        cell = _Cell(_spec(log), object_set)
+        cell = _log_cell(log, object_set)
         try:
             for prev in attempts[:k]:
                 cell.observe()
@@ -321,11 +336,13 @@ def attempt_cells(log: dict[str, Any], object_set=None):
             cell.close()
 
 
-def replay_episode(log: dict[str, Any], object_set=None, strict: bool = True) -> list[dict[str, Any]]:
+def replay_episode(log: dict[str, Any], object_set=None, strict: bool = True,
+                   approach_stop: str | None = None) -> list[dict[str, Any]]:
     """Rebuild the scene and execute the logged grasps, without any server. Returns one row per
     attempt (logged vs replayed outcome, cloud digest match); ``strict`` raises
-    ``ReplayMismatch`` at the first difference."""
-    cell = _Cell(_spec(log), object_set)
+    ``ReplayMismatch`` at the first difference. ``approach_stop``: execute with this rule instead
+    of the log's (``sim.trial.APPROACH_STOPS``); then outcomes may differ by design."""
+    cell = _log_cell(log, object_set, approach_stop)
     rows = []
     try:
         for att in log["attempts"]:
@@ -344,6 +361,37 @@ def replay_episode(log: dict[str, Any], object_set=None, strict: bool = True) ->
     return rows
 
 
+def rejudge_episode(log: dict[str, Any], approach_stop: str, object_set=None) -> dict[str, Any]:
+    """An isolated episode's logged grasp executed again with another ``approach_stop`` rule
+    (``sim.trial.APPROACH_STOPS``): a copy of the log with the new outcome. The plan does not
+    depend on how the cell executes, so the copy is what a run with that rule would have logged.
+    Cluttered episodes are refused: their later observations depend on the earlier outcomes, so
+    they must be run again (``equigq replay run --approach-stop``)."""
+    import copy
+
+    if log["kind"] != "isolated":
+        raise ValueError(f"log: rejudge takes isolated episodes only, {log['episode']} is {log['kind']!r}")
+    new = copy.deepcopy(log)
+    new["config"]["approach_stop"] = approach_stop
+    new["rejudged_from"] = (log.get("config") or {}).get("approach_stop", "contact")
+    cell = _log_cell(log, object_set, approach_stop)
+    try:
+        for att in new["attempts"]:
+            points, labels = cell.observe()
+            if cloud_digest(points, labels) != att["cloud_sha256"]:
+                raise ReplayMismatch(f"{log['episode']} attempt {att['index']}: re-rendered cloud differs from the log")
+            if att["grasp"] is not None:
+                res = cell.execute(np.asarray(att["grasp"], np.float64))
+                res.pop("sim_s")
+                att.update(res)
+    finally:
+        cell.close()
+    new["successes"] = sum(a["outcome"] == "success" for a in new["attempts"])
+    new["removed"] = sum(len(a["lifted"]) for a in new["attempts"])
+    new["left_workspace"] = sum(len(a["left_workspace"]) for a in new["attempts"])
+    return new
+
+
 def _rot_angle_deg(A: np.ndarray, B: np.ndarray) -> float:
     c = (np.trace(A[:3, :3].T @ B[:3, :3]) - 1.0) / 2.0
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
@@ -354,7 +402,7 @@ def resend_episode(log: dict[str, Any], client: GraspClient, object_set=None) ->
     its best grasp with the logged one. The logged grasps are still the ones executed, so every
     attempt sees the scene the original run saw (clouds not stored in the log are re-rendered and
     checked against the logged digest)."""
-    cell = _Cell(_spec(log), object_set)
+    cell = _log_cell(log, object_set)
     rows = []
     try:
         for att in log["attempts"]:

@@ -34,9 +34,9 @@ def attempt_clouds(log: dict[str, Any], object_set=None) -> list[tuple[np.ndarra
     if all("points" in a["encode"]["request"] for a in atts):
         return [(np.asarray(a["encode"]["request"]["points"], np.float32),
                  np.asarray(a["encode"]["request"]["labels"])) for a in atts]
-    from clients.replay.episode import ReplayMismatch, _Cell, _spec, cloud_digest
+    from clients.replay.episode import ReplayMismatch, _log_cell, cloud_digest
 
-    cell = _Cell(_spec(log), object_set)
+    cell = _log_cell(log, object_set)
     out = []
     try:
         for att in atts:

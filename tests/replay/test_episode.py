@@ -237,3 +237,13 @@ def test_replay_cli_job_budget_reaches_the_server_and_the_client(tmp_path):
     assert res.returncode != 0 and "EQUIGQ_JOB_TIME_BUDGET_S" in res.stdout + res.stderr, res.stdout[-2000:]
     assert time.monotonic() - t0 < 100  # stopped at 1 s, not at the default 120 s
     assert not list(out.glob("**/isolated-*.msgpack"))  # no episode logged from a stopped plan
+
+
+def test_episode_config_keeps_the_approach_stop_rule_and_old_logs_read_as_contact():
+    cfg = EpisodeConfig("isolated", PlannerConfig("cem", CEM), approach_stop="force")
+    assert EpisodeConfig.from_dict(cfg.to_dict()).approach_stop == "force"
+    old = cfg.to_dict()
+    del old["approach_stop"]  # a log written before the rule was a setting
+    assert EpisodeConfig.from_dict(old).approach_stop == "contact"
+    with pytest.raises(ValueError, match="approach_stop"):
+        EpisodeConfig("isolated", approach_stop="touch")

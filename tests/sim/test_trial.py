@@ -49,3 +49,28 @@ def test_label_arguments_are_validated(box_scene):
         label_grasp(scene, gripper, top_down(0.02), 0, np.random.default_rng(0), state, n_trials=0)
     with pytest.raises(ValueError, match="early_stop"):
         label_grasp(scene, gripper, top_down(0.02), 0, np.random.default_rng(0), state, n_trials=3, early_stop=4)
+
+
+def test_approach_stop_force_passes_a_finger_grazing_a_side_that_contact_stops(box_scene):
+    """The right finger's inner face passes ~0.5 mm outside the 5 cm cube's side (the hand placed
+    there intersects nothing): Bullet reports a contact point across the gap, which stops the
+    "contact" rule; nothing pushes, so "force" goes on and lifts. 2.5 mm further in the finger
+    lands on the cube and both rules stop."""
+    scene, gripper = box_scene
+    state = scene.world.save_state()
+
+    def outcome(x, rule):
+        scene.world.restore_state(state)
+        return execute_grasp(scene, gripper, top_down(0.02, x=x), target=0, approach_stop=rule).outcome
+
+    gripper.reset(top_down(0.02, x=0.0135))
+    assert not gripper.in_collision()
+    assert outcome(0.0135, "contact") == Outcome.COLLISION
+    assert outcome(0.0135, "force") == Outcome.SUCCESS
+    for rule in ("contact", "force"):
+        assert outcome(0.0, rule) == Outcome.SUCCESS
+        assert outcome(0.016, rule) == Outcome.COLLISION
+    with pytest.raises(ValueError, match="approach_stop"):
+        outcome(0.0, "touch")
+    with pytest.raises(ValueError, match="min_force"):
+        gripper.move_linear(top_down(0.1), abort_on_contact=True, min_force=-1.0)
