@@ -289,7 +289,8 @@ def rejudge(src: Path = typer.Argument(..., exists=True, file_okay=False, help="
             approach_stop: str = typer.Option("force", help="contact | force (sim.trial.APPROACH_STOPS)")) -> None:
     """Execute each isolated log's grasp again with another approach-stop rule, without a server
     (the plan does not depend on the rule), and write the logs as that run would have; then
-    `equigq replay report OUT` or `replay paired`. Cluttered logs are refused (run them again)."""
+    `equigq replay report OUT` or `replay paired`. Cluttered logs are skipped and counted: their
+    later scenes depend on the earlier outcomes, so they must be run again."""
     from tqdm import tqdm
 
     from clients.replay import load_log, save_log
@@ -298,19 +299,23 @@ def rejudge(src: Path = typer.Argument(..., exists=True, file_okay=False, help="
     if approach_stop not in ("contact", "force"):
         raise typer.BadParameter("expected contact or force", param_hint="--approach-stop")
     files = sorted(src.rglob("*.msgpack"))
-    changed = 0
+    changed, skipped, done = 0, 0, 0
     for f in tqdm(files, desc="rejudge", unit="episode"):
         dst = out / f.relative_to(src)
         if dst.exists():  # resumable
             continue
         log = load_log(f)
         if log["kind"] != "isolated":
-            raise typer.BadParameter(f"{f}: a {log['kind']} episode; rejudge takes isolated logs only "
-                                     "(run cluttered suites again with --approach-stop)", param_hint="SRC")
+            skipped += 1
+            continue
         new = rejudge_episode(log, approach_stop)
         changed += [a["outcome"] for a in new["attempts"]] != [a["outcome"] for a in log["attempts"]]
+        done += 1
         save_log(new, dst)
-    typer.echo(f"{len(files)} logs, {changed} outcomes changed this call; written under {out}")
+    if not done and not any(out.rglob("*.msgpack")):
+        raise typer.BadParameter(f"no isolated logs under {src}", param_hint="SRC")
+    typer.echo(f"{done} isolated logs rejudged with {approach_stop!r}, {changed} outcomes changed; {skipped} "
+               f"cluttered logs skipped (run them again with --approach-stop); written under {out}")
     _report(out)
 
 
@@ -388,9 +393,14 @@ def contacts(logs: list[Path] = typer.Argument(..., exists=True, help="replay lo
     for r in rows:
         typer.echo(f"{r['episode']} #{r['attempt']}: {'in collision at the grasp' if r['at_grasp'] else 'approach only'}, "
                    f"stopped {r['stopped_mm']} mm before it, hits {r['hits']}, nearest observed point {r['seen_mm']} mm, "
-                   f"contact distance {r['gap_mm']} mm, to the rendered mesh {r['visual_mm']} mm")
+                   f"contact distance {r['gap_mm']} mm, to the rendered mesh {r['visual_mm']} mm; going on: "
+                   f"force {r['force_n']} N, moved {r['moved_mm']} mm, then {r['then']}")
     at = sum(r["at_grasp"] for r in rows)
     typer.echo(f"{len(rows)} collisions: {at} in collision at the grasp pose, {len(rows) - at} on the approach only")
+    went = [r for r in rows if r["force_n"] is not None]
+    typer.echo(f"of the {len(went)} stopped on the approach: {sum(r['force_n'] == 0 for r in went)} on contact points "
+               f"without force (the force rule passes them), {sum(r['then'] == 'success' for r in went)} lift if the "
+               "hand goes on")
     counts = margin_counts(sel, mm)
     typer.echo(margin_markdown(counts, mm))
     if json_out is not None:

@@ -313,15 +313,19 @@ def measure_approach_agreement(split: str = "val", n_scenes: int = 10, seed: int
     collision when the hand, from the pre-grasp pose, meets anything on its straight approach
     (``execute_grasp``: a contact point within Bullet's threshold stops it). For every candidate the
     label calls free, of ``n_scenes`` fresh scenes, run the cell's approach and count the ones it
-    stops; per sampler kind too."""
+    stops; per sampler kind too. ``cell_collision_force``: the ones the ``force`` approach rule
+    stops (``sim.trial.APPROACH_STOPS``: only contacts that push)."""
     from sim.grasps import Sampler
     from sim.trial import approach_blocked
 
-    free, hit, kinds, t0 = 0, 0, {}, time.time()
+    free, hit, hit_force, kinds, t0 = 0, 0, 0, {}, time.time()
     for si, scene, gripper, c, rng, state in free_candidates(split, n_scenes, seed, grasps_per_object, n_objects,
                                                              object_set, mix):
         scene.world.restore_state(state)
         stopped = approach_blocked(gripper, c.pose)
+        if stopped:  # the force rule stops a subset of what the contact rule stops
+            scene.world.restore_state(state)
+            hit_force += bool(approach_blocked(gripper, c.pose, "force"))
         free += 1
         hit += bool(stopped)
         k = kinds.setdefault(Sampler(c.sampler).name.lower(), [0, 0])
@@ -331,6 +335,7 @@ def measure_approach_agreement(split: str = "val", n_scenes: int = 10, seed: int
             progress(si + 1, n_scenes)
     return {"object_set": object_set, "split": split, "scenes": n_scenes, "seed": seed, "mix": mix,
             "label_free": free, "cell_collision": hit, "share": round(hit / max(free, 1), 4),
+            "cell_collision_force": hit_force, "share_force": round(hit_force / max(free, 1), 4),
             "by_sampler": {k: {"label_free": v[0], "cell_collision": v[1], "share": round(v[1] / max(v[0], 1), 4)}
                            for k, v in sorted(kinds.items())}, "seconds": round(time.time() - t0, 1)}
 

@@ -137,12 +137,13 @@ class Gripper:
 
     # -- motions (step the physics) ---------------------------------------------------------------
     def move_linear(self, T_target: Pose, speed: float = 0.5, abort_on_contact: bool = False,
-                    min_force: float | None = None) -> bool:
+                    min_force: float | None = None, record: list | None = None) -> bool:
         """Move the TCP in a straight line at ``speed`` m/s. Returns False when ``abort_on_contact``
         and the hand touched anything on the way (the motion stops there). What counts as a touch:
         ``min_force`` None, any contact point Bullet reports, which includes speculative points
         between surfaces still up to a few mm apart that carry no force; a number, contacts whose
-        normal forces sum to more than ``min_force`` N (the hand pushes on something)."""
+        normal forces sum to more than ``min_force`` N (the hand pushes on something). ``record``: a
+        list that gets (smallest signed distance m, summed normal force N) of every step with contacts."""
         if min_force is not None and min_force < 0:
             raise ValueError(f"min_force: expected >= 0 N or None, got {min_force}")
         start = self.T_world_tcp
@@ -158,6 +159,8 @@ class Gripper:
         for pos in path:
             change(cid, pos, quat, maxForce=force)
             step()
+            if record is not None and (cs := contacts(bodyA=uid)):
+                record.append((min(c[8] for c in cs), sum(c[9] for c in cs)))
             if abort_on_contact and _touches(contacts(bodyA=uid), min_force):
                 self.T_world_tcp = Pose(T_target.R, np.asarray(pos))
                 return False

@@ -31,7 +31,7 @@ from sim.gripper import Gripper
 from sim.scene import Scene
 
 __all__ = ["Outcome", "TrialResult", "Perturbation", "Label", "LabelProtocol", "PROTOCOLS", "run_trial", "execute_grasp",
-           "approach_blocked", "APPROACH_STOPS",
+           "approach_blocked", "close_and_lift", "APPROACH_STOPS",
            "label_grasp", "frozen_bodies", "PREGRASP_BACKOFF", "LIFT", "LIFT_SUCCESS", "PERTURBATION"]
 
 PREGRASP_BACKOFF = PRE_GRASP_DISTANCE  # m behind the grasp along -z: clears the finger depth
@@ -135,7 +135,8 @@ def _axis_angle(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
 
 
-def _close_and_lift(scene: Scene, gripper: Gripper, target: int | None, lift_speed: float = LIFT_SPEED) -> TrialResult:
+def close_and_lift(scene: Scene, gripper: Gripper, target: int | None, lift_speed: float = LIFT_SPEED) -> TrialResult:
+    """Close the fingers where the hand is, lift ``LIFT`` m, hold 0.1 s: the outcome (``target`` None: any object up)."""
     z0 = np.array([b.pos_quat()[0][2] for b in scene.bodies])
     width = gripper.close()
     if width < 0.001:
@@ -156,7 +157,7 @@ def run_trial(scene: Scene, gripper: Gripper, T_world_grasp: Pose, target: int |
     gripper.reset(T_world_grasp)
     if gripper.in_collision():
         return TrialResult(Outcome.COLLISION, float(gripper.width), (), 0.0)
-    return _close_and_lift(scene, gripper, target, lift_speed)
+    return close_and_lift(scene, gripper, target, lift_speed)
 
 
 def _stop_force(stop: str) -> float | None:
@@ -181,7 +182,7 @@ def execute_grasp(scene: Scene, gripper: Gripper, T_world_grasp: Pose, target: i
     that came up, so a clutter-removal loop can remove them."""
     if approach_blocked(gripper, T_world_grasp, approach_stop):
         return TrialResult(Outcome.COLLISION, float(gripper.width), (), 0.0)
-    return _close_and_lift(scene, gripper, target)
+    return close_and_lift(scene, gripper, target)
 
 
 def perturb(rng: np.random.Generator, T: Pose, cfg: Perturbation = PERTURBATION) -> tuple[Pose, float, float]:

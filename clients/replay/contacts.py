@@ -31,12 +31,15 @@ def hand_contacts(logs: Iterable[dict[str, Any]], object_set=None) -> list[dict[
     negative = penetration; positive = the approach stopped on a contact point Bullet made within
     its contact threshold, before the surfaces met); ``visual_mm``: from the contact point on the
     object to the object's rendered (visual) mesh, None for table contacts (large: the fingers hit
-    collision geometry the camera does not render)."""
+    collision geometry the camera does not render). Then the hand goes on to the grasp without
+    stopping: ``force_n``, the largest summed normal force on the hand on the way (0: the stop was
+    on speculative contact points only, which the ``force`` approach rule passes), ``moved_mm``,
+    how far the most displaced body moved, and ``then``, the outcome of closing and lifting there."""
     from scipy.spatial import cKDTree
 
     from clients.replay.episode import attempt_cells
     from model.pose import Pose
-    from sim.trial import PREGRASP_BACKOFF
+    from sim.trial import PREGRASP_BACKOFF, close_and_lift
 
     rows = []
     for log in logs:
@@ -65,11 +68,22 @@ def hand_contacts(logs: Iterable[dict[str, Any]], object_set=None) -> list[dict[
             gap = min((float(c[8]) for c in contacts), default=None)
             # where on the object it hit, measured to the mesh the camera renders
             vis = [float(objects[c[2]].visual_distance(c[6])[0]) for c in contacts if c[2] in objects]
-            rows.append({"episode": log["episode"], "attempt": k, "at_grasp": bool(at_grasp),
-                         "stopped_mm": None if stopped is None else round(1e3 * stopped, 1), "hits": dict(hits),
-                         "seen_mm": round(1e3 * float(np.min(seen)), 1) if len(seen) else None,
-                         "gap_mm": None if gap is None else round(1e3 * gap, 2),
-                         "visual_mm": round(1e3 * min(vis), 1) if vis else None})
+            row = {"episode": log["episode"], "attempt": k, "at_grasp": bool(at_grasp),
+                   "stopped_mm": None if stopped is None else round(1e3 * stopped, 1), "hits": dict(hits),
+                   "seen_mm": round(1e3 * float(np.min(seen)), 1) if len(seen) else None,
+                   "gap_mm": None if gap is None else round(1e3 * gap, 2),
+                   "visual_mm": round(1e3 * min(vis), 1) if vis else None,
+                   "force_n": None, "moved_mm": None, "then": None}
+            if stopped is not None:
+                # on from where it stopped, as a hand that did not stop would go
+                rec = [(c[8], c[9]) for c in contacts]
+                before = [np.asarray(b.pos_quat()[0]) for b in cell.scene.bodies]
+                g.move_linear(T, speed=0.2, record=rec)
+                row["force_n"] = round(max(f for _, f in rec), 2)
+                row["moved_mm"] = round(1e3 * max(float(np.linalg.norm(np.asarray(b.pos_quat()[0]) - x))
+                                                  for b, x in zip(cell.scene.bodies, before)), 2)
+                row["then"] = close_and_lift(cell.scene, g, None).outcome.name.lower()
+            rows.append(row)
     return rows
 
 

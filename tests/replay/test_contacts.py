@@ -43,6 +43,8 @@ def test_a_finger_on_the_object_is_a_contact_at_the_grasp_pose(finger_on_top_log
     assert row["gap_mm"] is not None and -2.0 < row["gap_mm"] <= 1.0, row["gap_mm"]
     # a random_urdfs object renders its collision mesh: the point hit lies on what the camera saw
     assert row["visual_mm"] is not None and 0.0 <= row["visual_mm"] < 0.5, row["visual_mm"]
+    # going on, the finger comes down on the object 1 cm deep: it pushes, so the force rule stops too
+    assert row["force_n"] > 1.0 and row["moved_mm"] is not None and row["then"] in ("success", "slipped", "empty")
     counts = margin_counts([finger_on_top_log], [0.0, 0.004])
     assert counts["collision"].shape == (1, 2) and counts["collision"][0, 0] > 2  # inside the finger already
     assert counts["collision"][0, 1] >= counts["collision"][0, 0]

@@ -155,5 +155,6 @@ def test_the_cells_approach_stops_some_grasps_the_label_calls_free():
     assert a["label_free"] == sum(v["label_free"] for v in a["by_sampler"].values()) > 10
     assert a["cell_collision"] == sum(v["cell_collision"] for v in a["by_sampler"].values())
     assert 0 < a["cell_collision"] < a["label_free"]
+    assert 0 <= a["cell_collision_force"] <= a["cell_collision"]
     b = measure_approach_agreement("val", 1, 45678, "household", "v2")
     assert (b["label_free"], b["cell_collision"]) == (a["label_free"], a["cell_collision"])
