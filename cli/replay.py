@@ -125,8 +125,10 @@ def run(
 
     if admissibility not in ADMISSIBILITY:
         raise typer.BadParameter(f"expected one of {sorted(ADMISSIBILITY)}", param_hint="--admissibility")
-    if approach_stop not in ("contact", "force"):
-        raise typer.BadParameter("expected contact or force", param_hint="--approach-stop")
+    from clients.replay.episode import APPROACH_STOPS
+
+    if approach_stop not in APPROACH_STOPS:
+        raise typer.BadParameter(f"expected one of {APPROACH_STOPS}", param_hint="--approach-stop")
     if sampler not in (None, "image_antipodal", "normal_pairs"):
         raise typer.BadParameter("expected image_antipodal or normal_pairs", param_hint="--sampler")
     if plane not in ("table", "none"):
@@ -296,8 +298,10 @@ def rejudge(src: Path = typer.Argument(..., exists=True, file_okay=False, help="
     from clients.replay import load_log, save_log
     from clients.replay.episode import rejudge_episode
 
-    if approach_stop not in ("contact", "force"):
-        raise typer.BadParameter("expected contact or force", param_hint="--approach-stop")
+    from clients.replay.episode import APPROACH_STOPS
+
+    if approach_stop not in APPROACH_STOPS:
+        raise typer.BadParameter(f"expected one of {APPROACH_STOPS}", param_hint="--approach-stop")
     files = sorted(src.rglob("*.msgpack"))
     changed, skipped, done = 0, 0, 0
     for f in tqdm(files, desc="rejudge", unit="episode"):

@@ -37,6 +37,8 @@ __all__ = ["PlannerConfig", "EpisodeConfig", "run_episode", "save_log", "load_lo
            "attempt_seed"]
 
 FORMAT = "equigq-replay/1"
+#: the keys of ``sim.trial.APPROACH_STOPS`` (not imported: this module loads without the simulator)
+APPROACH_STOPS = ("contact", "force")
 #: ``sim.trial.Outcome`` names, plus the harness's own: the planner returned no grasp.
 OUTCOMES = ("success", "collision", "empty", "slipped", "no_grasp")
 UP = (0.0, 0.0, 1.0)
@@ -87,8 +89,8 @@ class EpisodeConfig:
     def __post_init__(self):
         if self.kind not in ("isolated", "cluttered"):
             raise ValueError(f"kind: expected 'isolated' or 'cluttered', got {self.kind!r}")
-        if self.approach_stop not in ("contact", "force"):
-            raise ValueError(f"approach_stop: expected 'contact' or 'force', got {self.approach_stop!r}")
+        if self.approach_stop not in APPROACH_STOPS:
+            raise ValueError(f"approach_stop: expected one of {APPROACH_STOPS}, got {self.approach_stop!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -61,3 +61,10 @@ def test_rejudge_refuses_cluttered_logs_and_the_cli_skips_them(graze_log, tmp_pa
     r = CliRunner().invoke(app, ["replay", "rejudge", str(tmp_path / "src"), "--out", str(tmp_path / "o2"),
                                  "--approach-stop", "push"])
     assert r.exit_code == 2 and "--approach-stop" in r.output
+
+
+def test_the_harness_names_the_simulators_approach_stop_rules():
+    from clients.replay.episode import APPROACH_STOPS
+    from sim.trial import APPROACH_STOPS as SIM
+
+    assert APPROACH_STOPS == tuple(SIM) and SIM["contact"] is None and SIM["force"] == 0.0
