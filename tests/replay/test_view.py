@@ -146,7 +146,7 @@ def test_old_logs_without_crop_radius_or_clouds(monkeypatch):
     import clients.replay.episode as ep
 
     class Cell:
-        def __init__(self, spec, object_set=None):
+        def __init__(self, spec, object_set=None, approach_stop="contact"):
             self.i, self.executed = 0, []
 
         def observe(self):
