@@ -323,6 +323,39 @@ def rejudge(src: Path = typer.Argument(..., exists=True, file_okay=False, help="
     _report(out)
 
 
+@app.command("drift")
+def drift(logs: list[Path] = typer.Argument(..., exists=True, help="replay logs or folders of them"),
+          seconds: float = typer.Option(0.25, min=0.01, max=10.0, help="physics time (default: the 5 cm approach)"),
+          json_out: Optional[Path] = typer.Option(None, "--json", help="also write the rows here")) -> None:
+    """How far each episode's objects move from their stored poses in SECONDS of physics with
+    nothing touching them (``sim.scene.scene_drift``), against the first attempt's outcome: a
+    scene that is not at rest moves under the hand the planner aimed from the cloud."""
+    import json
+    from collections import Counter
+
+    from tqdm import tqdm
+
+    from clients.replay.report import load_logs
+    from sim.scene import SceneSpec, scene_drift
+
+    rows = []
+    for lg in tqdm(load_logs(logs), desc="drift", unit="episode"):
+        d = scene_drift(SceneSpec.from_dict(lg["spec"]), seconds)
+        first = lg["attempts"][0]["outcome"] if lg["attempts"] else "none"
+        rows.append({"episode": lg["episode"], "kind": lg["kind"], "drift_mm": round(1e3 * float(d.max(initial=0.0)), 2),
+                     "first_outcome": first})
+    bins = [("≤ 0.1 mm", 0.0, 0.1), ("0.1–0.5 mm", 0.1, 0.5), ("0.5–1 mm", 0.5, 1.0), ("> 1 mm", 1.0, float("inf"))]
+    names = sorted({r["first_outcome"] for r in rows})
+    typer.echo(f"| largest drift in {seconds:g} s | episodes | " + " | ".join(names) + " |")
+    typer.echo("|---|---|" + "---|" * len(names))
+    for label, lo, hi in bins:
+        sel = [r for r in rows if lo < r["drift_mm"] <= hi or (lo == 0.0 and r["drift_mm"] == 0.0)]
+        c = Counter(r["first_outcome"] for r in sel)
+        typer.echo(f"| {label} | {len(sel)} | " + " | ".join(str(c[n]) for n in names) + " |")
+    if json_out is not None:
+        json_out.write_text(json.dumps({"seconds": seconds, "rows": rows}, indent=1) + "\n")
+
+
 @app.command("resend")
 def resend(log: Path = typer.Argument(..., exists=True, dir_okay=False, help="one log file"),
            url: str = typer.Option(..., help="the other server"),

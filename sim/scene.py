@@ -16,7 +16,7 @@ from model.pose import Pose
 from sim.objects import ObjectSet, load_object_set
 from sim.world import Body, Camera, CameraData, CameraSpec, World, pq_to_pose
 
-__all__ = ["ObjectSpec", "SceneSpec", "Scene", "generate_scene", "build_scene", "WORKSPACE_HALF"]
+__all__ = ["ObjectSpec", "SceneSpec", "Scene", "generate_scene", "build_scene", "scene_drift", "WORKSPACE_HALF"]
 
 #: objects are dropped over the square |x|, |y| <= 0.15 m (VGN's 0.3 m workspace) ...
 WORKSPACE_HALF = 0.15
@@ -120,6 +120,22 @@ def build_scene(spec: SceneSpec, world: World | None = None, object_set: ObjectS
         b.set_dynamics(mass=1000.0 * info.volume * o.scale ** 3, lateralFriction=0.5, spinningFriction=0.005)
         bodies.append(b)
     return Scene(world, spec, table, bodies)
+
+
+def scene_drift(spec: SceneSpec, seconds: float = 0.25, object_set: ObjectSet | None = None) -> np.ndarray:
+    """(n_objects,) m each object of ``spec`` moves in ``seconds`` of physics from its stored pose,
+    nothing touching it: how far a scene is from the rest the planner assumes. The default is the
+    time of the cell's 5 cm approach at 0.2 m/s."""
+    if not (0.0 < seconds <= 10.0):
+        raise ValueError(f"seconds: expected (0, 10], got {seconds}")
+    scene = build_scene(spec, object_set=object_set)
+    try:
+        p0 = np.array([b.pos_quat()[0] for b in scene.bodies]).reshape(-1, 3)
+        scene.world.step(int(round(seconds / scene.world.time_step)))
+        p1 = np.array([b.pos_quat()[0] for b in scene.bodies]).reshape(-1, 3)
+    finally:
+        scene.world.close()
+    return np.linalg.norm(p1 - p0, axis=1)
 
 
 def _settle(world: World, bodies: list[Body], max_time: float = 1.5, tol: float = 0.02) -> None:

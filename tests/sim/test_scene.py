@@ -57,3 +57,17 @@ def test_cloud_lies_on_objects_in_world_frame(spec):
             # every labelled point lies inside its body's AABB (within a pixel's depth error)
             assert np.all(pts >= lo - 0.004) and np.all(pts <= hi + 0.004)
         assert cloud.points[:, 2].min() > -0.005  # nothing below the table top
+
+
+def test_scene_drift_is_zero_at_rest_and_measures_a_fall():
+    """A 5 cm cube stored at its resting height stays put; stored 2 cm higher it falls onto the
+    table within the approach's 0.25 s, and the drift says how far."""
+    from sim.scene import ObjectSpec, scene_drift
+    from sim.world import CameraSpec
+
+    rest = SceneSpec(0, "pybullet", (ObjectSpec("cube_small", 1.0, (0.0, 0.0, 0.025), (0.0, 0.0, 0.0, 1.0)),), CameraSpec())
+    high = SceneSpec(0, "pybullet", (ObjectSpec("cube_small", 1.0, (0.0, 0.0, 0.045), (0.0, 0.0, 0.0, 1.0)),), CameraSpec())
+    assert scene_drift(rest)[0] < 1e-4
+    assert 0.015 < scene_drift(high)[0] < 0.025
+    with pytest.raises(ValueError, match="seconds"):
+        scene_drift(rest, 0.0)
