@@ -96,6 +96,8 @@ def run(
     approach_stop: str = typer.Option("contact", help="what stops the hand's approach (a collision): contact (the "
                                       "protocol: any contact point Bullet reports) | force (a contact that pushes); "
                                       "sim.trial.APPROACH_STOPS, clients/replay/RESULTS.md T"),
+    settle: str = typer.Option("v1", help="how the suite's scenes are settled (sim.scene.SETTLES): v1 (the protocol) "
+                               "| rest (also damped until they stay put; RESULTS U)"),
     random_init: bool = typer.Option(False, help="serve a seeded random-init model (the planner-only baseline)"),
     seed: int = typer.Option(0, help="suite seed: which objects, poses and scenes"),
     out: Path = typer.Option(Path("runs/replay"), help="logs go to OUT/<evaluator>/<planner>/; report to OUT"),
@@ -129,6 +131,8 @@ def run(
 
     if approach_stop not in APPROACH_STOPS:
         raise typer.BadParameter(f"expected one of {APPROACH_STOPS}", param_hint="--approach-stop")
+    if settle not in ("v1", "rest"):
+        raise typer.BadParameter("expected v1 or rest", param_hint="--settle")
     if sampler not in (None, "image_antipodal", "normal_pairs"):
         raise typer.BadParameter("expected image_antipodal or normal_pairs", param_hint="--sampler")
     if plane not in ("table", "none"):
@@ -145,9 +149,9 @@ def run(
                                      param_hint="--evaluator")
     episodes = []
     if setting in ("isolated", "both"):
-        episodes += isolated_episodes(n_objects, poses, seed, objects, split)
+        episodes += isolated_episodes(n_objects, poses, seed, objects, split, settle)
     if setting in ("cluttered", "both") and scenes:
-        episodes += cluttered_episodes(scenes, objects_per_scene, seed, objects, split)
+        episodes += cluttered_episodes(scenes, objects_per_scene, seed, objects, split, settle)
     for ev in (evaluator if url is None else [None]):
         if url is None:
             env = {"EQUIGQ_MODEL_NAME": EVALUATORS[ev], "EQUIGQ_WARMUP": "true"}
@@ -187,7 +191,8 @@ def run(
                 for rec in run_suite(client, episodes, lambda kind: EpisodeConfig(kind, pcfg, store_clouds=clouds,
                                                                          plane=TABLE_PLANE if plane == "table" else None,
                                                                          viewpoint=viewpoint,
-                                                                         approach_stop=approach_stop),
+                                                                         approach_stop=approach_stop,
+                                                                         scene_settle=settle),
                                    folder, on_episode=show, extra={"evaluator": label}):
                     n += 1
                     page = folder / f"{rec['episode']}.html"  # next to run_suite's <episode>.msgpack

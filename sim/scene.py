@@ -8,6 +8,7 @@ same cloud: table included, clipped to the camera's workspace box, noise seeded 
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
@@ -16,7 +17,19 @@ from model.pose import Pose
 from sim.objects import ObjectSet, load_object_set
 from sim.world import Body, Camera, CameraData, CameraSpec, World, pq_to_pose
 
-__all__ = ["ObjectSpec", "SceneSpec", "Scene", "generate_scene", "build_scene", "scene_drift", "WORKSPACE_HALF"]
+log = logging.getLogger(__name__)
+
+__all__ = ["ObjectSpec", "SceneSpec", "Scene", "generate_scene", "build_scene", "scene_drift", "SETTLES",
+           "WORKSPACE_HALF"]
+
+#: How ``generate_scene`` ends the drop. "v1" (every scene and dataset so far): every body below
+#: 20 mm/s, or 1.5 s. "rest": then also damped and checked until the stored poses stay put (each
+#: object moves <= ``REST_TOL`` in ``REST_CHECK_S`` from rest, the cell's approach): v1 leaves a
+#: third of the household isolated scenes rolling (clients/replay/RESULTS.md U).
+SETTLES = ("v1", "rest")
+REST_TOL = 5e-4  # m
+REST_CHECK_S = 0.25  # s
+_BULLET_DAMPING = 0.04  # pybullet's default linear and angular damping
 
 #: objects are dropped over the square |x|, |y| <= 0.15 m (VGN's 0.3 m workspace) ...
 WORKSPACE_HALF = 0.15
@@ -138,6 +151,31 @@ def scene_drift(spec: SceneSpec, seconds: float = 0.25, object_set: ObjectSet | 
     return np.linalg.norm(p1 - p0, axis=1)
 
 
+def _bring_to_rest(world: World, bodies: list[Body], rounds: int = 8) -> bool:
+    """Damp the rocking and rolling Bullet lets go on (it has no rolling friction) until, released
+    from rest at its pose with the default damping, every body stays within ``REST_TOL`` for
+    ``REST_CHECK_S``: the scene a camera may see before a hand moves. False if ``rounds`` did not do it."""
+    steps = int(round(REST_CHECK_S / world.time_step))
+    for _ in range(rounds):
+        for b in bodies:
+            b.set_dynamics(linearDamping=0.9, angularDamping=0.9)
+        _settle(world, bodies, max_time=2.0, tol=1e-3)
+        for b in bodies:
+            b.set_dynamics(linearDamping=_BULLET_DAMPING, angularDamping=_BULLET_DAMPING)
+        poses = [b.pos_quat() for b in bodies]
+        for b, (pos, quat) in zip(bodies, poses):
+            b.set_pq(pos, quat)  # at rest, as build_scene loads it
+        state = world.save_state()
+        world.step(steps)
+        moved = max((float(np.linalg.norm(b.pos_quat()[0] - pos)) for b, (pos, _) in zip(bodies, poses)), default=0.0)
+        if moved <= REST_TOL:
+            world.restore_state(state)
+            world.p.removeState(state)
+            return True
+        world.p.removeState(state)  # not at rest: go on from where it moved to
+    return False
+
+
 def _settle(world: World, bodies: list[Body], max_time: float = 1.5, tol: float = 0.02) -> None:
     """Step until every body is (nearly) at rest, at most ``max_time`` simulated seconds."""
     for _ in range(int(max_time / world.time_step / 10)):
@@ -148,14 +186,17 @@ def _settle(world: World, bodies: list[Body], max_time: float = 1.5, tol: float 
 
 def generate_scene(seed: int, object_ids: list[str], n_objects: int | tuple[int, int] = (1, 12),
                    object_set: str = "pybullet", world: World | None = None,
-                   sensor: CameraSpec | None = None) -> SceneSpec:
+                   sensor: CameraSpec | None = None, settle: str = "v1") -> SceneSpec:
     """Drop ``n_objects`` (an int, or a uniform (lo, hi) range: the paper's 1-12) objects drawn
     from ``object_ids`` into the workspace, let them settle, and return the spec. Objects that
     rolled out of the workspace are left out of the spec. Deterministic in ``seed``. The camera
     pose is drawn (paper); ``sensor``'s resolution, range, workspace and noise are used (None:
-    ``CameraSpec()``'s), and do not change any other draw."""
+    ``CameraSpec()``'s), and do not change any other draw. ``settle``: one of ``SETTLES`` ("rest"
+    uses the same draws as "v1" and settles further)."""
     if not object_ids:
         raise ValueError("object_ids: empty")
+    if settle not in SETTLES:
+        raise ValueError(f"settle: expected one of {SETTLES}, got {settle!r}")
     rng = np.random.default_rng(seed)
     lo, hi = (n_objects, n_objects) if isinstance(n_objects, int) else n_objects
     if not (1 <= lo <= hi):
@@ -184,6 +225,8 @@ def generate_scene(seed: int, object_ids: list[str], n_objects: int | tuple[int,
             bodies.append(b)
             specs.append((oid, info.scale, b))
         _settle(world, bodies, max_time=1.5)
+        if settle == "rest" and not _bring_to_rest(world, bodies):
+            log.warning("scene %d: not at rest after settling; stored as it is", seed)
         objs = []
         for oid, scale, b in specs:
             pos, quat = b.pos_quat()

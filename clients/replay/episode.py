@@ -85,12 +85,17 @@ class EpisodeConfig:
     #: contact point Bullet reports), or "force" (a contact that pushes). Recorded in the log, so a
     #: replay executes the same way.
     approach_stop: str = "contact"
+    #: How the suite's scenes were settled (``sim.scene.SETTLES``; the scenes themselves are in the
+    #: log's spec, so this only records it): "v1", the protocol, or "rest".
+    scene_settle: str = "v1"
 
     def __post_init__(self):
         if self.kind not in ("isolated", "cluttered"):
             raise ValueError(f"kind: expected 'isolated' or 'cluttered', got {self.kind!r}")
         if self.approach_stop not in APPROACH_STOPS:
             raise ValueError(f"approach_stop: expected one of {APPROACH_STOPS}, got {self.approach_stop!r}")
+        if self.scene_settle not in ("v1", "rest"):
+            raise ValueError(f"scene_settle: expected 'v1' or 'rest', got {self.scene_settle!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -103,6 +108,7 @@ class EpisodeConfig:
         d["plane"] = tuple(d["plane"]) if d.get("plane") is not None else None
         d.setdefault("viewpoint", False)  # logs written before the camera position was sent
         d.setdefault("approach_stop", "contact")  # logs written before the rule was a setting
+        d.setdefault("scene_settle", "v1")
         return cls(**d)
 
 

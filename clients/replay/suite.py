@@ -40,11 +40,13 @@ class EpisodeSpec:
     object_ids: tuple[str, ...]
     n_objects: int
     object_set: str
+    settle: str = "v1"  # sim.scene.SETTLES
 
     def make(self):
         from sim.scene import generate_scene
 
-        return generate_scene(self.seed, list(self.object_ids), n_objects=self.n_objects, object_set=self.object_set)
+        return generate_scene(self.seed, list(self.object_ids), n_objects=self.n_objects, object_set=self.object_set,
+                              settle=self.settle)
 
 
 def _seed(*parts) -> int:
@@ -62,21 +64,21 @@ def _test_ids(object_set: str, split: str) -> list[str]:
 
 
 def isolated_episodes(n_objects: int, poses_per_object: int, seed: int = 0, object_set: str = "pybullet",
-                      split: str = "test") -> list[EpisodeSpec]:
+                      split: str = "test", settle: str = "v1") -> list[EpisodeSpec]:
     ids = _test_ids(object_set, split)
     rng = np.random.default_rng(seed)
     chosen = [ids[i] for i in rng.permutation(len(ids))[:n_objects]]
     # Pose-major order: a suite cut short still covers every object evenly.
     return [EpisodeSpec(f"isolated-{oid.replace('/', '_')}-{j:03d}", oid, "isolated", _seed(seed, oid, j), (oid,), 1,
-                        object_set)
+                        object_set, settle)
             for j in range(poses_per_object) for oid in chosen]
 
 
 def cluttered_episodes(n_scenes: int, objects_per_scene: int = 5, seed: int = 0, object_set: str = "pybullet",
-                       split: str = "test") -> list[EpisodeSpec]:
+                       split: str = "test", settle: str = "v1") -> list[EpisodeSpec]:
     ids = tuple(_test_ids(object_set, split))
     return [EpisodeSpec(f"cluttered-{i:04d}", f"scene-{i:04d}", "cluttered", seed * 1_000_003 + i, ids,
-                        objects_per_scene, object_set) for i in range(n_scenes)]
+                        objects_per_scene, object_set, settle) for i in range(n_scenes)]
 
 
 def skipped_marker(log_path: Path) -> Path:

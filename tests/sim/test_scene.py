@@ -71,3 +71,21 @@ def test_scene_drift_is_zero_at_rest_and_measures_a_fall():
     assert 0.015 < scene_drift(high)[0] < 0.025
     with pytest.raises(ValueError, match="seconds"):
         scene_drift(rest, 0.0)
+
+
+def test_settle_rest_stores_a_rolling_can_where_it_stays():
+    """A coffee-mate bottle dropped on its side keeps rocking from where the v1 settle stores it
+    (several mm in the approach's 0.25 s); ``settle="rest"`` makes the same drop, damps it and
+    checks it, and the stored pose then stays put."""
+    from clients.replay.suite import isolated_episodes
+    from sim.scene import REST_TOL, scene_drift
+
+    (e,) = [e for e in isolated_episodes(20, 5, 0, "household", "test")
+            if e.episode_id == "isolated-household_packed_coffee_mate_french_vanilla-000"]
+    v1 = generate_scene(e.seed, list(e.object_ids), n_objects=1, object_set="household")
+    rest = generate_scene(e.seed, list(e.object_ids), n_objects=1, object_set="household", settle="rest")
+    assert scene_drift(v1)[0] > 0.002
+    assert scene_drift(rest)[0] <= REST_TOL
+    assert rest.camera == v1.camera and [o.object_id for o in rest.objects] == [o.object_id for o in v1.objects]
+    with pytest.raises(ValueError, match="settle"):
+        generate_scene(e.seed, list(e.object_ids), n_objects=1, object_set="household", settle="still")
