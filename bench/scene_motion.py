@@ -68,17 +68,15 @@ def trajectory(log, seconds: float = 4.0, every: float = 0.5) -> list[dict]:
 
 def attempts(logs) -> list[dict]:
     from clients.replay.episode import attempt_cells
+    from sim.scene import body_drift
 
     rows = []
     for log in logs:
         if log["kind"] != "cluttered":
             continue
         for k, att, cell, _, _ in attempt_cells(log):
-            w = cell.scene.world
             live = [b for b in cell.scene.bodies if b.pos_quat()[0][2] > -1.0]  # removed ones are parked below
-            p0 = [np.asarray(b.pos_quat()[0]) for b in live]
-            w.step(int(round(APPROACH_S / w.time_step)))
-            d = max((float(np.linalg.norm(b.pos_quat()[0] - p)) for b, p in zip(live, p0)), default=0.0)
+            d = float(body_drift(cell.scene.world, live, APPROACH_S).max(initial=0.0))
             rows.append({"episode": log["episode"], "attempt": k, "outcome": att["outcome"], "drift_mm": round(1e3 * d, 2)})
     return rows
 

@@ -127,12 +127,12 @@ def run(
 
     if admissibility not in ADMISSIBILITY:
         raise typer.BadParameter(f"expected one of {sorted(ADMISSIBILITY)}", param_hint="--admissibility")
-    from clients.replay.episode import APPROACH_STOPS
+    from clients.replay.episode import APPROACH_STOPS, SCENE_SETTLES
 
     if approach_stop not in APPROACH_STOPS:
         raise typer.BadParameter(f"expected one of {APPROACH_STOPS}", param_hint="--approach-stop")
-    if settle not in ("v1", "rest"):
-        raise typer.BadParameter("expected v1 or rest", param_hint="--settle")
+    if settle not in SCENE_SETTLES:
+        raise typer.BadParameter(f"expected one of {SCENE_SETTLES}", param_hint="--settle")
     if sampler not in (None, "image_antipodal", "normal_pairs"):
         raise typer.BadParameter("expected image_antipodal or normal_pairs", param_hint="--sampler")
     if plane not in ("table", "none"):
@@ -301,9 +301,7 @@ def rejudge(src: Path = typer.Argument(..., exists=True, file_okay=False, help="
     from tqdm import tqdm
 
     from clients.replay import load_log, save_log
-    from clients.replay.episode import rejudge_episode
-
-    from clients.replay.episode import APPROACH_STOPS
+    from clients.replay.episode import APPROACH_STOPS, rejudge_episode
 
     if approach_stop not in APPROACH_STOPS:
         raise typer.BadParameter(f"expected one of {APPROACH_STOPS}", param_hint="--approach-stop")
@@ -349,12 +347,12 @@ def drift(logs: list[Path] = typer.Argument(..., exists=True, help="replay logs 
         first = lg["attempts"][0]["outcome"] if lg["attempts"] else "none"
         rows.append({"episode": lg["episode"], "kind": lg["kind"], "drift_mm": round(1e3 * float(d.max(initial=0.0)), 2),
                      "first_outcome": first})
-    bins = [("≤ 0.1 mm", 0.0, 0.1), ("0.1–0.5 mm", 0.1, 0.5), ("0.5–1 mm", 0.5, 1.0), ("> 1 mm", 1.0, float("inf"))]
+    bins = [("≤ 0.1 mm", -1.0, 0.1), ("0.1–0.5 mm", 0.1, 0.5), ("0.5–1 mm", 0.5, 1.0), ("> 1 mm", 1.0, float("inf"))]
     names = sorted({r["first_outcome"] for r in rows})
     typer.echo(f"| largest drift in {seconds:g} s | episodes | " + " | ".join(names) + " |")
     typer.echo("|---|---|" + "---|" * len(names))
     for label, lo, hi in bins:
-        sel = [r for r in rows if lo < r["drift_mm"] <= hi or (lo == 0.0 and r["drift_mm"] == 0.0)]
+        sel = [r for r in rows if lo < r["drift_mm"] <= hi]
         c = Counter(r["first_outcome"] for r in sel)
         typer.echo(f"| {label} | {len(sel)} | " + " | ".join(str(c[n]) for n in names) + " |")
     if json_out is not None:

@@ -159,9 +159,12 @@ class Gripper:
         for pos in path:
             change(cid, pos, quat, maxForce=force)
             step()
-            if record is not None and (cs := contacts(bodyA=uid)):
+            if record is None and not abort_on_contact:
+                continue
+            cs = contacts(bodyA=uid)
+            if record is not None and cs:
                 record.append((min(c[8] for c in cs), sum(c[9] for c in cs)))
-            if abort_on_contact and _touches(contacts(bodyA=uid), min_force):
+            if abort_on_contact and _touches(cs, min_force):
                 self.T_world_tcp = Pose(T_target.R, np.asarray(pos))
                 return False
         self.T_world_tcp = T_target

@@ -19,8 +19,8 @@ from sim.world import Body, Camera, CameraData, CameraSpec, World, pq_to_pose
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ObjectSpec", "SceneSpec", "Scene", "generate_scene", "build_scene", "scene_drift", "SETTLES",
-           "WORKSPACE_HALF"]
+__all__ = ["ObjectSpec", "SceneSpec", "Scene", "generate_scene", "build_scene", "scene_drift", "body_drift",
+           "SETTLES", "WORKSPACE_HALF"]
 
 #: How ``generate_scene`` ends the drop. "v1" (every scene and dataset so far): every body below
 #: 20 mm/s, or 1.5 s. "rest": then also damped and checked until the stored poses stay put (each
@@ -143,11 +143,16 @@ def scene_drift(spec: SceneSpec, seconds: float = 0.25, object_set: ObjectSet | 
         raise ValueError(f"seconds: expected (0, 10], got {seconds}")
     scene = build_scene(spec, object_set=object_set)
     try:
-        p0 = np.array([b.pos_quat()[0] for b in scene.bodies]).reshape(-1, 3)
-        scene.world.step(int(round(seconds / scene.world.time_step)))
-        p1 = np.array([b.pos_quat()[0] for b in scene.bodies]).reshape(-1, 3)
+        return body_drift(scene.world, scene.bodies, seconds)
     finally:
         scene.world.close()
+
+
+def body_drift(world: World, bodies: list[Body], seconds: float) -> np.ndarray:
+    """(len(bodies),) m each body moves while ``world`` steps ``seconds`` from its current state."""
+    p0 = np.array([b.pos_quat()[0] for b in bodies]).reshape(-1, 3)
+    world.step(int(round(seconds / world.time_step)))
+    p1 = np.array([b.pos_quat()[0] for b in bodies]).reshape(-1, 3)
     return np.linalg.norm(p1 - p0, axis=1)
 
 
@@ -155,20 +160,16 @@ def _bring_to_rest(world: World, bodies: list[Body], rounds: int = 8) -> bool:
     """Damp the rocking and rolling Bullet lets go on (it has no rolling friction) until, released
     from rest at its pose with the default damping, every body stays within ``REST_TOL`` for
     ``REST_CHECK_S``: the scene a camera may see before a hand moves. False if ``rounds`` did not do it."""
-    steps = int(round(REST_CHECK_S / world.time_step))
     for _ in range(rounds):
         for b in bodies:
             b.set_dynamics(linearDamping=0.9, angularDamping=0.9)
         _settle(world, bodies, max_time=2.0, tol=1e-3)
         for b in bodies:
             b.set_dynamics(linearDamping=_BULLET_DAMPING, angularDamping=_BULLET_DAMPING)
-        poses = [b.pos_quat() for b in bodies]
-        for b, (pos, quat) in zip(bodies, poses):
-            b.set_pq(pos, quat)  # at rest, as build_scene loads it
+        for b in bodies:
+            b.set_pq(*b.pos_quat())  # at rest, as build_scene loads it
         state = world.save_state()
-        world.step(steps)
-        moved = max((float(np.linalg.norm(b.pos_quat()[0] - pos)) for b, (pos, _) in zip(bodies, poses)), default=0.0)
-        if moved <= REST_TOL:
+        if float(body_drift(world, bodies, REST_CHECK_S).max(initial=0.0)) <= REST_TOL:
             world.restore_state(state)
             world.p.removeState(state)
             return True

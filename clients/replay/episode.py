@@ -39,6 +39,8 @@ __all__ = ["PlannerConfig", "EpisodeConfig", "run_episode", "save_log", "load_lo
 FORMAT = "equigq-replay/1"
 #: the keys of ``sim.trial.APPROACH_STOPS`` (not imported: this module loads without the simulator)
 APPROACH_STOPS = ("contact", "force")
+#: ``sim.scene.SETTLES``, for the same reason
+SCENE_SETTLES = ("v1", "rest")
 #: ``sim.trial.Outcome`` names, plus the harness's own: the planner returned no grasp.
 OUTCOMES = ("success", "collision", "empty", "slipped", "no_grasp")
 UP = (0.0, 0.0, 1.0)
@@ -94,8 +96,8 @@ class EpisodeConfig:
             raise ValueError(f"kind: expected 'isolated' or 'cluttered', got {self.kind!r}")
         if self.approach_stop not in APPROACH_STOPS:
             raise ValueError(f"approach_stop: expected one of {APPROACH_STOPS}, got {self.approach_stop!r}")
-        if self.scene_settle not in ("v1", "rest"):
-            raise ValueError(f"scene_settle: expected 'v1' or 'rest', got {self.scene_settle!r}")
+        if self.scene_settle not in SCENE_SETTLES:
+            raise ValueError(f"scene_settle: expected one of {SCENE_SETTLES}, got {self.scene_settle!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
