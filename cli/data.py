@@ -35,6 +35,8 @@ def generate(
                                           "grasps, data/README.md)")] = "paper",
     label: Annotated[str, typer.Option(help="label protocol: 'full' (the paper's trials) or 'fast' (cheaper physics "
                                             "and stopping, agreement measured in data/README.md)")] = "full",
+    settle: Annotated[str, typer.Option(help="how scenes settle (sim.scene.SETTLES): 'v1' (every folder so far) or "
+                                             "'rest' (kept only once nothing moves, clients/replay/RESULTS.md U)")] = "v1",
 ) -> None:
     """Generate labelled grasps into shards; rerun the same command to resume."""
     import logging
@@ -46,7 +48,7 @@ def generate(
         cfg = GenerationConfig(split=split, n_scenes=scenes, scenes_per_shard=scenes_per_shard, seed=seed,
                                object_set=object_set, grasps_per_object=grasps_per_object,
                                n_objects=(min_objects, max_objects), n_trials=trials, early_stop=early_stop, mix=mix,
-                               label=label)
+                               label=label, settle=settle)
         gen(cfg, out, workers=workers or None)
     except ValueError as e:
         raise typer.BadParameter(str(e)) from e
@@ -335,6 +337,32 @@ def relabel_cmd(
 
         try:
             res = relabel_approach(src, dst, workers=workers, progress=progress)
+        except ValueError as e:
+            raise typer.BadParameter(str(e)) from e
+    typer.echo(json.dumps(res))
+
+
+@app.command("resettle")
+def resettle_cmd(
+    src: Annotated[Path, typer.Argument(help="dataset folder to read (kept as it is)")],
+    dst: Annotated[Path, typer.Argument(help="folder to write the re-settled copy to; rerun to resume")],
+    workers: Annotated[int, typer.Option(min=1, help="processes, one shard each")] = 1,
+) -> None:
+    """A copy of a dataset whose scenes are all at rest: a shard whose scene moves more than
+    sim.scene.REST_TOL in REST_CHECK_S is generated again with settle 'rest' (same draws), the
+    others are copied (sim/resettle.py)."""
+    from tqdm import tqdm
+
+    from sim.resettle import resettle
+
+    with tqdm(unit="shard", desc="resettle") as bar:
+        def progress(done: int, n: int, regenerated: int) -> None:
+            bar.total = n
+            bar.set_postfix(regenerated=regenerated)
+            bar.update(done - bar.n)
+
+        try:
+            res = resettle(src, dst, workers=workers, progress=progress)
         except ValueError as e:
             raise typer.BadParameter(str(e)) from e
     typer.echo(json.dumps(res))

@@ -96,8 +96,9 @@ def run(
     approach_stop: str = typer.Option("contact", help="what stops the hand's approach (a collision): contact (the "
                                       "protocol: any contact point Bullet reports) | force (a contact that pushes); "
                                       "sim.trial.APPROACH_STOPS, clients/replay/RESULTS.md T"),
-    settle: str = typer.Option("v1", help="how the suite's scenes are settled (sim.scene.SETTLES): v1 (the protocol) "
-                               "| rest (also damped until they stay put; RESULTS U)"),
+    settle: str = typer.Option("rest", help="how the suite's scenes are settled (sim.scene.SETTLES): rest (the "
+                               "protocol since RESULTS V: damped until they stay put) | v1 (every suite before "
+                               "2026-12-24: every body below 20 mm/s, or 1.5 s; RESULTS U)"),
     random_init: bool = typer.Option(False, help="serve a seeded random-init model (the planner-only baseline)"),
     seed: int = typer.Option(0, help="suite seed: which objects, poses and scenes"),
     out: Path = typer.Option(Path("runs/replay"), help="logs go to OUT/<evaluator>/<planner>/; report to OUT"),
@@ -535,6 +536,8 @@ def select(
                                                "default: the server's, 120) and the client's read timeout (+60 s)"),
     viewpoint: bool = typer.Option(True, help="send the camera's position (admissibility `unseen`); "
                                    "--no-viewpoint: as selections before 2026-12-20 were played"),
+    settle: str = typer.Option("rest", help="how the suites' scenes are settled (sim.scene.SETTLES): rest (the "
+                               "protocol since RESULTS V) or v1 (every selection before 2026-12-24)"),
 ) -> None:
     """Checkpoint selection by the cell (clients/replay/select.py): every candidate plays the same
     seeded validation suite with the default planner; the best GSR wins (val AUROC shown beside)."""
@@ -547,9 +550,9 @@ def select(
 
     try:
         suite = SelectionSuite(n_objects=n_objects, poses=poses, scenes=scenes, object_set=objects, split=split,
-                               seed=seed)
+                               seed=seed, settle=settle)
         final_suite = SelectionSuite(n_objects=n_objects, poses=poses, scenes=scenes, object_set=objects,
-                                     split=split, seed=final_seed) if finalists else None
+                                     split=split, seed=final_seed, settle=settle) if finalists else None
         cands = list(candidate) or candidate_checkpoints(run)
     except ValueError as e:
         raise typer.BadParameter(str(e)) from e
@@ -572,7 +575,7 @@ def select(
         with (local_server(env, nice=server_nice, log_dir=out / "server-logs") as srv,
               GraspClient(srv.url, timeout=_client_timeout(job_budget)) as client):
             cfg = lambda kind: EpisodeConfig(kind, PlannerConfig(method="cem"), store_clouds=False, plane=TABLE_PLANE,
-                                             viewpoint=viewpoint)
+                                             viewpoint=viewpoint, scene_settle=settle)
             logs = list(run_suite(client, episodes, cfg, folder, extra={"evaluator": ck.stem}))
         typer.echo(f"  {ck.name}: {sum(lg['successes'] for lg in logs)} successes in {len(logs)} episodes")
         return logs

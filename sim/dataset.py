@@ -79,6 +79,7 @@ class GenerationConfig:
     early_stop: int = 0  # 0 = full protocol; k > 0: stop after k unanimous trials (measured, README)
     mix: str = "paper"  # sim.grasps.MIXES: "paper" 50/25/25, "v2" with near-miss and CEM-shaped grasps
     label: str = "full"  # sim.trial.PROTOCOLS: "full" (the paper's trials) or "fast" (measured, data/README.md)
+    settle: str = "v1"  # sim.scene.SETTLES: "v1" (every folder before 2026-12-24) or "rest" (clients/replay/RESULTS.md U)
 
     def __post_init__(self):
         from sim.grasps import MIXES
@@ -106,6 +107,10 @@ class GenerationConfig:
 
         if self.label not in PROTOCOLS:
             raise ValueError(f"label: expected one of {sorted(PROTOCOLS)}, got {self.label!r}")
+        from sim.scene import SETTLES
+
+        if self.settle not in SETTLES:
+            raise ValueError(f"settle: expected one of {SETTLES}, got {self.settle!r}")
         if not isinstance(self.object_set, str) or not (self.object_set in SET_NAMES or Path(self.object_set).is_dir()):
             raise ValueError(f"object_set: expected one of {SET_NAMES} or a folder of meshes, got {self.object_set!r}")
 
@@ -118,10 +123,10 @@ class GenerationConfig:
 
 
 def _identity_of(config: dict) -> dict:
-    """A stored config as ``GenerationConfig.identity`` writes it today: folders from before the mix
-    or the label protocol were settings were generated with the paper's mix and the full protocol
-    (the only ones then)."""
-    return {"mix": "paper", "label": "full", **config}
+    """A stored config as ``GenerationConfig.identity`` writes it today: folders from before the mix,
+    the label protocol or the settle were settings were generated with the paper's mix, the full
+    protocol and the v1 settle (the only ones then)."""
+    return {"mix": "paper", "label": "full", "settle": "v1", **config}
 
 
 def scene_seed(base_seed: int, split: str, index: int) -> int:
@@ -194,7 +199,8 @@ def generate_shard(cfg: GenerationConfig, shard: int, out: str, camera: dict | N
     try:
         for si in scenes:
             seed = scene_seed(cfg.seed, cfg.split, si)
-            spec = generate_scene(seed, ids, cfg.n_objects, cfg.object_set, world=world, sensor=sensor)
+            spec = generate_scene(seed, ids, cfg.n_objects, cfg.object_set, world=world, sensor=sensor,
+                                  settle=cfg.settle)
             specs.append(spec.to_json())
             scene = build_scene(spec, world, oset)
             cloud = scene.render() if needs_view else None

@@ -41,8 +41,13 @@ class SelectionSuite:
     object_set: str = "mixed"
     split: str = "val"
     seed: int = 0
+    settle: str = "rest"  # sim.scene.SETTLES; selections before 2026-12-24 (RESULTS V) played "v1"
 
     def __post_init__(self) -> None:
+        from sim.scene import SETTLES
+
+        if self.settle not in SETTLES:
+            raise ValueError(f"settle: expected one of {SETTLES}, got {self.settle!r}")
         if self.split == "test":
             raise ValueError("split: selection must never see test objects; use val (or train)")
         if self.n_objects < 0 or self.poses < 1 or self.scenes < 0 or (self.n_objects == 0 and self.scenes == 0):
@@ -53,9 +58,10 @@ class SelectionSuite:
 
         eps: list[EpisodeSpec] = []
         if self.n_objects:
-            eps += isolated_episodes(self.n_objects, self.poses, self.seed, self.object_set, self.split)
+            eps += isolated_episodes(self.n_objects, self.poses, self.seed, self.object_set, self.split, self.settle)
         if self.scenes:
-            eps += cluttered_episodes(self.scenes, self.objects_per_scene, self.seed, self.object_set, self.split)
+            eps += cluttered_episodes(self.scenes, self.objects_per_scene, self.seed, self.object_set, self.split,
+                                      self.settle)
         return eps
 
 
