@@ -24,12 +24,16 @@ def shard_drift(path: Path, entry: dict | None = None) -> list[float]:
     """Per scene of a shard, the largest distance (m) one of its objects moves in ``REST_CHECK_S``
     of physics from its stored pose, nothing touching it (``sim.scene.scene_drift``)."""
     from sim.dataset import _read_shard
+
+    return _drifts(_read_shard(path, entry)["specs"])
+
+
+def _drifts(specs) -> list[float]:
     from sim.objects import load_object_set
     from sim.scene import REST_CHECK_S, SceneSpec, scene_drift
 
-    d = _read_shard(path, entry)
     out, sets = [], {}
-    for sj in d["specs"]:
+    for sj in specs:
         spec = SceneSpec.from_json(str(sj))
         oset = sets.get(spec.object_set) or sets.setdefault(spec.object_set, load_object_set(spec.object_set))
         out.append(float(scene_drift(spec, REST_CHECK_S, oset).max(initial=0.0)))
@@ -37,14 +41,16 @@ def shard_drift(path: Path, entry: dict | None = None) -> list[float]:
 
 
 def _job(src: Path, dst: Path, entry: dict, n_scenes: int, camera: dict | None) -> tuple[str, dict, dict]:
+    """One shard: copied when every scene is at rest, else generated again with ``settle="rest"``."""
     from sim.dataset import GenerationConfig, _identity_of, _read_shard, generate_shard
     from sim.scene import REST_TOL
 
-    before = shard_drift(src, entry)
+    d = _read_shard(src, entry)
+    before = _drifts(d["specs"])
     if max(before, default=0.0) <= REST_TOL:
         shutil.copyfile(src, dst / src.name)
         return src.stem, entry, {"drift_m": before, "regenerated": False}
-    ident = _identity_of(_read_shard(src, entry)["meta"]["config"])
+    ident = _identity_of(d["meta"]["config"])
     cfg = GenerationConfig(**{**ident, "n_objects": tuple(ident["n_objects"]), "n_scenes": n_scenes,
                               "settle": "rest"})
     new = generate_shard(cfg, int(src.stem.split("_")[1]), str(dst), camera)
