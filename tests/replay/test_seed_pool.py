@@ -1,0 +1,39 @@
+"""``bench.seed_pool``: suites of two seeds pooled as the mean of their figures, with the SE of
+that mean from their independent SEs; a group missing from one suite is left out."""
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from bench.seed_pool import main, pool_paired, pool_reports
+
+
+def _write(path, obj):
+    path.write_text(json.dumps(obj))
+    return str(path)
+
+
+def test_pooled_reports_and_paired_differences(tmp_path):
+    row = lambda gsr, se, **kw: {"evaluator": "equigqnet", "object_set": "household", "setting": "cluttered",
+                                 "attempts": 100, "gsr": gsr, "gsr_se": se, **kw}
+    a = _write(tmp_path / "a.json", {"rows": [row(0.9, 0.03, dr=0.8, dr_se=0.04),
+                                              {**row(0.5, 0.1), "setting": "isolated"}]})
+    b = _write(tmp_path / "b.json", {"rows": [row(0.8, 0.04, dr=0.9, dr_se=0.03)]})
+    (r,) = pool_reports([a, b])  # isolated is in one suite only
+    assert r["gsr"] == pytest.approx(0.85) and r["gsr_se"] == pytest.approx(0.025)  # sqrt(.03² + .04²) / 2
+    assert r["dr"] == pytest.approx(0.85) and r["dr_se"] == pytest.approx(0.025) and r["attempts"] == 200
+
+    p = lambda d, se: {"light": [{"setting": "cluttered", "gsr_diff": d, "gsr_diff_se": se,
+                                  "dr_diff": d, "dr_diff_se": se}]}
+    x, y = _write(tmp_path / "x.json", p(-0.035, 0.029)), _write(tmp_path / "y.json", p(-0.019, 0.023))
+    (q,) = pool_paired([x, y])
+    assert q["gsr_diff"] == pytest.approx(-0.027)
+    assert q["gsr_diff_se"] == pytest.approx(math.hypot(0.029, 0.023) / 2)
+    assert q["gsr_within_1se"] is False and q["dr_within_1se"] is False  # -2.7 pp with an SE of 1.9
+    (q,) = pool_paired([_write(tmp_path / "z.json", p(-0.01, 0.02)), y])
+    assert q["gsr_within_1se"] is True
+    assert "| light | cluttered | 2 | -2.7 ± 1.9 | -2.7 ± 1.9 | no / no |" in main(["paired", x, y])
+    with pytest.raises(SystemExit):
+        main(["pooled", x])
