@@ -343,6 +343,20 @@ def _read_manifest(out: Path) -> dict | None:
     return json.loads(p.read_text()) if p.exists() else None
 
 
+def open_derived(src: str | os.PathLike, dst: str | os.PathLike, workers: int) -> tuple[Path, Path, dict]:
+    """The argument checks of a command that writes a shard-by-shard copy of ``src`` into ``dst``
+    (``sim.relabel``, ``sim.resettle``); returns (src, dst, src's manifest)."""
+    src, dst = Path(src), Path(dst)
+    man = _read_manifest(src)
+    if man is None:
+        raise ValueError(f"src: {src} has no manifest.json")
+    if dst.resolve() == src.resolve():
+        raise ValueError("dst: must differ from src (the source is kept as it is)")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers: expected an integer >= 1, got {workers!r}")
+    return src, dst, man
+
+
 def _write_manifest(out: Path, man: dict) -> None:
     tot = {"n_shards": len(man["shards"]), "n_scenes": sum(e["n_scenes"] for e in man["shards"].values()),
            "n_grasps": sum(e["n_grasps"] for e in man["shards"].values()),

@@ -87,16 +87,9 @@ def relabel_approach(src: str | os.PathLike, dst: str | os.PathLike, workers: in
     already in ``dst``'s manifest are kept. Returns the counts over every shard done so far."""
     from concurrent.futures import ProcessPoolExecutor
 
-    from sim.dataset import _read_manifest, _write_manifest
+    from sim.dataset import _read_manifest, _write_manifest, open_derived
 
-    src, dst = Path(src), Path(dst)
-    man = _read_manifest(src)
-    if man is None:
-        raise ValueError(f"src: {src} has no manifest.json")
-    if dst.resolve() == src.resolve():
-        raise ValueError("dst: must differ from src (the source is kept as it is)")
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers: expected an integer >= 1, got {workers!r}")
+    src, dst, man = open_derived(src, dst, workers)
     dst.mkdir(parents=True, exist_ok=True)
     out = _read_manifest(dst)
     if out is None:

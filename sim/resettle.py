@@ -65,18 +65,11 @@ def resettle(src: str | os.PathLike, dst: str | os.PathLike, workers: int = 1,
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-    from sim.dataset import _folder_camera, _identity_of, _read_manifest, _write_manifest
+    from sim.dataset import _folder_camera, _identity_of, _read_manifest, _write_manifest, open_derived
     from sim.lifetime import die_with_parent
     from sim.scene import REST_CHECK_S, REST_TOL
 
-    src, dst = Path(src), Path(dst)
-    man = _read_manifest(src)
-    if man is None:
-        raise ValueError(f"src: {src} has no manifest.json")
-    if dst.resolve() == src.resolve():
-        raise ValueError("dst: must differ from src (the source is kept as it is)")
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers: expected an integer >= 1, got {workers!r}")
+    src, dst, man = open_derived(src, dst, workers)
     if _identity_of(man["config"])["settle"] != "v1":
         raise ValueError(f"src: {src} is settled {_identity_of(man['config'])['settle']!r} already")
     dst.mkdir(parents=True, exist_ok=True)
