@@ -57,6 +57,11 @@ def test_suite_refuses_test_objects_and_candidates_come_in_step_order(tmp_path):
         SelectionSuite(split="test")
     with pytest.raises(ValueError, match="at least one episode"):
         SelectionSuite(n_objects=0, scenes=0)
+    with pytest.raises(ValueError, match="settle"):
+        SelectionSuite(settle="still")
+    # the protocol's scenes (RESULTS V) unless told otherwise, in both settings
+    assert {e.settle for e in SelectionSuite(n_objects=2, poses=1, scenes=1).episodes()} == {"rest"}
+    assert {e.settle for e in SelectionSuite(n_objects=2, poses=1, scenes=1, settle="v1").episodes()} == {"v1"}
     (tmp_path / "candidates").mkdir()
     for s in (120, 40, 1000):
         (tmp_path / "candidates" / f"step-{s:07d}.pt").write_bytes(b"")
