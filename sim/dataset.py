@@ -33,7 +33,8 @@ atomically after every shard, so a kill loses at most the shards in flight.
 The sampler mix (``GenerationConfig.mix``, ``sim.grasps.MIXES``) is part of a folder's identity:
 its name is in the config of the manifest and of every shard's ``meta``, with its shares under
 ``mix``. A folder from before the mix was a setting has no ``mix`` in its config and reads as
-``"paper"``, the only mix there was.
+``"paper"``, the only mix there was. The same holds for how its scenes settle
+(``GenerationConfig.settle``, ``sim.scene.SETTLES``): folders from before it read as ``"v1"``.
 """
 from __future__ import annotations
 
