@@ -29,15 +29,9 @@ def shard_drift(path: Path, entry: dict | None = None) -> list[float]:
 
 
 def _drifts(specs) -> list[float]:
-    from sim.objects import load_object_set
     from sim.scene import REST_CHECK_S, SceneSpec, scene_drift
 
-    out, sets = [], {}
-    for sj in specs:
-        spec = SceneSpec.from_json(str(sj))
-        oset = sets.get(spec.object_set) or sets.setdefault(spec.object_set, load_object_set(spec.object_set))
-        out.append(float(scene_drift(spec, REST_CHECK_S, oset).max(initial=0.0)))
-    return out
+    return [float(scene_drift(SceneSpec.from_json(str(sj)), REST_CHECK_S).max(initial=0.0)) for sj in specs]
 
 
 def _job(src: Path, dst: Path, entry: dict, n_scenes: int, camera: dict | None) -> tuple[str, dict, dict]:
@@ -116,9 +110,8 @@ def resettle(src: str | os.PathLike, dst: str | os.PathLike, workers: int = 1,
                         pending.add(pool.submit(_job, *queue.pop(0)))
     if (src / "README.md").exists() and not (dst / "README.md").exists():
         shutil.copy(src / "README.md", dst / "README.md")
-    c = list(counts.values())
-    regen = [v for v in c if v["regenerated"]]
+    regen = [v for v in counts.values() if v["regenerated"]]
     return {"shards": len(out["shards"]), "of": len(man["shards"]), "regenerated": len(regen),
             "grasps_before": sum(man["shards"][k]["n_grasps"] for k, v in counts.items() if v["regenerated"]),
             "grasps_after": sum(out["shards"][k]["n_grasps"] for k, v in counts.items() if v["regenerated"]),
-            "still_moving_after": sum(max(v.get("drift_after_m", [0.0]), default=0.0) > REST_TOL for v in regen)}
+            "still_moving_after": sum(max(v["drift_after_m"], default=0.0) > REST_TOL for v in regen)}

@@ -41,13 +41,13 @@ class SelectionSuite:
     object_set: str = "mixed"
     split: str = "val"
     seed: int = 0
-    settle: str = "rest"  # sim.scene.SETTLES; selections before 2026-12-24 (RESULTS V) played "v1"
+    settle: str = "rest"  # clients.replay.episode.SCENE_SETTLES; selections before 2026-12-24 (RESULTS V) played "v1"
 
     def __post_init__(self) -> None:
-        from sim.scene import SETTLES
+        from clients.replay.episode import SCENE_SETTLES
 
-        if self.settle not in SETTLES:
-            raise ValueError(f"settle: expected one of {SETTLES}, got {self.settle!r}")
+        if self.settle not in SCENE_SETTLES:
+            raise ValueError(f"settle: expected one of {SCENE_SETTLES}, got {self.settle!r}")
         if self.split == "test":
             raise ValueError("split: selection must never see test objects; use val (or train)")
         if self.n_objects < 0 or self.poses < 1 or self.scenes < 0 or (self.n_objects == 0 and self.scenes == 0):
