@@ -68,3 +68,10 @@ def test_the_harness_names_the_simulators_approach_stop_rules():
     from sim.trial import APPROACH_STOPS as SIM
 
     assert APPROACH_STOPS == tuple(SIM) and SIM["contact"] is None and SIM["force"] == 0.0
+
+
+def test_the_harness_names_the_simulators_settles():
+    from clients.replay.episode import SCENE_SETTLES
+    from sim.scene import SETTLES
+
+    assert SCENE_SETTLES == SETTLES
