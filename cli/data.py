@@ -326,20 +326,9 @@ def relabel_cmd(
     """A copy of a dataset whose collision label is the cell's: every grasp the label calls free but
     the cell's straight approach from the pre-grasp pose does not reach becomes a collision
     (sim/relabel.py)."""
-    from tqdm import tqdm
-
     from sim.relabel import relabel_approach
 
-    with tqdm(unit="shard", desc="relabel") as bar:
-        def progress(done: int, n: int) -> None:
-            bar.total = n
-            bar.update(done - bar.n)
-
-        try:
-            res = relabel_approach(src, dst, workers=workers, progress=progress)
-        except ValueError as e:
-            raise typer.BadParameter(str(e)) from e
-    typer.echo(json.dumps(res))
+    _copy_folder("relabel", relabel_approach, src, dst, workers)
 
 
 @app.command("resettle")
@@ -351,18 +340,26 @@ def resettle_cmd(
     """A copy of a dataset whose scenes are all at rest: a shard whose scene moves more than
     sim.scene.REST_TOL in REST_CHECK_S is generated again with settle 'rest' (same draws), the
     others are copied (sim/resettle.py)."""
-    from tqdm import tqdm
-
     from sim.resettle import resettle
 
-    with tqdm(unit="shard", desc="resettle") as bar:
-        def progress(done: int, n: int, regenerated: int) -> None:
+    _copy_folder("resettle", resettle, src, dst, workers, counts=("regenerated",))
+
+
+def _copy_folder(desc: str, fn, src: Path, dst: Path, workers: int, counts: tuple[str, ...] = ()) -> None:
+    """Run a shard-by-shard folder copy (``sim.relabel``, ``sim.resettle``) under a progress bar;
+    the extra values of ``fn``'s ``progress(done, todo, ...)`` are shown, named by ``counts``, beside
+    tqdm's rate and ETA."""
+    from tqdm import tqdm
+
+    with tqdm(unit="shard", desc=desc) as bar:
+        def progress(done: int, n: int, *values: int) -> None:
             bar.total = n
-            bar.set_postfix(regenerated=regenerated)
+            if counts:
+                bar.set_postfix(dict(zip(counts, values)))
             bar.update(done - bar.n)
 
         try:
-            res = resettle(src, dst, workers=workers, progress=progress)
+            res = fn(src, dst, workers=workers, progress=progress)
         except ValueError as e:
             raise typer.BadParameter(str(e)) from e
     typer.echo(json.dumps(res))
