@@ -5,13 +5,14 @@ closes per suite, which points at the objects rather than at a model. Three chec
 object's *observed top*: the highest point of its label in the camera's cloud (what a planner
 sees; a flat object lying on the table has a low one):
 
-* ``cell``: isolated replay logs, attempts and outcomes by observed top (the scenes are rebuilt
-  and re-rendered from the log, checked against its digests, so ``--no-clouds`` logs work).
-* ``labels``: for the isolated attempts with the given outcomes, the same grasp in the same scene
+* ``cell``: replay logs, attempts and outcomes by observed top (the scenes are rebuilt and
+  re-rendered from the log, checked against its digests, so ``--no-clouds`` logs work); in clutter
+  the object is the one the grasp closes on.
+* ``labels``: for the attempts with the given outcomes, the same grasp in the same scene
   through the labeller (``sim.trial.label_grasp``, 25 perturbed trials: what trains the models)
   and one nominal teleported trial: does the training signal agree with the cell?
-* ``picks``: every executed pick of one or more models' isolated suites through the labeller: the
-  mean robustness of what each model picked, with its cluster-bootstrap SE (objects), and each
+* ``picks``: every executed pick of one or more models' suites through the labeller: the mean
+  robustness of what each model picked, with its cluster-bootstrap SE (the cell's clusters), and each
   model against the first, paired on the same episodes. One Bernoulli outcome per pick is what
   the cell's GSR counts; the picks' 25-trial robustness estimates the same success rate (under the
   label's perturbations) with the outcome's own coin flip averaged out.
@@ -59,12 +60,36 @@ def observed_tops(points: np.ndarray, labels: np.ndarray) -> dict[int, float]:
     return {int(k): float(points[labels == k, 2].max()) for k in np.unique(labels) if k >= 0}
 
 
+def grasped_label(points: np.ndarray, labels: np.ndarray, T_world_grasp: np.ndarray) -> int | None:
+    """The object a grasp closes on: the label with the most points in the open hand's closing
+    region (``planners.hand.closing_region``); None when no object point is there."""
+    from planners.hand import closing_region
+
+    T = np.asarray(T_world_grasp, np.float64)
+    local = (np.asarray(points, np.float64) - T[:3, 3]) @ T[:3, :3]
+    lo, hi = closing_region()
+    inside = np.all((local >= lo) & (local <= hi), axis=1) & (np.asarray(labels) >= 0)
+    if not inside.any():
+        return None
+    ks, n = np.unique(np.asarray(labels)[inside], return_counts=True)
+    return int(ks[np.argmax(n)])
+
+
 def cell_rows(logs) -> list[dict]:
-    """One row per executed or declined isolated attempt: episode, object, observed top, outcome."""
-    from clients.replay.episode import _log_cell, cloud_digest, ReplayMismatch
+    """One row per isolated attempt (executed or declined) and per executed cluttered attempt:
+    episode, object, its observed top, outcome. A cluttered attempt's object is the one its grasp
+    closes on (``grasped_label``); the scene is rebuilt as the attempt saw it."""
+    from clients.replay.episode import _log_cell, attempt_cells, cloud_digest, ReplayMismatch
 
     rows = []
     for log in logs:
+        if log["kind"] == "cluttered":
+            for k, att, _cell, points, labels in attempt_cells(log):
+                lab = grasped_label(points, labels, att["grasp"])
+                rows.append({"episode": log["episode"], "attempt": k, "outcome": att["outcome"],
+                             "object": None if lab is None else log["spec"]["objects"][lab]["object_id"],
+                             "top_m": float("nan") if lab is None else observed_tops(points, labels)[lab]})
+            continue
         if log["kind"] != "isolated":
             continue
         att = log["attempts"][0]
@@ -82,45 +107,55 @@ def cell_rows(logs) -> list[dict]:
 
 
 def label_rows(logs, outcomes: set[str], n_trials: int = 25) -> list[dict]:
-    """Isolated attempts with an outcome in ``outcomes`` (``"all"``: every executed one): the labeller's successes on the same grasp
-    (seed 0) and one nominal teleported trial, next to the cell's outcome and the model's q."""
+    """Executed attempts with an outcome in ``outcomes`` (``"all"``: every one), isolated or
+    cluttered, in the scene as the attempt saw it: the labeller's successes on the same grasp and
+    object (seed 0) and one nominal teleported trial, next to the cell's outcome and the model's q.
+    ``cluster``: the bootstrap cluster of the cell (isolated: the object; cluttered: the scene). A
+    cluttered grasp with no object point between its pads gets 0 successes (nothing to label)."""
+    from clients.replay.episode import attempt_cells
     from model.pose import Pose
-    from sim.gripper import Gripper
-    from sim.scene import SceneSpec, build_scene
     from sim.trial import label_grasp, run_trial
 
     rows = []
     for log in logs:
-        att = log["attempts"][0]
-        if log["kind"] != "isolated" or att.get("grasp") is None or not ("all" in outcomes or att["outcome"] in outcomes):
+        if log["kind"] not in ("isolated", "cluttered"):
             continue
-        scene = build_scene(SceneSpec.from_dict(log["spec"]))
-        try:
-            g = Gripper(scene.world)
-            T = Pose.from_matrix(np.asarray(att["grasp"], np.float64))
-            state = scene.world.save_state()
-            nominal = run_trial(scene, g, T, 0).outcome.name.lower()
-            scene.world.restore_state(state)
-            lab = label_grasp(scene, g, T, 0, np.random.default_rng(0), state, n_trials=n_trials)
-        finally:
-            scene.world.close()
-        rows.append({"episode": log["episode"], "object": log["spec"]["objects"][0]["object_id"],
-                     "cell": att["outcome"], "teleported": nominal,
-                     "label_successes": lab.successes, "label_trials": lab.trials,
-                     "q": float(att["plan"]["response"]["grasps"][0]["quality"])})
+        for k, att, cell, points, labels in attempt_cells(log):
+            if not ("all" in outcomes or att["outcome"] in outcomes):
+                continue
+            target = 0 if log["kind"] == "isolated" else grasped_label(points, labels, att["grasp"])
+            row = {"episode": log["episode"], "attempt": k, "cell": att["outcome"],
+                   "cluster": log["spec"]["objects"][0]["object_id"] if log["kind"] == "isolated" else log["episode"],
+                   "object": None if target is None else log["spec"]["objects"][target]["object_id"],
+                   "q": float(att["plan"]["response"]["grasps"][0]["quality"])}
+            if target is None:
+                row.update(teleported="empty", label_collision=0, label_successes=0, label_trials=n_trials,
+                           label_robustness=0.0)
+            else:
+                scene, g = cell.scene, cell.gripper
+                T = Pose.from_matrix(np.asarray(att["grasp"], np.float64))
+                state = scene.world.save_state()
+                row["teleported"] = run_trial(scene, g, T, target).outcome.name.lower()
+                scene.world.restore_state(state)
+                lab = label_grasp(scene, g, T, target, np.random.default_rng(0), state, n_trials=n_trials)
+                # a hand that intersects the scene at the nominal grasp is a collision label: robustness 0
+                row.update(label_collision=lab.collision, label_successes=lab.successes, label_trials=lab.trials,
+                           label_robustness=lab.robustness)
+            rows.append(row)
     return rows
 
 
 def pick_summary(rows_by_model: dict[str, list[dict]]) -> list[dict]:
-    """Mean label robustness of each model's picks (clusters: objects), and each model minus the
-    first on the episodes both executed (paired cluster bootstrap, ``clients.replay.stats``)."""
+    """Mean label robustness of each model's picks (clusters: each row's ``cluster``, the cell's),
+    and each model minus the first on the episodes both executed (paired cluster bootstrap,
+    ``clients.replay.stats``)."""
     from clients.replay.stats import cluster_bootstrap_se, paired_difference, ratio
 
     def per_object(rows, episodes):
-        objs = sorted({r["object"] for r in rows if r["episode"] in episodes})
-        num = np.array([sum(r["label_successes"] / r["label_trials"] for r in rows
-                            if r["object"] == o and r["episode"] in episodes) for o in objs])
-        den = np.array([sum(1 for r in rows if r["object"] == o and r["episode"] in episodes) for o in objs], float)
+        objs = sorted({r["cluster"] for r in rows if r["episode"] in episodes})
+        num = np.array([sum(r["label_robustness"] for r in rows
+                            if r["cluster"] == o and r["episode"] in episodes) for o in objs])
+        den = np.array([sum(1 for r in rows if r["cluster"] == o and r["episode"] in episodes) for o in objs], float)
         return objs, num, den
 
     names = list(rows_by_model)
@@ -134,13 +169,14 @@ def pick_summary(rows_by_model: dict[str, list[dict]]) -> list[dict]:
         _, num, den = per_object(rows, eps)
         row = {"model": name, "picks": int(den.sum()), "robustness": ratio(num, den),
                "robustness_se": cluster_bootstrap_se(num, den),
-               "cell_gsr": float(np.mean([r["cell"] == "success" for r in rows]))}
+               "cell_gsr": float(np.mean([r["cell"] == "success" for r in rows])),
+               "label_collisions": int(sum(r["label_collision"] for r in rows))}
         if name != names[0]:
             both = eps & {r["episode"] for r in ref}
             oa, na, da = per_object(rows, both)
             ob, nb, db = per_object(ref, both)
             if oa != ob:
-                raise ValueError(f"{name} and {names[0]}: the shared episodes cover different objects")
+                raise ValueError(f"{name} and {names[0]}: the shared episodes cover different clusters")
             row["minus_first"], row["minus_first_se"] = paired_difference(na, da, nb, db)
         out.append(row)
     return out
@@ -209,7 +245,7 @@ def main(argv=None) -> None:
         rows = cell_rows(load_logs(a.paths))
         for b, c in sorted(_by_bin(rows).items()):
             n = sum(v for k, v in c.items() if k != "no_grasp")
-            print(f"observed top {b}: {sum(c.values())} trials, {n} attempts, GSR {c['success'] / max(n, 1):.3f}, {dict(c)}")
+            print(f"observed top {b}: {sum(c.values())} trials or attempts, {n} executed, GSR {c['success'] / max(n, 1):.3f}, {dict(c)}")
         for obj in sorted({r["object"] for r in rows if r["outcome"] != "success"}):
             mine = [r for r in rows if r["object"] == obj]
             print(f"  {obj}: top {1e3 * np.nanmedian([r['top_m'] for r in mine]):.0f} mm, "
@@ -217,19 +253,23 @@ def main(argv=None) -> None:
     elif a.check == "labels":
         rows = label_rows(load_logs(a.paths), set(a.outcomes.split(",")))
         for r in rows:
-            print(f"{r['episode']}: cell {r['cell']}, teleported {r['teleported']}, "
-                  f"label {r['label_successes']}/{r['label_trials']}, q {r['q']:.2f}")
+            what = "collision" if r["label_collision"] else f"{r['label_successes']}/{r['label_trials']}"
+            print(f"{r['episode']} #{r['attempt']}: cell {r['cell']}, teleported {r['teleported']}, label {what}, q {r['q']:.2f}")
     elif a.check == "picks":
         spec = [p.split("=", 1) for p in a.paths]
         if any(len(s) != 2 or not s[0] for s in spec):
             ap.error("picks: paths must be NAME=FOLDER")
         by = {n: label_rows(load_logs([f]), {"all"}) for n, f in spec}
+        if a.json:  # the labelled picks are the costly part: keep them even if the summary fails
+            with open(a.json, "w") as f:
+                json.dump({"check": a.check, "paths": a.paths, "rows": {"picks": by}}, f, indent=1)
         rows = pick_summary(by)
         for r in rows:
             extra = (f", minus {spec[0][0]} {100 * r['minus_first']:+.1f} ± {100 * r['minus_first_se']:.1f} pp"
                      if "minus_first" in r else "")
             print(f"{r['model']}: {r['picks']} picks, label robustness {100 * r['robustness']:.1f} ± "
-                  f"{100 * r['robustness_se']:.1f} % (cell GSR {100 * r['cell_gsr']:.1f} %){extra}")
+                  f"{100 * r['robustness_se']:.1f} % (cell GSR {100 * r['cell_gsr']:.1f} %; "
+                  f"{r['label_collisions']} labelled collisions){extra}")
         rows = {"summary": rows, "picks": by}
     else:
         if len(a.paths) != 1 or not a.weights:

@@ -26,3 +26,36 @@ def test_top_bins_split_flat_low_and_the_rest_at_their_edges():
         top_bin(float("nan"))
     with pytest.raises(ValueError, match="outside the bins"):
         top_bin(-0.001)
+
+
+def test_the_grasped_object_is_the_label_with_most_points_between_the_pads():
+    from bench.shared_failures import grasped_label
+
+    T = np.eye(4)
+    T[:3, 3] = [0.0, 0.0, 0.1]  # approach along +z: the pads sweep z in [0.05, 0.1] here
+    pts = np.array([[0.0, 0.0, 0.08], [0.01, 0.0, 0.07], [0.02, 0.0, 0.06],  # object 2, between the pads
+                    [0.0, 0.0, 0.09], [0.3, 0.0, 0.08], [0.0, 0.0, 0.2], [0.0, 0.0, 0.075]])
+    lab = np.array([2, 2, 2, 1, 1, 1, -1])
+    assert grasped_label(pts, lab, T) == 2
+    assert grasped_label(pts[3:], lab[3:], T) == 1  # one point of 1 inside; the table's point never counts
+    assert grasped_label(pts[4:], lab[4:], T) is None
+
+
+def test_pick_summary_pools_label_robustness_by_cluster_and_pairs_on_shared_episodes():
+    from bench.shared_failures import pick_summary
+
+    def row(ep, cluster, rob, cell="success", collision=0):
+        return {"episode": ep, "cluster": cluster, "label_robustness": rob, "cell": cell, "label_collision": collision}
+
+    a = [row("e1", "o1", 1.0), row("e2", "o1", 0.6), row("e3", "o2", 0.2, "empty"), row("e4", "o3", 0.0, "collision", 1)]
+    b = [row("e1", "o1", 1.0), row("e2", "o1", 0.8), row("e3", "o2", 0.6), row("e4", "o3", 0.4)]
+    ra, rb = pick_summary({"a": a, "b": b})
+    assert ra["picks"] == 4 and ra["robustness"] == pytest.approx(0.45) and ra["cell_gsr"] == pytest.approx(0.5)
+    assert ra["label_collisions"] == 1 and "minus_first" not in ra
+    assert rb["robustness"] == pytest.approx(0.7)
+    assert rb["minus_first"] == pytest.approx(0.25) and 0 < rb["minus_first_se"] < 0.25
+    # an episode only one model played is left out of the paired difference
+    (_, rc) = pick_summary({"a": a, "c": b[:3] + [row("e9", "o3", 1.0)]})
+    assert rc["minus_first"] == pytest.approx((1.0 + 0.8 + 0.6) / 3 - (1.0 + 0.6 + 0.2) / 3)
+    with pytest.raises(ValueError, match="rows_by_model"):
+        pick_summary({})
