@@ -1,7 +1,7 @@
 """Failures every model shares on the test objects, and how low objects fare (RESULTS.md W).
 
 Every model has the same ``no_grasp`` count on the test-object isolated suites and 2-8 ``empty``
-closes per suite, which points at the objects rather than at a model. Three checks, by the
+closes per suite, which points at the objects rather than at a model. Four checks, by the
 object's *observed top*: the highest point of its label in the camera's cloud (what a planner
 sees; a flat object lying on the table has a low one):
 
@@ -151,7 +151,7 @@ def pick_summary(rows_by_model: dict[str, list[dict]]) -> list[dict]:
     ``clients.replay.stats``)."""
     from clients.replay.stats import cluster_bootstrap_se, paired_difference, ratio
 
-    def per_object(rows, episodes):
+    def per_cluster(rows, episodes):
         objs = sorted({r["cluster"] for r in rows if r["episode"] in episodes})
         num = np.array([sum(r["label_robustness"] for r in rows
                             if r["cluster"] == o and r["episode"] in episodes) for o in objs])
@@ -166,15 +166,15 @@ def pick_summary(rows_by_model: dict[str, list[dict]]) -> list[dict]:
     for name in names:
         rows = rows_by_model[name]
         eps = {r["episode"] for r in rows}
-        _, num, den = per_object(rows, eps)
+        _, num, den = per_cluster(rows, eps)
         row = {"model": name, "picks": int(den.sum()), "robustness": ratio(num, den),
                "robustness_se": cluster_bootstrap_se(num, den),
                "cell_gsr": float(np.mean([r["cell"] == "success" for r in rows])),
                "label_collisions": int(sum(r["label_collision"] for r in rows))}
         if name != names[0]:
             both = eps & {r["episode"] for r in ref}
-            oa, na, da = per_object(rows, both)
-            ob, nb, db = per_object(ref, both)
+            oa, na, da = per_cluster(rows, both)
+            ob, nb, db = per_cluster(ref, both)
             if oa != ob:
                 raise ValueError(f"{name} and {names[0]}: the shared episodes cover different clusters")
             row["minus_first"], row["minus_first_se"] = paired_difference(na, da, nb, db)
