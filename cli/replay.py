@@ -327,6 +327,20 @@ def rejudge(src: Path = typer.Argument(..., exists=True, file_okay=False, help="
     _report(out)
 
 
+@app.command("pack")
+def pack(src: Path = typer.Argument(..., exists=True, file_okay=False, help="folder of replay logs (an --out of run)"),
+         dst: Path = typer.Argument(..., help="where the copies go (same relative paths)")) -> None:
+    """Copy every log under SRC to DST without its stored clouds (``without_clouds``): small enough
+    to commit, and every tool that needs a cloud re-renders it from the spec and checks its digest."""
+    from clients.replay.episode import pack_logs
+
+    try:
+        n = pack_logs(src, dst)
+    except ValueError as e:
+        raise typer.BadParameter(str(e), param_hint="dst" if str(e).startswith("dst") else "src")
+    typer.echo(f"{n} logs -> {dst}")
+
+
 @app.command("drift")
 def drift(logs: list[Path] = typer.Argument(..., exists=True, help="replay logs or folders of them"),
           seconds: float = typer.Option(0.25, min=0.01, max=10.0, help="physics time (default: the 5 cm approach)"),

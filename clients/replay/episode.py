@@ -22,6 +22,7 @@ and the logged requests can be sent to another server for comparison (``resend_e
 """
 from __future__ import annotations
 
+import copy
 import hashlib
 import time
 from dataclasses import asdict, dataclass, field
@@ -34,7 +35,7 @@ from clients import GraspClient, wire
 
 __all__ = ["PlannerConfig", "EpisodeConfig", "run_episode", "save_log", "load_log", "replay_episode",
            "resend_episode", "rejudge_episode", "attempt_cells", "ReplayMismatch", "FORMAT", "OUTCOMES",
-           "attempt_seed"]
+           "attempt_seed", "without_clouds", "pack_logs"]
 
 FORMAT = "equigq-replay/1"
 #: the keys of ``sim.trial.APPROACH_STOPS`` (not imported: this module loads without the simulator)
@@ -309,6 +310,35 @@ def load_log(path: str | Path) -> dict[str, Any]:
     if log.get("format") != FORMAT:
         raise ValueError(f"{path}: not a replay log (format {log.get('format')!r}, expected {FORMAT!r})")
     return log
+
+
+def without_clouds(log: dict[str, Any]) -> dict[str, Any]:
+    """A copy of ``log`` without its stored clouds, as ``store_clouds=False`` would have written it:
+    the scene spec and every digest stay, so ``attempt_cells`` re-renders and checks each cloud."""
+    attempts = []
+    for att in log["attempts"]:  # keys stay in their order: a log without clouds packs to the same bytes
+        req = {k: v for k, v in att["encode"]["request"].items() if k not in ("points", "labels")}
+        enc = {k: (req if k == "request" else v) for k, v in att["encode"].items()}
+        attempts.append({k: (enc if k == "encode" else v) for k, v in att.items()})
+    out = copy.deepcopy({k: (attempts if k == "attempts" else v) for k, v in log.items()})
+    if "store_clouds" in out.get("config", {}):
+        out["config"]["store_clouds"] = False
+    return out
+
+
+def pack_logs(src: str | Path, dst: str | Path) -> int:
+    """Every log under ``src`` (its ``server-logs`` left out) written under ``dst`` at the same
+    relative path, ``without_clouds``: an archive small enough to commit (RESULTS.md W). Returns
+    the number of logs; a ``dst`` inside ``src`` or an ``src`` with no log is a ValueError."""
+    src, dst = Path(src).resolve(), Path(dst).resolve()
+    if dst == src or src in dst.parents:
+        raise ValueError(f"dst: {dst} lies inside src {src}")
+    files = [f for f in sorted(src.rglob("*.msgpack")) if "server-logs" not in f.relative_to(src).parts]
+    if not files:
+        raise ValueError(f"src: no replay log (*.msgpack) under {src}")
+    for f in files:
+        save_log(without_clouds(load_log(f)), dst / f.relative_to(src))
+    return len(files)
 
 
 def _spec(log: dict[str, Any]):

@@ -247,3 +247,34 @@ def test_episode_config_keeps_the_approach_stop_rule_and_old_logs_read_as_contac
     assert EpisodeConfig.from_dict(old).approach_stop == "contact"
     with pytest.raises(ValueError, match="approach_stop"):
         EpisodeConfig("isolated", approach_stop="touch")
+
+
+def test_packed_logs_drop_the_clouds_and_still_replay(episode, tmp_path):
+    from clients.replay.episode import attempt_cells, pack_logs
+
+    log, path = episode
+    src = path.parent
+    (src / "server-logs").mkdir(exist_ok=True)
+    assert pack_logs(src, tmp_path / "packed") == 1
+    assert not (tmp_path / "packed" / "server-logs").exists()
+    packed_path = tmp_path / "packed" / path.name
+    packed = load_log(packed_path)
+    assert packed_path.stat().st_size < path.stat().st_size / 10
+    assert all("points" not in a["encode"]["request"] and "labels" not in a["encode"]["request"] for a in packed["attempts"])
+    assert "points" in load_log(path)["attempts"][0]["encode"]["request"]  # the source is untouched
+    assert [a["cloud_sha256"] for a in packed["attempts"]] == [a["cloud_sha256"] for a in log["attempts"]]
+    # the cloud comes back from the spec, bit for bit (attempt_cells checks the digest)
+    for k, att, _cell, points, labels in attempt_cells(packed):
+        np.testing.assert_array_equal(points, log["attempts"][k]["encode"]["request"]["points"])
+    assert [r["replayed"] for r in replay_episode(packed)] == [a["outcome"] for a in log["attempts"]]
+    # a log without clouds packs to the same bytes (the committed archives can be re-made exactly)
+    assert pack_logs(tmp_path / "packed", tmp_path / "again") == 1
+    assert (tmp_path / "again" / path.name).read_bytes() == packed_path.read_bytes()
+    with pytest.raises(ValueError, match="dst"):
+        pack_logs(src, src / "inside")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="src: no replay log"):
+        pack_logs(tmp_path / "empty", tmp_path / "x")
+    out = subprocess.run([sys.executable, "-c", "from cli import app; app()", "replay", "pack", str(src), str(src / "in")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "dst" in out.stderr, out.stdout + out.stderr
