@@ -9,8 +9,9 @@ sees; a flat object lying on the table has a low one):
   re-rendered from the log, checked against its digests, so ``--no-clouds`` logs work); in clutter
   the object is the one the grasp closes on.
 * ``labels``: for the attempts with the given outcomes, the same grasp in the same scene
-  through the labeller (``sim.trial.label_grasp``, 25 perturbed trials: what trains the models)
-  and one nominal teleported trial: does the training signal agree with the cell?
+  through the labeller (``clients.replay.label.label_attempts``: ``sim.trial.label_grasp``, 25
+  perturbed trials, the full protocol, the object between the pads) and one nominal teleported
+  trial: does the training signal agree with the cell?
 * ``picks``: every executed pick of one or more models' suites through the labeller: the mean
   robustness of what each model picked, with its cluster-bootstrap SE (the cell's clusters), and each
   model against the first, paired on the same episodes. One Bernoulli outcome per pick is what
@@ -62,17 +63,11 @@ def observed_tops(points: np.ndarray, labels: np.ndarray) -> dict[int, float]:
 
 def grasped_label(points: np.ndarray, labels: np.ndarray, T_world_grasp: np.ndarray) -> int | None:
     """The object a grasp closes on: the label with the most points in the open hand's closing
-    region (``planners.hand.closing_region``); None when no object point is there."""
+    region (``clients.replay.label.grasped_label`` over ``planners.hand.closing_region``)."""
+    from clients.replay.label import grasped_label as most_points_in
     from planners.hand import closing_region
 
-    T = np.asarray(T_world_grasp, np.float64)
-    local = (np.asarray(points, np.float64) - T[:3, 3]) @ T[:3, :3]
-    lo, hi = closing_region()
-    inside = np.all((local >= lo) & (local <= hi), axis=1) & (np.asarray(labels) >= 0)
-    if not inside.any():
-        return None
-    ks, n = np.unique(np.asarray(labels)[inside], return_counts=True)
-    return int(ks[np.argmax(n)])
+    return most_points_in(points, labels, T_world_grasp, closing_region())
 
 
 def cell_rows(logs) -> list[dict]:
@@ -108,40 +103,27 @@ def cell_rows(logs) -> list[dict]:
 
 def label_rows(logs, outcomes: set[str], n_trials: int = 25) -> list[dict]:
     """Executed attempts with an outcome in ``outcomes`` (``"all"``: every one), isolated or
-    cluttered, in the scene as the attempt saw it: the labeller's successes on the same grasp and
-    object (seed 0) and one nominal teleported trial, next to the cell's outcome and the model's q.
-    ``cluster``: the bootstrap cluster of the cell (isolated: the object; cluttered: the scene). A
-    cluttered grasp with no object point between its pads gets 0 successes (nothing to label)."""
-    from clients.replay.episode import attempt_cells
-    from model.pose import Pose
-    from sim.trial import label_grasp, run_trial
+    cluttered, labelled by ``clients.replay.label.label_attempts`` in the scene as the attempt saw
+    it: the full protocol (as val and the labeller's own checks), the object between the pads,
+    seed 0, plus one nominal trial. ``cluster``: the cell's bootstrap cluster (isolated: the object;
+    cluttered: the scene)."""
+    from clients.replay.label import label_attempts
 
     rows = []
     for log in logs:
         if log["kind"] not in ("isolated", "cluttered"):
             continue
-        for k, att, cell, points, labels in attempt_cells(log):
-            if not ("all" in outcomes or att["outcome"] in outcomes):
+        if not ("all" in outcomes or any(a["outcome"] in outcomes for a in log["attempts"])):
+            continue
+        for r in label_attempts(log, protocol="full", n_trials=n_trials, target="between_pads", nominal=True):
+            if not ("all" in outcomes or r["outcome"] in outcomes):
                 continue
-            target = 0 if log["kind"] == "isolated" else grasped_label(points, labels, att["grasp"])
-            row = {"episode": log["episode"], "attempt": k, "cell": att["outcome"],
-                   "cluster": log["spec"]["objects"][0]["object_id"] if log["kind"] == "isolated" else log["episode"],
-                   "object": None if target is None else log["spec"]["objects"][target]["object_id"],
-                   "q": float(att["plan"]["response"]["grasps"][0]["quality"])}
-            if target is None:
-                row.update(teleported="empty", label_collision=0, label_successes=0, label_trials=n_trials,
-                           label_robustness=0.0)
-            else:
-                scene, g = cell.scene, cell.gripper
-                T = Pose.from_matrix(np.asarray(att["grasp"], np.float64))
-                state = scene.world.save_state()
-                row["teleported"] = run_trial(scene, g, T, target).outcome.name.lower()
-                scene.world.restore_state(state)
-                lab = label_grasp(scene, g, T, target, np.random.default_rng(0), state, n_trials=n_trials)
-                # a hand that intersects the scene at the nominal grasp is a collision label: robustness 0
-                row.update(label_collision=lab.collision, label_successes=lab.successes, label_trials=lab.trials,
-                           label_robustness=lab.robustness)
-            rows.append(row)
+            rows.append({"episode": r["episode"], "attempt": r["attempt"], "cell": r["outcome"],
+                         "cluster": log["spec"]["objects"][0]["object_id"] if log["kind"] == "isolated" else log["episode"],
+                         "object": None if r["target"] is None else log["spec"]["objects"][r["target"]]["object_id"],
+                         "q": float(r["net_q"]), "teleported": r["nominal"], "label_collision": int(r["label_collision"]),
+                         "label_successes": r["successes"], "label_trials": r["trials"] or n_trials,
+                         "label_robustness": r["label_q"]})
     return rows
 
 

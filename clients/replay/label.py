@@ -17,7 +17,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-__all__ = ["label_attempts", "label_summary", "label_markdown"]
+__all__ = ["label_attempts", "grasped_label", "label_summary", "label_markdown"]
 
 
 def _nearest_body(scene, t: np.ndarray) -> tuple[int, float]:
@@ -31,35 +31,67 @@ def _nearest_body(scene, t: np.ndarray) -> tuple[int, float]:
 
 
 def label_attempts(log: dict[str, Any], *, protocol: str = "fast", n_trials: int = 25, seed: int = 0,
-                   object_set=None) -> list[dict[str, Any]]:
+                   object_set=None, target: str = "nearest", nominal: bool = False) -> list[dict[str, Any]]:
     """One row per executed attempt: the cell's outcome, the network's q and c of the pick (from
     the logged plan response), and the dataset label of the same grasp in the same scene:
     ``label_q`` = successes / trials (0 for a colliding grasp), ``label_collision``.
 
     protocol: ``sim.trial.PROTOCOLS`` key (data v2 train was labelled with ``fast``); n_trials:
-    the paper's 25; seed: the perturbations' generator seed (the same for every attempt)."""
+    the paper's 25; seed: the perturbations' generator seed (the same for every attempt).
+    target: which object the label lifts: ``nearest`` (the body whose AABB is nearest the TCP) or
+    ``between_pads`` (the label with the most cloud points in the open hand's closing region; an
+    attempt with none there gets ``label_q`` 0 and ``target`` None: nothing to lift).
+    nominal: also one unperturbed trial of the grasp placed directly (``nominal``: its outcome),
+    which tells the label's perturbations from the cell's approach."""
     from clients.replay.episode import attempt_cells
     from model.pose import Pose
-    from sim.trial import PROTOCOLS, label_grasp
+    from planners.hand import closing_region
+    from sim.trial import PROTOCOLS, label_grasp, run_trial
 
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol: expected one of {sorted(PROTOCOLS)}, got {protocol!r}")
     if isinstance(n_trials, bool) or not isinstance(n_trials, (int, np.integer)) or n_trials < 1:
         raise ValueError(f"n_trials: expected an integer >= 1, got {n_trials!r}")
+    if target not in ("nearest", "between_pads"):
+        raise ValueError(f"target: expected nearest or between_pads, got {target!r}")
     rows = []
-    for _, att, cell, _, _ in attempt_cells(log, object_set):
+    for _, att, cell, points, labels in attempt_cells(log, object_set):
         T = Pose.from_matrix(np.asarray(att["grasp"], np.float64))
-        target, gap = _nearest_body(cell.scene, T.t)
-        state = cell.scene.world.save_state()
-        lab = label_grasp(cell.scene, cell.gripper, T, target, np.random.default_rng(seed), state, n_trials,
-                          protocol=PROTOCOLS[protocol])
+        if target == "nearest":
+            index, gap = _nearest_body(cell.scene, T.t)
+        else:
+            index, gap = grasped_label(points, labels, np.asarray(att["grasp"], np.float64), closing_region()), None
         picked = (att["plan"]["response"].get("grasps") or [{}])[0]
-        rows.append({"episode": log["episode"], "kind": log["config"]["kind"], "attempt": int(att["index"]),
-                     "outcome": att["outcome"], "net_q": picked.get("quality"), "net_c": picked.get("collision"),
-                     "label_q": 0.0 if lab.collision else lab.successes / max(lab.trials, 1),
-                     "label_collision": bool(lab.collision), "trials": int(lab.trials), "target": target,
-                     "target_gap_m": gap, "protocol": protocol})
+        row = {"episode": log["episode"], "kind": log["config"]["kind"], "attempt": int(att["index"]),
+               "outcome": att["outcome"], "net_q": picked.get("quality"), "net_c": picked.get("collision"),
+               "target": index, "target_gap_m": gap, "protocol": protocol}
+        if index is None:
+            rows.append({**row, "label_q": 0.0, "label_collision": False, "trials": 0, "successes": 0,
+                         **({"nominal": "empty"} if nominal else {})})
+            continue
+        state = cell.scene.world.save_state()
+        if nominal:
+            row["nominal"] = run_trial(cell.scene, cell.gripper, T, index).outcome.name.lower()
+            cell.scene.world.restore_state(state)
+        lab = label_grasp(cell.scene, cell.gripper, T, index, np.random.default_rng(seed), state, n_trials,
+                          protocol=PROTOCOLS[protocol])
+        rows.append({**row, "label_q": 0.0 if lab.collision else lab.successes / max(lab.trials, 1),
+                     "label_collision": bool(lab.collision), "trials": int(lab.trials), "successes": int(lab.successes)})
     return rows
+
+
+def grasped_label(points: np.ndarray, labels: np.ndarray, T_world_grasp: np.ndarray, region) -> int | None:
+    """The label with the most points of a cloud inside ``region`` (``(lo, hi)`` in the grasp frame,
+    e.g. ``planners.hand.closing_region()``) at ``T_world_grasp`` (4, 4); None when no object point
+    (label >= 0) is there."""
+    T = np.asarray(T_world_grasp, np.float64)
+    local = (np.asarray(points, np.float64) - T[:3, 3]) @ T[:3, :3]
+    lo, hi = region
+    inside = np.all((local >= lo) & (local <= hi), axis=1) & (np.asarray(labels) >= 0)
+    if not inside.any():
+        return None
+    ks, n = np.unique(np.asarray(labels)[inside], return_counts=True)
+    return int(ks[np.argmax(n)])
 
 
 def label_summary(rows: Iterable[dict[str, Any]], threshold: float = 0.5) -> list[dict[str, Any]]:
