@@ -212,10 +212,22 @@ def test_label_the_cells_picks_with_the_dataset_protocol(episode, tmp_path):
                           "--trials", "5", "--json", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stdout + res.stderr
     assert [r["label_q"] for r in json.loads(out.read_text())] == [r["label_q"] for r in rows]
+    # the object between the pads, with a nominal trial: the same attempts, the same seeded labels
+    # wherever both rules pick the same object, and nothing labelled where no object is between the pads
+    pads = label_attempts(load_log(path), protocol="fast", n_trials=5, target="between_pads", nominal=True)
+    assert [r["attempt"] for r in pads] == [r["attempt"] for r in rows]
+    for p, r in zip(pads, rows):
+        assert p["nominal"] in OUTCOMES and p["target_gap_m"] is None
+        if p["target"] == r["target"]:
+            assert p["label_q"] == r["label_q"]  # the nominal trial leaves the label's world as it was
+        if p["target"] is None:
+            assert p["label_q"] == 0.0 and p["trials"] == 0
     with pytest.raises(ValueError, match="protocol"):
         label_attempts(log, protocol="slow")
     with pytest.raises(ValueError, match="n_trials"):
         label_attempts(log, n_trials=0)
+    with pytest.raises(ValueError, match="target"):
+        label_attempts(log, target="closest")
 
 
 def test_replay_cli_job_budget_reaches_the_server_and_the_client(tmp_path):
