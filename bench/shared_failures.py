@@ -21,9 +21,10 @@ sees; a flat object lying on the table has a low one):
   grasps by observed top: mean label, mean predicted q, AUROC of q on them, and the label of
   the grasp a ranking planner would pick per object.
 
-    python -m bench.shared_failures cell runs/w/pb-iso-s0/equigqnet runs/w/pb-iso-s1/equigqnet
-    python -m bench.shared_failures labels runs/w/pb-iso-s0/equigqnet --outcomes empty,slipped
-    python -m bench.shared_failures picks equigqnet=runs/w/pb-iso-s0/equigqnet light=runs/w/pb-iso-s0/light
+    L=clients/replay/results/logs      # the committed logs of RESULTS W (equigq replay pack)
+    python -m bench.shared_failures cell $L/pb-s0-isolated/equigqnet $L/pb-s1-isolated/equigqnet
+    python -m bench.shared_failures labels $L/pb-s0-isolated/equigqnet --outcomes empty,slipped
+    python -m bench.shared_failures picks equigqnet=$L/pb-s0-isolated/equigqnet light=$L/pb-s0-isolated/light
     python -m bench.shared_failures calibration data/v2/val --weights model/weights/equigqnet.pt
 """
 from __future__ import annotations
