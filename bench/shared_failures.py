@@ -35,6 +35,8 @@ from collections import Counter, defaultdict
 
 import numpy as np
 
+from clients.replay.label import grasped_label  # the object a grasp closes on
+
 #: m, edges of the observed-top bins: flat objects, low objects, the rest.
 TOP_BINS = (0.0, 0.025, 0.04, np.inf)
 
@@ -62,43 +64,23 @@ def observed_tops(points: np.ndarray, labels: np.ndarray) -> dict[int, float]:
     return {int(k): float(points[labels == k, 2].max()) for k in np.unique(labels) if k >= 0}
 
 
-def grasped_label(points: np.ndarray, labels: np.ndarray, T_world_grasp: np.ndarray) -> int | None:
-    """The object a grasp closes on: the label with the most points in the open hand's closing
-    region (``clients.replay.label.grasped_label`` over ``planners.hand.closing_region``)."""
-    from clients.replay.label import grasped_label as most_points_in
-    from planners.hand import closing_region
-
-    return most_points_in(points, labels, T_world_grasp, closing_region())
-
-
 def cell_rows(logs) -> list[dict]:
     """One row per isolated attempt (executed or declined) and per executed cluttered attempt:
     episode, object, its observed top, outcome. A cluttered attempt's object is the one its grasp
-    closes on (``grasped_label``); the scene is rebuilt as the attempt saw it."""
-    from clients.replay.episode import _log_cell, attempt_cells, cloud_digest, ReplayMismatch
+    closes on (``grasped_label``); the scene is rebuilt as the attempt saw it (``attempt_cells``)."""
+    from clients.replay.episode import attempt_cells
 
     rows = []
     for log in logs:
-        if log["kind"] == "cluttered":
-            for k, att, _cell, points, labels in attempt_cells(log):
-                lab = grasped_label(points, labels, att["grasp"])
-                rows.append({"episode": log["episode"], "attempt": k, "outcome": att["outcome"],
-                             "object": None if lab is None else log["spec"]["objects"][lab]["object_id"],
-                             "top_m": float("nan") if lab is None else observed_tops(points, labels)[lab]})
+        if log["kind"] not in ("isolated", "cluttered"):
             continue
-        if log["kind"] != "isolated":
-            continue
-        att = log["attempts"][0]
-        cell = _log_cell(log)
-        try:
-            points, labels = cell.observe()
-            if cloud_digest(points, labels) != att["cloud_sha256"]:
-                raise ReplayMismatch(f"{log['episode']}: re-rendered cloud differs from the log")
-            top = observed_tops(points, labels).get(0, float("nan"))
-        finally:
-            cell.close()
-        rows.append({"episode": log["episode"], "object": log["spec"]["objects"][0]["object_id"],
-                     "top_m": top, "outcome": att["outcome"]})
+        isolated = log["kind"] == "isolated"
+        for k, att, _cell, points, labels in attempt_cells(log, declined=isolated):
+            lab = 0 if isolated else grasped_label(points, labels, att["grasp"])
+            tops = observed_tops(points, labels)
+            rows.append({"episode": log["episode"], "attempt": k, "outcome": att["outcome"],
+                         "object": None if lab is None else log["spec"]["objects"][lab]["object_id"],
+                         "top_m": tops.get(lab, float("nan")) if lab is not None else float("nan")})
     return rows
 
 

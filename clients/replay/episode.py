@@ -353,14 +353,15 @@ def _log_cell(log: dict[str, Any], object_set=None, approach_stop: str | None = 
     return _Cell(_spec(log), object_set, stop)
 
 
-def attempt_cells(log: dict[str, Any], object_set=None):
-    """For every executed attempt of a log: ``(k, attempt, cell, points, labels)`` with the cell's
-    scene as that attempt saw it (a fresh scene, the logged grasps before it replayed; a restored
-    ``World.save_state`` would settle differently) and its re-rendered cloud, checked against the
-    logged digest (``ReplayMismatch``). The cell is closed when the caller moves on."""
+def attempt_cells(log: dict[str, Any], object_set=None, declined: bool = False):
+    """For every executed attempt of a log (``declined``: the ``no_grasp`` ones too):
+    ``(k, attempt, cell, points, labels)`` with the cell's scene as that attempt saw it (a fresh
+    scene, the logged grasps before it replayed; a restored ``World.save_state`` would settle
+    differently) and its re-rendered cloud, checked against the logged digest
+    (``ReplayMismatch``). The cell is closed when the caller moves on."""
     attempts = log["attempts"]
     for k, att in enumerate(attempts):
-        if att["grasp"] is None:
+        if att["grasp"] is None and not declined:
             continue
         cell = _log_cell(log, object_set)
         try:

@@ -45,7 +45,6 @@ def label_attempts(log: dict[str, Any], *, protocol: str = "fast", n_trials: int
     which tells the label's perturbations from the cell's approach."""
     from clients.replay.episode import attempt_cells
     from model.pose import Pose
-    from planners.hand import closing_region
     from sim.trial import PROTOCOLS, label_grasp, run_trial
 
     if protocol not in PROTOCOLS:
@@ -60,7 +59,7 @@ def label_attempts(log: dict[str, Any], *, protocol: str = "fast", n_trials: int
         if target == "nearest":
             index, gap = _nearest_body(cell.scene, T.t)
         else:
-            index, gap = grasped_label(points, labels, np.asarray(att["grasp"], np.float64), closing_region()), None
+            index, gap = grasped_label(points, labels, np.asarray(att["grasp"], np.float64)), None
         picked = (att["plan"]["response"].get("grasps") or [{}])[0]
         row = {"episode": log["episode"], "kind": log["config"]["kind"], "attempt": int(att["index"]),
                "outcome": att["outcome"], "net_q": picked.get("quality"), "net_c": picked.get("collision"),
@@ -80,13 +79,15 @@ def label_attempts(log: dict[str, Any], *, protocol: str = "fast", n_trials: int
     return rows
 
 
-def grasped_label(points: np.ndarray, labels: np.ndarray, T_world_grasp: np.ndarray, region) -> int | None:
-    """The label with the most points of a cloud inside ``region`` (``(lo, hi)`` in the grasp frame,
-    e.g. ``planners.hand.closing_region()``) at ``T_world_grasp`` (4, 4); None when no object point
-    (label >= 0) is there."""
+def grasped_label(points: np.ndarray, labels: np.ndarray, T_world_grasp: np.ndarray, region=None) -> int | None:
+    """The object a grasp closes on: the label with the most cloud points inside ``region``
+    (``(lo, hi)`` in the grasp frame; default ``planners.hand.closing_region()``, what the open
+    pads sweep) at ``T_world_grasp`` (4, 4); None when no object point (label >= 0) is there."""
+    from planners.hand import closing_region
+
     T = np.asarray(T_world_grasp, np.float64)
     local = (np.asarray(points, np.float64) - T[:3, 3]) @ T[:3, :3]
-    lo, hi = region
+    lo, hi = closing_region() if region is None else region
     inside = np.all((local >= lo) & (local <= hi), axis=1) & (np.asarray(labels) >= 0)
     if not inside.any():
         return None
