@@ -27,6 +27,9 @@ def train(
     n_points: int | None = typer.Option(None, help="points per crop (paper 1024); lower only for a budget, say why"),
     pool_k: int | None = typer.Option(None, min=0, help="MAF pools each grasp over the K crop points nearest its "
                                       "closing region (ModelConfig.pool_k; 0: all points, the paper)"),
+    equiv_widths: str | None = typer.Option(None, help="retained vector channels per encoder level, comma-separated "
+                                            "(ModelConfig.equiv_widths; paper 1,1,1,1); with --init from a "
+                                            "narrower checkpoint, model.widen keeps its function at the start"),
     support_band: float | None = typer.Option(None, min=0.0, max=0.05, help="leave points within this many metres "
                                               "of the table out of the crops (ModelConfig.support_band; 0: paper)"),
     grasps_per_crop: int = typer.Option(32, help="grasps sharing one crop encoding"),
@@ -53,10 +56,21 @@ def train(
 
     overrides = {**({"n_points": n_points} if n_points else {}), **({"pool_k": pool_k} if pool_k is not None else {}),
                  **({"support_band": support_band} if support_band is not None else {})}
+    if equiv_widths is not None:
+        try:
+            overrides["equiv_widths"] = tuple(int(w) for w in equiv_widths.split(","))
+        except ValueError as e:
+            raise typer.BadParameter(f"expected comma-separated integers, got {equiv_widths!r}",
+                                     param_hint="--equiv-widths") from e
+        if min(overrides["equiv_widths"]) < 1:
+            raise typer.BadParameter(f"every level needs >= 1 channel, got {equiv_widths!r}", param_hint="--equiv-widths")
     try:
         cfg = get_config(config, **overrides)
     except ValueError as e:  # e.g. pool_k above n_points, or on a model that does not pool per grasp
-        raise typer.BadParameter(str(e), param_hint="--pool-k" if "pool_k" in str(e) else "--config") from e
+        # a level count that does not match the config's other widths is --equiv-widths' error too
+        widths = equiv_widths is not None and "widths" in str(e)
+        hint = "--pool-k" if "pool_k" in str(e) else "--equiv-widths" if widths else "--config"
+        raise typer.BadParameter(str(e), param_hint=hint) from e
     try:
         precision, precision_why = resolve_precision(precision, device)
     except (ValueError, RuntimeError) as e:

@@ -210,6 +210,30 @@ def test_pool_k_run_starts_from_a_full_pool_checkpoint(toy_data, cache_dir, tmp_
     assert r.exit_code == 2 and "--pool-k" in r.output and "n_points=64" in r.output
 
 
+def test_equiv_widths_run_widens_a_narrow_checkpoint(toy_data, cache_dir, tmp_path, monkeypatch):
+    """--equiv-widths with --init from a one-channel EquiGQNet: the run starts from its weights
+    widened (model.widen), its checkpoint records the widths and where they came from; malformed
+    widths, or widths the other config fields do not fit, are refused naming --equiv-widths, and a
+    narrower run from a wider checkpoint is refused naming --init."""
+    monkeypatch.setenv("EQUIGQ_CACHE", str(cache_dir))
+    base = ["train", "--config", "equigqnet", "--data", str(toy_data), "--n-points", "64", "--threads", "1",
+            "--no-progress", "--epochs", "0.05"]
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "a")])
+    assert r.exit_code == 0, r.output
+    src = tmp_path / "a" / "final.pt"
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "b"), "--init", str(src), "--equiv-widths", "2,2,3,2"])
+    assert r.exit_code == 0, r.output
+    a, b = (torch.load(tmp_path / n / "final.pt", weights_only=False) for n in "ab")
+    assert tuple(b["config"]["equiv_widths"]) == (2, 2, 3, 2) and tuple(a["config"]["equiv_widths"]) == (1, 1, 1, 1)
+    assert b["meta"]["init_from"]["widened_from"] == {"equiv_widths": [1, 1, 1, 1]}
+    assert b["state_dict"]["maf.mix.W_x.2"].shape == (63, 9)
+    for bad in ("2,x,2,2", "2,0,2,2", "2,2"):
+        r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "bad"), "--equiv-widths", bad])
+        assert r.exit_code == 2 and "--equiv-widths" in r.output, (bad, r.output)
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "c"), "--init", str(tmp_path / "b" / "final.pt")])
+    assert r.exit_code == 2 and "--init" in r.output and "another config" in r.output
+
+
 def test_average_is_the_mean_of_the_weights_with_batchnorm_re_estimated(toy_data, cache_dir, tmp_path, monkeypatch):
     """equigq average: every parameter is the mean of the checkpoints'; BatchNorm's running
     statistics are re-estimated on training batches (not copied from either); the output scores

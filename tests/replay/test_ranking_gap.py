@@ -1,0 +1,55 @@
+"""``bench.ranking_gap``: box fractions in the grasp frame, and the 2-fold logistic check."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from model.metrics import roc_auc
+from bench.ranking_gap import BOXES, inside_fraction, summarise, two_fold_auroc
+
+
+def test_inside_fraction_counts_points_in_the_grasp_frame():
+    crop = np.array([[0.0, 0.0, 0.0], [0.03, 0.0, 0.0], [0.0, 0.03, 0.0], [0.0, 0.0, 0.2]])
+    # grasp 0 at the origin, identity; grasp 1 rotated 90 deg about z (its x axis along world y),
+    # 25 mm above the origin so that the origin lies 25 mm down its approach axis
+    Rz = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    R = np.stack([np.eye(3), Rz])
+    t = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.025]])
+    f = inside_fraction(crop, R, t, BOXES["closing_region"])  # |x| <= 40 mm, |y| <= 10.5 mm, z in [-50, 0] mm
+    # grasp 0: the origin and (30, 0, 0) mm are inside, (0, 30, 0) is 30 mm off in y, the far point out
+    # grasp 1: in its frame (30, 0, 0) sits at y = -30 mm (out), (0, 30, 0) at x = 30 mm (in)
+    assert f.tolist() == [pytest.approx(0.5), pytest.approx(0.5)]
+    assert inside_fraction(crop, R[:1], t[:1] + [0.0, 0.0, 0.3], BOXES["closing_region"]).tolist() == [0.0]
+
+
+def test_an_informative_extra_input_raises_the_two_fold_auroc_and_noise_does_not():
+    rng = np.random.default_rng(0)
+    n = 4000
+    hidden = rng.standard_normal(n)
+    seen = hidden + 1.5 * rng.standard_normal(n)   # what the model knows
+    extra = hidden + 0.5 * rng.standard_normal(n)  # what it lacks
+    y = (hidden > 0).astype(float)
+    objects = np.arange(n) // 10
+    base = two_fold_auroc(seen[:, None], y, objects)
+    # one input: each fold's fit is monotone in it, so the refit ranks almost as the input does
+    assert base == pytest.approx(roc_auc(y, seen), abs=1e-3) and 0.7 < base < 0.8
+    assert two_fold_auroc(np.stack([seen, extra], 1), y, objects) > base + 0.1
+    assert abs(two_fold_auroc(np.stack([seen, rng.standard_normal(n)], 1), y, objects) - base) < 0.01
+
+
+def test_summary_compares_on_collision_free_grasps_by_family():
+    rng = np.random.default_rng(1)
+    n = 600
+    rob = rng.uniform(size=n)
+    coll = (rng.uniform(size=n) < 0.3).astype(float)
+    rows = {"object": np.arange(n) // 20, "family": np.where(np.arange(n) < 300, "random_urdfs", "household"),
+            "collision": coll, "robustness": rob,
+            "q0": np.clip(rob + 0.3 * rng.standard_normal(n), 0.01, 0.99),
+            "q1": np.clip(rob + 0.05 * rng.standard_normal(n), 0.01, 0.99),
+            "light_box": rng.uniform(size=n), "closing_region": rng.uniform(size=n)}
+    s = {r["family"]: r for r in summarise(rows)}
+    assert set(s) == {"all", "random_urdfs", "household"}
+    assert s["all"]["grasps"] == int((coll < 0.5).sum()) == s["random_urdfs"]["grasps"] + s["household"]["grasps"]
+    for r in s.values():  # the sharper score ranks better, and adding it to the first lifts the refit
+        assert r["auroc_q1"] > r["auroc_q0"] + 0.05 and r["auroc_q0+q1"] > r["auroc_q0_refit"] + 0.05
+        assert abs(r["auroc_light_box"] - 0.5) < 0.12
