@@ -9,8 +9,14 @@ each score's AUROC by object family, and the AUROC of a logistic model of the fi
 logit plus each extra input, fitted on half the objects and scored on the other half (2-fold): an
 extra input the first model lacks would raise it.
 
+``--probe-train`` also fits a linear probe (L2 logistic regression) on each checkpoint's pooled
+feature, the input of its MLP head, on a training subset's collision-free grasps, and scores it on
+the examined folder's: if a probe on a model's own pooled feature ranks no better than the model,
+what its head lacks is in the feature, not in the head.
+
     python -m bench.ranking_gap data/v2/val --weights A.pt --weights B.pt
     python -m bench.ranking_gap data/v2/train --max-grasps 25000 --seed 3 --weights A.pt --weights B.pt
+    python -m bench.ranking_gap data/v2/val --weights A.pt --weights B.pt --probe-train data/v2/train
 """
 from __future__ import annotations
 
@@ -34,8 +40,10 @@ def inside_fraction(crop: np.ndarray, R: np.ndarray, t_rel: np.ndarray, box) -> 
     return ins.mean(1)
 
 
-def score_rows(data, weights: list[str], max_grasps: int | None = None, seed: int = 0) -> dict[str, np.ndarray]:
-    """Per grasp: object index, family, collision, robustness, each checkpoint's q, each box fraction."""
+def score_rows(data, weights: list[str], max_grasps: int | None = None, seed: int = 0,
+               features: bool = False) -> dict[str, np.ndarray]:
+    """Per grasp: object index, family, collision, robustness, each checkpoint's q, each box fraction;
+    ``features``: also each checkpoint's pooled feature (``h<i>``, the input of its head)."""
     from model.evaluator import GraspEvaluator
     from sim.scene import SceneSpec
     from sim.trainset import TABLE_PLANE, GraspTrainSet
@@ -54,7 +62,16 @@ def score_rows(data, weights: list[str], max_grasps: int | None = None, seed: in
         oid = SceneSpec.from_json(src.specs[o.scene]).objects[o.instance].object_id
         encs = [ev.encode(pts, ctr[None], plane=TABLE_PLANE) for ev in evs]
         for i, (ev, enc) in enumerate(zip(evs, encs)):
-            cols[f"q{i}"].append(np.asarray(ev.score(enc, src.R[g], src.t[g], crop=0).quality, np.float64))
+            seen: list[np.ndarray] = []
+            hook = ev.net.head.register_forward_hook(
+                lambda _m, inp, _o: seen.append(inp[0].detach().float().numpy().copy())) if features else None
+            try:
+                cols[f"q{i}"].append(np.asarray(ev.score(enc, src.R[g], src.t[g], crop=0).quality, np.float64))
+            finally:
+                if hook is not None:
+                    hook.remove()
+            if features:
+                cols.setdefault(f"h{i}", []).append(np.concatenate(seen))
         t_rel = src.t[g] - encs[0].centers[0]
         for name, box in BOXES.items():
             cols[name].append(inside_fraction(encs[0].points[0], src.R[g], t_rel, box))
@@ -99,6 +116,22 @@ def two_fold_auroc(X: np.ndarray, y: np.ndarray, objects: np.ndarray) -> float:
     return float(roc_auc(y, z))
 
 
+def probe_auroc(train: dict[str, np.ndarray], test: dict[str, np.ndarray], i: int, l2: float = 3e-3) -> dict:
+    """A linear probe of checkpoint ``i``'s pooled feature ``h<i>``: fitted on ``train``'s
+    collision-free grasps (label robustness >= 0.5), standardised by them; its AUROC on both."""
+    from model.metrics import roc_auc
+
+    ft, fv = train["collision"] < 0.5, test["collision"] < 0.5
+    Xt, Xv = train[f"h{i}"][ft], test[f"h{i}"][fv]
+    yt, yv = (train["robustness"][ft] >= 0.5).astype(np.float64), (test["robustness"][fv] >= 0.5).astype(np.float64)
+    mu, sd = Xt.mean(0), Xt.std(0) + 1e-6
+    w = fit_logistic((Xt - mu) / sd, yt, l2=l2)
+    z = lambda X: ((X - mu) / sd) @ w[:-1] + w[-1]  # noqa: E731
+    return {"model": i, "features": int(Xt.shape[1]), "l2": l2, "train_grasps": int(ft.sum()),
+            "probe_train_auroc": float(roc_auc(yt, z(Xt))), "probe_auroc": float(roc_auc(yv, z(Xv))),
+            "model_auroc": float(roc_auc(yv, test[f"q{i}"][fv]))}
+
+
 def summarise(rows: dict[str, np.ndarray]) -> list[dict]:
     """Per family (and all): collision-free grasps, positive rate, each score's AUROC, and the 2-fold
     AUROC of the first checkpoint's logit plus each box fraction and plus the second checkpoint's."""
@@ -132,20 +165,32 @@ def main(argv=None) -> None:
     ap.add_argument("--weights", action="append", default=[], help="checkpoint (repeat; the first is the one examined)")
     ap.add_argument("--max-grasps", type=int, default=None, help="a seeded subset of objects with this many grasps")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--probe-train", default=None, help="training folder for a linear probe of each pooled feature")
+    ap.add_argument("--probe-max-grasps", type=int, default=25000)
+    ap.add_argument("--probe-seed", type=int, default=3)
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     if not a.weights:
         ap.error("--weights: give at least one checkpoint")
-    rows = score_rows(a.data, a.weights, a.max_grasps, a.seed)
+    probe = a.probe_train is not None
+    rows = score_rows(a.data, a.weights, a.max_grasps, a.seed, features=probe)
     summary = summarise(rows)
+    probes = []
+    if probe:
+        train = score_rows(a.probe_train, a.weights, a.probe_max_grasps, a.probe_seed, features=True)
+        probes = [probe_auroc(train, rows, i) for i in range(len(a.weights))]
     ids = rows["weights_id"].tolist()
     print("q0..: " + ", ".join(f"q{i} = {w} ({p})" for i, (w, p) in enumerate(zip(ids, a.weights))))
     for r in summary:
         print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}))
+    for r in probes:
+        print("probe " + json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}))
     if a.json:
         with open(a.json, "w") as f:
             json.dump({"data": a.data, "weights": a.weights, "weights_id": ids, "max_grasps": a.max_grasps,
-                       "seed": a.seed, "summary": summary}, f, indent=1)
+                       "seed": a.seed, "summary": summary, "probes": probes,
+                       **({"probe_train": a.probe_train, "probe_max_grasps": a.probe_max_grasps,
+                           "probe_seed": a.probe_seed} if probe else {})}, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -53,3 +53,21 @@ def test_summary_compares_on_collision_free_grasps_by_family():
     for r in s.values():  # the sharper score ranks better, and adding it to the first lifts the refit
         assert r["auroc_q1"] > r["auroc_q0"] + 0.05 and r["auroc_q0+q1"] > r["auroc_q0_refit"] + 0.05
         assert abs(r["auroc_light_box"] - 0.5) < 0.12
+
+
+def test_a_linear_probe_finds_what_a_pooled_feature_holds_and_the_model_missed():
+    from bench.ranking_gap import probe_auroc
+
+    rng = np.random.default_rng(2)
+
+    def rows(n):
+        rob = rng.uniform(size=n)
+        h = rng.standard_normal((n, 16))
+        h[:, 3] += 4 * (rob - 0.5)  # one feature carries the label
+        return {"collision": (rng.uniform(size=n) < 0.2).astype(float), "robustness": rob,
+                "q0": rng.uniform(size=n), "h0": h}
+
+    r = probe_auroc(rows(3000), rows(3000), 0)
+    assert r["features"] == 16 and r["train_grasps"] > 2000
+    assert r["probe_auroc"] > 0.85 and abs(r["model_auroc"] - 0.5) < 0.05
+    assert abs(r["probe_train_auroc"] - r["probe_auroc"]) < 0.03  # 16 features on 2,400 grasps: no overfit
