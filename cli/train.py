@@ -30,6 +30,9 @@ def train(
     equiv_widths: str | None = typer.Option(None, help="retained vector channels per encoder level, comma-separated "
                                             "(ModelConfig.equiv_widths; paper 1,1,1,1); with --init from a "
                                             "narrower checkpoint, model.widen keeps its function at the start"),
+    point_hidden: int | None = typer.Option(None, min=0, help="hidden units of a residual point-wise layer after "
+                                            "MixConv (ModelConfig.point_hidden; 0: none, the paper); with --init "
+                                            "from a checkpoint without it, it starts as a no-op"),
     support_band: float | None = typer.Option(None, min=0.0, max=0.05, help="leave points within this many metres "
                                               "of the table out of the crops (ModelConfig.support_band; 0: paper)"),
     grasps_per_crop: int = typer.Option(32, help="grasps sharing one crop encoding"),
@@ -55,7 +58,8 @@ def train(
     from sim.trainset import GraspTrainSet
 
     overrides = {**({"n_points": n_points} if n_points else {}), **({"pool_k": pool_k} if pool_k is not None else {}),
-                 **({"support_band": support_band} if support_band is not None else {})}
+                 **({"support_band": support_band} if support_band is not None else {}),
+                 **({"point_hidden": point_hidden} if point_hidden is not None else {})}
     if equiv_widths is not None:
         try:
             overrides["equiv_widths"] = tuple(int(w) for w in equiv_widths.split(","))
@@ -69,7 +73,8 @@ def train(
     except ValueError as e:  # e.g. pool_k above n_points, or on a model that does not pool per grasp
         # a level count that does not match the config's other widths is --equiv-widths' error too
         widths = equiv_widths is not None and "widths" in str(e)
-        hint = "--pool-k" if "pool_k" in str(e) else "--equiv-widths" if widths else "--config"
+        hint = ("--pool-k" if "pool_k" in str(e) else "--point-hidden" if "point_hidden" in str(e)
+                else "--equiv-widths" if widths else "--config")
         raise typer.BadParameter(str(e), param_hint=hint) from e
     try:
         precision, precision_why = resolve_precision(precision, device)

@@ -53,6 +53,11 @@ class ModelConfig:
     #: is 97 % of the per-grasp FLOPs, so K = N/4 cuts scoring ~4x; a deviation (issue 17), and
     #: the planner's admissibility tests already see the whole hand against the whole cloud.
     pool_k: int = 0
+    #: hidden units of a residual point-wise layer after MixConv, ``x + W_2 LeakyReLU(W_1 x)``
+    #: (model/fusion.py); 0: none, the paper. MixConv is one block-diagonal layer per level, so
+    #: without it each point's feature is a one-layer function of its levels taken apart
+    #: (clients/replay/RESULTS.md X); a deviation that costs 2 x hidden x sum(maf_widths) MACs per point.
+    point_hidden: int = 0
     #: MLP head widths (paper 512-256), followed by the 2 logits (q, c).
     head_widths: tuple[int, ...] = (512, 256)
     #: negative slope of the scalar LeakyReLUs (DGCNN's choice).
@@ -87,6 +92,9 @@ class ModelConfig:
             raise ValueError(f"pool_k: expected 0 (all points) to n_points={self.n_points}, got {self.pool_k!r}")
         if self.pool_k and not (self.kind == "gq" and self.trans_fusion == "maf"):
             raise ValueError("pool_k: only MAF pools per grasp (kind 'gq' with trans_fusion 'maf')")
+        if self.point_hidden < 0 or (self.point_hidden and self.kind != "gq"):
+            raise ValueError(f"point_hidden: expected 0 or, on an EquiGQNet-family model (kind 'gq'), "
+                             f"a positive width; got {self.point_hidden!r} for kind {self.kind!r}")
         if self.k > self.n_points:
             raise ValueError(f"k: {self.k} neighbours need at least as many points (n_points={self.n_points})")
 

@@ -112,13 +112,24 @@ class MidLevelActionFusion(nn.Module):
     """
 
     def __init__(self, dims_in: list[int], d_action: int, widths: tuple[int, ...], proj_dim: int,
-                 negative_slope: float = 0.2) -> None:
+                 negative_slope: float = 0.2, point_hidden: int = 0) -> None:
         super().__init__()
         self.mix = MixConv(dims_in, d_action, widths, negative_slope)
-        self.proj = nn.Linear(sum(widths), proj_dim)
+        d = sum(widths)
+        # ModelConfig.point_hidden: not in the paper. The output layer starts at zero, so a network
+        # built with it computes what it did without it until training moves it (model/widen.py).
+        self.point_mlp = None
+        if point_hidden:
+            self.point_mlp = nn.Sequential(nn.Linear(d, point_hidden), nn.LeakyReLU(negative_slope),
+                                           nn.Linear(point_hidden, d))
+            nn.init.zeros_(self.point_mlp[2].weight)
+            nn.init.zeros_(self.point_mlp[2].bias)
+        self.proj = nn.Linear(d, proj_dim)
 
     def forward(self, feats: torch.Tensor, action: torch.Tensor | None) -> torch.Tensor:
         x = self.mix(feats, action)  # (M, N, sum widths)
+        if self.point_mlp is not None:
+            x = x + self.point_mlp(x)  # residual: levels mix per point before the pools
         W, b = self.proj.weight, self.proj.bias
         # The projection of every point is the hot GEMM of the model. The bias is constant over n,
         # so max_n(W x_n + b) = max_n(W x_n) + b and mean_n(W x_n + b) = W mean_n(x_n) + b: the

@@ -33,7 +33,8 @@ class GraspQualityNet(nn.Module):
         dims = [3 * c for c in cfg.equiv_widths]
         mid, late = self._pose_inputs(torch.eye(3)[None], torch.zeros(1, 3))  # widths follow the config
         self.d_action, self.d_late = mid.shape[-1], late.shape[-1]
-        self.maf = MidLevelActionFusion(dims, self.d_action, cfg.maf_widths, cfg.proj_dim, cfg.leaky_slope)
+        self.maf = MidLevelActionFusion(dims, self.d_action, cfg.maf_widths, cfg.proj_dim, cfg.leaky_slope,
+                                        point_hidden=cfg.point_hidden)
         self.head = QualityHead(2 * cfg.proj_dim + self.d_late, cfg.head_widths, cfg.leaky_slope)
         #: the largest activation per grasp on the shared path (the N x proj projection): sizes chunks
         self.floats_per_grasp = (cfg.pool_k or cfg.n_points) * cfg.proj_dim

@@ -305,7 +305,8 @@ class Trainer:
         optimizer, schedule, step count and RNG start fresh. The checkpoint must hold the same
         parameters (this config, points per crop included, but for ``ModelConfig.WEIGHT_NEUTRAL``
         fields such as ``pool_k``), so that its weights mean the same thing here -- or be this
-        config with fewer retained equivariant channels, which ``model.widen`` widens without
+        config with fewer retained equivariant channels or without its point-wise layer, which
+        ``model.widen`` grows without
         changing what the network computes (recorded as ``widened_from``)."""
         from model.widen import can_widen, widen_state
 
@@ -315,11 +316,12 @@ class Trainer:
         if not cfg.same_parameters(self.cfg):
             if not can_widen(cfg, self.cfg):
                 raise ValueError(f"init: {path} holds model {cfg.name!r} with another config than {self.cfg.name!r}")
-            state, widened = widen_state(state, cfg, self.cfg, seed=self.tc.seed), list(cfg.equiv_widths)
+            state = widen_state(state, cfg, self.cfg, seed=self.tc.seed)
+            widened = {"equiv_widths": list(cfg.equiv_widths), "point_hidden": cfg.point_hidden}
         self.net.load_state_dict(state)
         self.init_from = {"path": str(path), "weights_id": wid, "seen_grasps": int(meta.get("seen_grasps", 0) or 0)}
         if widened is not None:
-            self.init_from["widened_from"] = {"equiv_widths": widened}
+            self.init_from["widened_from"] = widened
 
     def resume(self, path: str | Path) -> None:
         ck = load_training_checkpoint(path)

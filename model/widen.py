@@ -1,11 +1,14 @@
-"""Function-preserving widening of EquiGQNet's retained equivariant channels (Net2Net-style: Chen,
-Goodfellow & Shlens 2016, "Net2Net: Accelerating Learning via Knowledge Transfer").
+"""Function-preserving growth of EquiGQNet (Net2Net-style: Chen, Goodfellow & Shlens 2016,
+"Net2Net: Accelerating Learning via Knowledge Transfer"): wider retained equivariant channels, and
+a residual point-wise layer after MixConv (``ModelConfig.point_hidden``).
 
 The paper keeps one vector channel per encoder level (``ModelConfig.equiv_widths`` (1, 1, 1, 1)),
 so MixConv sees 3 numbers per point and level. A checkpoint trained that way starts a run with more
 retained channels without losing what it learned: each level's GVN gets fresh rows for the new
 output channels, and every weight that reads them (the other channels' gates, MixConv) starts at
-zero, so the widened network scores exactly as the checkpoint did until training moves it.
+zero, so the widened network scores exactly as the checkpoint did until training moves it. An
+added point-wise layer is residual with its output layer at zero, which leaves the function as it
+was in the same way.
 """
 from __future__ import annotations
 
@@ -18,13 +21,15 @@ __all__ = ["can_widen", "widen_state"]
 
 
 def can_widen(old: ModelConfig, new: ModelConfig) -> bool:
-    """True when ``new`` differs from ``old`` only by wider (>=) ``equiv_widths`` (and fields that
-    carry no weights, ``ModelConfig.WEIGHT_NEUTRAL``), on the GVN encoder."""
+    """True when ``new`` differs from ``old`` only by wider (>=) ``equiv_widths`` and/or a point-wise
+    layer ``old`` lacks (``point_hidden`` 0 -> > 0), and fields that carry no weights
+    (``ModelConfig.WEIGHT_NEUTRAL``), on the GVN encoder."""
     a, b = old.to_dict(), new.to_dict()
-    others = all(a[k] == b[k] for k in a if k not in old.WEIGHT_NEUTRAL + ("equiv_widths",))
+    others = all(a[k] == b[k] for k in a if k not in old.WEIGHT_NEUTRAL + ("equiv_widths", "point_hidden"))
     widths = len(old.equiv_widths) == len(new.equiv_widths) and all(
         n >= o for o, n in zip(old.equiv_widths, new.equiv_widths))
-    return others and widths and old.kind == "gq" and old.encoder == "gvn"
+    layer = old.point_hidden == new.point_hidden or old.point_hidden == 0
+    return others and widths and layer and old.kind == "gq" and old.encoder == "gvn"
 
 
 def _channel_map(c_equiv: int, c_equiv_new: int, c_prop: int) -> torch.Tensor:
@@ -36,20 +41,23 @@ def _channel_map(c_equiv: int, c_equiv_new: int, c_prop: int) -> torch.Tensor:
 
 def widen_state(state: dict[str, torch.Tensor], old: ModelConfig, new: ModelConfig,
                 seed: int = 0) -> dict[str, torch.Tensor]:
-    """``old``'s state dict -> a state dict for ``new`` (wider ``equiv_widths``) computing the same
-    function. New GVN rows (``W_KQ``, ``W_g``) take a fresh, ``seed``-ed initialisation; the old
+    """``old``'s state dict -> a state dict for ``new`` (wider ``equiv_widths``, and/or an added
+    point-wise layer) computing the same function. New GVN rows (``W_KQ``, ``W_g``) take a fresh, ``seed``-ed initialisation; the old
     channels' gates read the new channels' invariants through zero weights, and MixConv reads the
     new aligned vectors through zero columns. Raises ValueError naming ``new`` when the configs
     differ otherwise."""
     if not can_widen(old, new):
-        raise ValueError(f"new: equiv_widths {new.equiv_widths} must widen {old.equiv_widths} level by level, "
-                         "every other weight-bearing field equal, on a GVN EquiGQNet")
+        raise ValueError(f"new: equiv_widths {new.equiv_widths} must widen {old.equiv_widths} level by level "
+                         f"and point_hidden {new.point_hidden} may only be added to {old.point_hidden}, every other "
+                         "weight-bearing field equal, on a GVN EquiGQNet")
     with torch.random.fork_rng():
         torch.manual_seed(seed)
         out = {k: v.clone() for k, v in build_network(new).state_dict().items()}
-    if set(out) != set(state):
+    added = {k for k in out if k.startswith("maf.point_mlp.")} if old.point_hidden != new.point_hidden else set()
+    if set(out) - added != set(state):
         raise ValueError(f"new: the widened network's parameters do not match the checkpoint's "
-                         f"({sorted(set(out) ^ set(state))[:4]})")
+                         f"({sorted((set(out) - added) ^ set(state))[:4]})")
+    # an added point-wise layer keeps build_network's init: its output layer is zero (residual)
     props = tuple(old.prop_widths) + (0,)
     done = set()
     for lvl, (ce, ce_new, cp) in enumerate(zip(old.equiv_widths, new.equiv_widths, props)):
@@ -71,7 +79,7 @@ def widen_state(state: dict[str, torch.Tensor], old: ModelConfig, new: ModelConf
         W_x[:, : 3 * ce] = state[f"maf.mix.W_x.{lvl}"]
         done |= {pre + n for n in ("W_KQ", "bn.weight", "bn.bias", "bn.running_mean", "bn.running_var",
                                    "bn.num_batches_tracked", "W_g.weight", "W_g.bias")} | {f"maf.mix.W_x.{lvl}"}
-    for k in set(state) - done:
+    for k in set(state) - done:  # everything else, the added layer aside, as the checkpoint holds it
         if out[k].shape != state[k].shape:
             raise ValueError(f"new: {k} has shape {tuple(out[k].shape)}, the checkpoint {tuple(state[k].shape)}")
         out[k] = state[k].clone()

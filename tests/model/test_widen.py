@@ -17,12 +17,14 @@ def _poses(m: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     return R, torch.as_tensor(0.02 * rng.standard_normal((m, 3)), dtype=torch.float32)
 
 
-@pytest.mark.parametrize("pool_k", [0, 16])
-def test_widened_network_scores_exactly_as_the_narrow_one(pool_k):
-    """The widened state computes the same logits (cached path and re-encoding path) on random
-    crops and poses, and carries the checkpoint's weights in the old channels' slots."""
+@pytest.mark.parametrize("pool_k,grow", [(0, {"equiv_widths": (3, 2, 4, 2)}), (16, {"equiv_widths": (3, 2, 4, 2)}),
+                                         (16, {"point_hidden": 8}), (0, {"equiv_widths": (1, 1, 4, 1), "point_hidden": 8})])
+def test_widened_network_scores_exactly_as_the_narrow_one(pool_k, grow):
+    """The grown state (wider retained channels, an added point-wise layer, or both) computes the
+    same logits (cached path and re-encoding path) on random crops and poses, and carries the
+    checkpoint's weights in the old channels' slots."""
     old = get_config("equigqnet", n_points=64, pool_k=pool_k)
-    new = replace(old, equiv_widths=(3, 2, 4, 2))
+    new = replace(old, **grow)
     narrow = build_network(old)
     with torch.no_grad():  # BatchNorm statistics away from their init, so a wrong copy would show
         for mod in narrow.modules():
@@ -46,14 +48,17 @@ def test_widened_network_scores_exactly_as_the_narrow_one(pool_k):
     assert sum(p.numel() for p in wide.parameters()) > sum(p.numel() for p in narrow.parameters())
     # level 2 went 1 -> 4 retained channels: MixConv's new columns start at zero, the old one is copied
     W_new, W_old = wide.maf.mix.W_x[2], narrow.maf.mix.W_x[2]
-    assert W_new.shape == (W_old.shape[0], 12) and torch.equal(W_new[:, :3], W_old) and not W_new[:, 3:].any()
+    assert W_new.shape == (W_old.shape[0], 3 * new.equiv_widths[2]) and torch.equal(W_new[:, :3], W_old)
+    assert not W_new[:, 3:].any()
+    if new.point_hidden:  # the added layer: a fresh hidden layer, its output at zero
+        assert wide.maf.point_mlp[0].weight.abs().sum() > 0 and not wide.maf.point_mlp[2].weight.any()
 
 
 def test_widened_channels_learn():
-    """The new channels are not dead: one backward pass gives MixConv's zero columns a gradient,
-    and one SGD step then changes the widened network's output."""
+    """The new channels are not dead: one backward pass gives MixConv's zero columns and the added
+    layer's zero output a gradient, and one SGD step then changes the grown network's output."""
     old = get_config("equigqnet", n_points=32)
-    new = replace(old, equiv_widths=(2, 2, 2, 2))
+    new = replace(old, equiv_widths=(2, 2, 2, 2), point_hidden=8)
     wide = build_network(new)
     wide.load_state_dict(widen_state(build_network(old).state_dict(), old, new))
     wide.train()
@@ -64,6 +69,7 @@ def test_widened_channels_learn():
     wide.forward_points(pts, R, t)[:, 0].sum().backward()
     grad = wide.maf.mix.W_x[3].grad
     assert grad is not None and grad[:, 3:].abs().sum() > 1e-6
+    assert wide.maf.point_mlp[2].weight.grad.abs().sum() > 1e-6
     with torch.no_grad():
         for p in wide.parameters():
             if p.grad is not None:
@@ -76,12 +82,23 @@ def test_widened_channels_learn():
     {"equiv_widths": (2, 1, 2, 2)},       # a level narrowed
     {"proj_dim": 256},                    # another weight-bearing field
     {"encoder": "vn"},                    # VN's layers are not GVN's
+    {"point_hidden": 4},                  # a point-wise layer resized (the checkpoint has 8)
+    {"point_hidden": 0},                  # ... or taken away
 ])
 def test_widening_refuses_anything_but_wider_retained_channels(change):
     old = get_config("equigqnet", n_points=32)
-    narrow = replace(old, equiv_widths=(2, 2, 2, 2)) if change.get("equiv_widths") == (2, 1, 2, 2) else old
+    narrow = replace(old, equiv_widths=(2, 2, 2, 2)) if change.get("equiv_widths") == (2, 1, 2, 2) else \
+        replace(old, point_hidden=8) if "point_hidden" in change else old
     new = replace(narrow, **change)
     assert not can_widen(narrow, new)
     with pytest.raises(ValueError, match="new"):
         widen_state(build_network(narrow).state_dict(), narrow, new)
     assert can_widen(old, replace(old, equiv_widths=(1, 2, 1, 3), pool_k=8))  # pool_k carries no weights
+
+
+def test_point_hidden_is_refused_off_the_equigqnet_family_or_negative():
+    with pytest.raises(ValueError, match="point_hidden"):
+        get_config("equigqnet", point_hidden=-1)
+    with pytest.raises(ValueError, match="point_hidden"):
+        get_config("pointnetgpd_light", point_hidden=16)
+    assert build_network(get_config("equigqnet", n_points=32)).maf.point_mlp is None  # the paper's MAF by default

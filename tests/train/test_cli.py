@@ -225,13 +225,16 @@ def test_equiv_widths_run_widens_a_narrow_checkpoint(toy_data, cache_dir, tmp_pa
     assert r.exit_code == 0, r.output
     a, b = (torch.load(tmp_path / n / "final.pt", weights_only=False) for n in "ab")
     assert tuple(b["config"]["equiv_widths"]) == (2, 2, 3, 2) and tuple(a["config"]["equiv_widths"]) == (1, 1, 1, 1)
-    assert b["meta"]["init_from"]["widened_from"] == {"equiv_widths": [1, 1, 1, 1]}
+    assert b["meta"]["init_from"]["widened_from"] == {"equiv_widths": [1, 1, 1, 1], "point_hidden": 0}
     assert b["state_dict"]["maf.mix.W_x.2"].shape == (63, 9)
     for bad in ("2,x,2,2", "2,0,2,2", "2,2"):
         r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "bad"), "--equiv-widths", bad])
         assert r.exit_code == 2 and "--equiv-widths" in r.output, (bad, r.output)
     r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "c"), "--init", str(tmp_path / "b" / "final.pt")])
     assert r.exit_code == 2 and "--init" in r.output and "another config" in r.output
+    r = CliRunner().invoke(app, ["train", "--config", "pointnetgpd_light", "--data", str(toy_data), "--n-points", "64",
+                                 "--no-progress", "--out", str(tmp_path / "d"), "--point-hidden", "8"])
+    assert r.exit_code == 2 and "--point-hidden" in r.output
 
 
 def test_average_is_the_mean_of_the_weights_with_batchnorm_re_estimated(toy_data, cache_dir, tmp_path, monkeypatch):
