@@ -43,6 +43,8 @@ def nearest_max_logits(ev: GraspEvaluator, enc, R: np.ndarray, t: np.ndarray, id
             feats = align_features(feats_all.index_select(0, it[sl]), Rs)
             mid, late = net._pose_inputs(Rs, ts / cfg.crop_radius)
             x = net.maf.mix(feats.flatten(2), mid if net.d_action else None)  # (M, N, D)
+            if net.maf.point_mlp is not None:  # ModelConfig.point_hidden, as MidLevelActionFusion applies it
+                x = x + net.maf.point_mlp(x)
             n = x.shape[1]
             if k < n:
                 d = ((pts.index_select(0, it[sl]) - ts.float().unsqueeze(1)) ** 2).sum(-1)
