@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -191,16 +192,21 @@ def test_robustness_maps_summary_pairs_models_on_the_same_maps():
     assert "paired_minus_ref" not in a and s["reference"] == "a"
 
 
-def test_pool_k_run_starts_from_a_full_pool_checkpoint(toy_data, cache_dir, tmp_path, monkeypatch):
-    """--pool-k changes how MAF pools, not which weights exist: a full-pool EquiGQNet checkpoint
-    starts (--init) a pooled run, whose checkpoint records pool_k; a K above the crop is refused
-    naming --pool-k."""
+def _short_equigqnet_run(toy_data, cache_dir, tmp_path, monkeypatch) -> tuple[list[str], Path]:
+    """A paper-config EquiGQNet trained briefly into tmp_path/a: (the CLI's base args, its final.pt)."""
     monkeypatch.setenv("EQUIGQ_CACHE", str(cache_dir))
     base = ["train", "--config", "equigqnet", "--data", str(toy_data), "--n-points", "64", "--threads", "1",
             "--no-progress", "--epochs", "0.05"]
     r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "a")])
     assert r.exit_code == 0, r.output
-    src = tmp_path / "a" / "final.pt"
+    return base, tmp_path / "a" / "final.pt"
+
+
+def test_pool_k_run_starts_from_a_full_pool_checkpoint(toy_data, cache_dir, tmp_path, monkeypatch):
+    """--pool-k changes how MAF pools, not which weights exist: a full-pool EquiGQNet checkpoint
+    starts (--init) a pooled run, whose checkpoint records pool_k; a K above the crop is refused
+    naming --pool-k."""
+    base, src = _short_equigqnet_run(toy_data, cache_dir, tmp_path, monkeypatch)
     r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "b"), "--init", str(src), "--pool-k", "16"])
     assert r.exit_code == 0, r.output
     b = torch.load(tmp_path / "b" / "final.pt", weights_only=False)
@@ -215,12 +221,7 @@ def test_equiv_widths_run_widens_a_narrow_checkpoint(toy_data, cache_dir, tmp_pa
     widened (model.widen), its checkpoint records the widths and where they came from; malformed
     widths, or widths the other config fields do not fit, are refused naming --equiv-widths, and a
     narrower run from a wider checkpoint is refused naming --init."""
-    monkeypatch.setenv("EQUIGQ_CACHE", str(cache_dir))
-    base = ["train", "--config", "equigqnet", "--data", str(toy_data), "--n-points", "64", "--threads", "1",
-            "--no-progress", "--epochs", "0.05"]
-    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "a")])
-    assert r.exit_code == 0, r.output
-    src = tmp_path / "a" / "final.pt"
+    base, src = _short_equigqnet_run(toy_data, cache_dir, tmp_path, monkeypatch)
     r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "b"), "--init", str(src), "--equiv-widths", "2,2,3,2"])
     assert r.exit_code == 0, r.output
     a, b = (torch.load(tmp_path / n / "final.pt", weights_only=False) for n in "ab")
