@@ -306,8 +306,8 @@ class Trainer:
         parameters (this config, points per crop included, but for ``ModelConfig.WEIGHT_NEUTRAL``
         fields such as ``pool_k``), so that its weights mean the same thing here -- or be this
         config with fewer retained equivariant channels or without its point-wise layer, which
-        ``model.widen`` grows without
-        changing what the network computes (recorded as ``widened_from``)."""
+        ``model.widen`` grows without changing what the network computes (recorded as
+        ``widened_from``)."""
         from model.widen import can_widen, widen_state
 
         path = Path(path)
