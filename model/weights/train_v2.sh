@@ -44,12 +44,12 @@ THREADS=${THREADS:-1}
 PERSIST=${PERSIST:-model/weights/v2_progress}
 PY=${PY:-.venv/bin/python} EQ=${EQ:-.venv/bin/equigq}
 MODELS=(equigqnet pointnetgpd_published pointnetgpd_light graspgen early_fusion_c equigqnet_long equigqnet_full
-        equigqnet_k64 equigqnet_k128 equigqnet_k64b equigqnet_k64c equigqnet_k64v3a equigqnet_k64r equigqnet_k64w equigqnet_k64d)
+        equigqnet_k64 equigqnet_k128 equigqnet_k64b equigqnet_k64c equigqnet_k64v3a equigqnet_k64r equigqnet_k64w equigqnet_k64d equigqnet_s64 equigqnet_s64rich)
 declare -A LABEL=([equigqnet]=equigqnet [pointnetgpd_published]=pointnetgpd_published
                   [pointnetgpd_light]=pointnetgpd_light [graspgen]=late_fusion [early_fusion_c]=early_fusion_c
                   [equigqnet_long]=equigqnet [equigqnet_full]=equigqnet [equigqnet_k64]=equigqnet
                   [equigqnet_k128]=equigqnet [equigqnet_k64b]=equigqnet [equigqnet_k64c]=equigqnet
-                  [equigqnet_k64v3a]=equigqnet [equigqnet_k64r]=equigqnet [equigqnet_k64w]=equigqnet [equigqnet_k64d]=equigqnet)
+                  [equigqnet_k64v3a]=equigqnet [equigqnet_k64r]=equigqnet [equigqnet_k64w]=equigqnet [equigqnet_k64d]=equigqnet [equigqnet_s64]=equigqnet [equigqnet_s64rich]=equigqnet)
 # equigqnet_long: the v2 EquiGQNet run continued (its validation loss was still falling at the end
 # of BUDGET): the paper's schedule restarted from its final checkpoint for another BUDGET samples,
 # seed 1 (new batch order and augmentation), same data; 2 x BUDGET in all, within the ~8 h cap.
@@ -74,6 +74,10 @@ BUDGET_FULL=${BUDGET_FULL:-500000}
 # shipped function at step 0): EquiGQNet underfits the collision-free ranking (RESULTS X).
 # equigqnet_k64d: the same recipe with a residual point-wise layer after MixConv instead (--point-hidden
 # 128, its output layer at zero: the shipped function at step 0; RESULTS X, plan part 2).
+# equigqnet_s64 / _s64rich: from scratch on the complete data v2, BUDGET samples, seed 8, K = 64: the
+# shipped architecture, and the same with a richer per-point path (4 retained channels per level and
+# the point-wise layer), to see whether capacity a fine-tune cannot reach helps when trained in from
+# the start (RESULTS X, plan part 3). Several sessions of one core each; they resume from last.pt.
 V3A=${V3A:-data/v3a/train} V2R=${V2R:-data/v2r/train}
 BUDGET_LOCAL=${BUDGET_LOCAL:-300000}
 # The published PointNetGPD hit the ~8 h cap first: 14-15 grasps/s alone on a core of the 2-core
@@ -84,7 +88,7 @@ BUDGET_LOCAL=${BUDGET_LOCAL:-300000}
 STOP_PUB=${STOP_PUB:-400000}
 declare -A CONFIG=([equigqnet_long]=equigqnet [equigqnet_full]=equigqnet [equigqnet_k64]=equigqnet
                    [equigqnet_k128]=equigqnet [equigqnet_k64b]=equigqnet [equigqnet_k64c]=equigqnet
-                   [equigqnet_k64v3a]=equigqnet [equigqnet_k64r]=equigqnet [equigqnet_k64w]=equigqnet [equigqnet_k64d]=equigqnet)
+                   [equigqnet_k64v3a]=equigqnet [equigqnet_k64r]=equigqnet [equigqnet_k64w]=equigqnet [equigqnet_k64d]=equigqnet [equigqnet_s64]=equigqnet [equigqnet_s64rich]=equigqnet)
 declare -A EXTRA=([equigqnet_long]="--init $RUNS/equigqnet/final.pt --seed 1"
                   [equigqnet_full]="--init $PERSIST/equigqnet_long/candidates/step-0002497.pt --seed 2"  # = equigqnet.pt 3d53c10d4ba8, pinned
                   [equigqnet_k64]="--init $PERSIST/equigqnet_long/candidates/step-0002497.pt --seed 3 --pool-k 64"
@@ -94,8 +98,10 @@ declare -A EXTRA=([equigqnet_long]="--init $RUNS/equigqnet/final.pt --seed 1"
                   [equigqnet_k64v3a]="--init $PERSIST/equigqnet_k64b/final.pt --seed 6 --pool-k 64"
                   [equigqnet_k64r]="--init $PERSIST/equigqnet_k64b/final.pt --seed 7 --pool-k 64"
                   [equigqnet_k64w]="--init $PERSIST/equigqnet_k64b/final.pt --seed 5 --pool-k 64 --equiv-widths 4,4,4,4"
-                  [equigqnet_k64d]="--init $PERSIST/equigqnet_k64b/final.pt --seed 5 --pool-k 64 --point-hidden 128")
-declare -A DATA=([equigqnet_full]=$TRAIN [equigqnet_k64]=$TRAIN [equigqnet_k128]=$TRAIN [equigqnet_k64b]=$TRAIN [equigqnet_k64c]=$TRAIN [equigqnet_k64v3a]=$V3A [equigqnet_k64r]=$V2R [equigqnet_k64w]=$TRAIN [equigqnet_k64d]=$TRAIN)  # the others: the frozen snapshot RUNS/data/train
+                  [equigqnet_k64d]="--init $PERSIST/equigqnet_k64b/final.pt --seed 5 --pool-k 64 --point-hidden 128"
+                  [equigqnet_s64]="--seed 8 --pool-k 64"
+                  [equigqnet_s64rich]="--seed 8 --pool-k 64 --equiv-widths 4,4,4,4 --point-hidden 128")
+declare -A DATA=([equigqnet_full]=$TRAIN [equigqnet_k64]=$TRAIN [equigqnet_k128]=$TRAIN [equigqnet_k64b]=$TRAIN [equigqnet_k64c]=$TRAIN [equigqnet_k64v3a]=$V3A [equigqnet_k64r]=$V2R [equigqnet_k64w]=$TRAIN [equigqnet_k64d]=$TRAIN [equigqnet_s64]=$TRAIN [equigqnet_s64rich]=$TRAIN)  # the others: the frozen snapshot RUNS/data/train
 STEPS=("$@"); [ ${#STEPS[@]} -eq 0 ] && STEPS=(freeze train select table map cell)
 want() { local s; for s in "${STEPS[@]}"; do [ "$s" = "$1" ] && return 0; done; return 1; }
 mkdir -p "$RUNS"
@@ -195,7 +201,7 @@ fi
 declare -A BUDGETS=([equigqnet]=$BUDGET [pointnetgpd_published]=$BUDGET_PUB [pointnetgpd_light]=$BUDGET
                     [graspgen]=$BUDGET [early_fusion_c]=$BUDGET_C [equigqnet_long]=$BUDGET
                     [equigqnet_full]=$BUDGET_FULL [equigqnet_k64]=$BUDGET_LOCAL [equigqnet_k128]=$BUDGET_LOCAL
-                    [equigqnet_k64b]=$BUDGET_LOCAL [equigqnet_k64c]=$BUDGET_LOCAL [equigqnet_k64v3a]=$BUDGET_LOCAL [equigqnet_k64r]=$BUDGET_LOCAL [equigqnet_k64w]=$BUDGET_LOCAL [equigqnet_k64d]=$BUDGET_LOCAL)
+                    [equigqnet_k64b]=$BUDGET_LOCAL [equigqnet_k64c]=$BUDGET_LOCAL [equigqnet_k64v3a]=$BUDGET_LOCAL [equigqnet_k64r]=$BUDGET_LOCAL [equigqnet_k64w]=$BUDGET_LOCAL [equigqnet_k64d]=$BUDGET_LOCAL [equigqnet_s64]=$BUDGET [equigqnet_s64rich]=$BUDGET)
 if [ "${STEPS[0]}" = train ] && [ ${#STEPS[@]} -gt 1 ]; then  # train MODEL...: those runs only, in order
   freeze "$TRAIN" "$RUNS/data/train"
   for m in "${STEPS[@]:1}"; do train "$m" "${BUDGETS[$m]}"; [ "$m" = equigqnet ] && { select_one equigqnet || true; }; done
