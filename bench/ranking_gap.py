@@ -45,7 +45,7 @@ def score_rows(data, weights: list[str], max_grasps: int | None = None, seed: in
     """Per grasp: object index, family, collision, robustness, each checkpoint's q, each box fraction;
     ``features``: also each checkpoint's pooled feature (``h<i>``, the input of its head)."""
     from model.evaluator import GraspEvaluator
-    from sim.scene import SceneSpec
+    from bench.shared_failures import object_family
     from sim.trainset import TABLE_PLANE, GraspTrainSet
 
     if not weights:
@@ -59,7 +59,6 @@ def score_rows(data, weights: list[str], max_grasps: int | None = None, seed: in
     for oi, o in enumerate(src.objects):
         pts, ctr = src.object_cloud(oi)
         g = o.grasps
-        oid = SceneSpec.from_json(src.specs[o.scene]).objects[o.instance].object_id
         encs = [ev.encode(pts, ctr[None], plane=TABLE_PLANE) for ev in evs]
         for i, (ev, enc) in enumerate(zip(evs, encs)):
             seen: list[np.ndarray] = []
@@ -76,7 +75,7 @@ def score_rows(data, weights: list[str], max_grasps: int | None = None, seed: in
         for name, box in BOXES.items():
             cols[name].append(inside_fraction(encs[0].points[0], src.R[g], t_rel, box))
         cols["object"].append(np.full(len(g), oi))
-        cols["family"].append(np.full(len(g), "random_urdfs" if oid.startswith("random_urdfs") else "household"))
+        cols["family"].append(np.full(len(g), object_family(src, o)))
         cols["collision"].append(src.c[g].astype(np.float64))
         cols["robustness"].append(src.q[g].astype(np.float64))
     out = {k: np.concatenate(v) for k, v in cols.items()}

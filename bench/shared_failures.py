@@ -147,6 +147,15 @@ def pick_summary(rows_by_model: dict[str, list[dict]]) -> list[dict]:
     return out
 
 
+def object_family(src, o) -> str:
+    """``"random_urdfs"`` or ``"household"``: the object set of ``o``, one of a
+    ``sim.trainset.GraspTrainSet``'s ``objects``."""
+    from sim.scene import SceneSpec
+
+    oid = SceneSpec.from_json(src.specs[o.scene]).objects[o.instance].object_id
+    return "random_urdfs" if oid.startswith("random_urdfs") else "household"
+
+
 def calibration_rows(weights, data, bins=TOP_BINS) -> list[dict]:
     """Validation grasps of ``data`` by object family and observed top, scored as ``equigq eval``
     scores them: on the collision-free ones, how many, their mean label, the mean q of ``weights``
@@ -155,7 +164,6 @@ def calibration_rows(weights, data, bins=TOP_BINS) -> list[dict]:
     the planner's table test."""
     from model.evaluator import GraspEvaluator
     from model.metrics import binarize, roc_auc
-    from sim.scene import SceneSpec
     from sim.trainset import TABLE_PLANE, GraspTrainSet, table_admissible_mask
 
     ev = GraspEvaluator.from_checkpoint(weights)
@@ -164,8 +172,7 @@ def calibration_rows(weights, data, bins=TOP_BINS) -> list[dict]:
     for oi, o in enumerate(src.objects):
         pts, lab = src.clouds[o.scene]
         top = float(pts[lab == o.instance, 2].max())
-        oid = SceneSpec.from_json(src.specs[o.scene]).objects[o.instance].object_id
-        family = "random_urdfs" if oid.startswith("random_urdfs") else "household"
+        family = object_family(src, o)
         rows = o.grasps
         cloud, ctr = src.object_cloud(oi)
         res = ev.score(ev.encode(cloud, ctr[None], plane=TABLE_PLANE), src.R[rows], src.t[rows], crop=0)
