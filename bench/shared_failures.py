@@ -84,32 +84,6 @@ def cell_rows(logs) -> list[dict]:
     return rows
 
 
-def label_rows(logs, outcomes: set[str], n_trials: int = 25) -> list[dict]:
-    """Executed attempts with an outcome in ``outcomes`` (``"all"``: every one), isolated or
-    cluttered, labelled by ``clients.replay.label.label_attempts`` in the scene as the attempt saw
-    it: the full protocol (as val and the labeller's own checks), the object between the pads,
-    seed 0, plus one nominal trial. ``cluster``: the cell's bootstrap cluster (isolated: the object;
-    cluttered: the scene)."""
-    from clients.replay.label import label_attempts
-
-    rows = []
-    for log in logs:
-        if log["kind"] not in ("isolated", "cluttered"):
-            continue
-        if not ("all" in outcomes or any(a["outcome"] in outcomes for a in log["attempts"])):
-            continue
-        for r in label_attempts(log, protocol="full", n_trials=n_trials, target="between_pads", nominal=True):
-            if not ("all" in outcomes or r["outcome"] in outcomes):
-                continue
-            rows.append({"episode": r["episode"], "attempt": r["attempt"], "cell": r["outcome"],
-                         "cluster": log["spec"]["objects"][0]["object_id"] if log["kind"] == "isolated" else log["episode"],
-                         "object": None if r["target"] is None else log["spec"]["objects"][r["target"]]["object_id"],
-                         "q": float(r["net_q"]), "teleported": r["nominal"], "label_collision": int(r["label_collision"]),
-                         "label_successes": r["successes"], "label_trials": r["trials"] or n_trials,
-                         "label_robustness": r["label_q"]})
-    return rows
-
-
 def pick_summary(rows_by_model: dict[str, list[dict]]) -> list[dict]:
     """Mean label robustness of each model's picks (clusters: each row's ``cluster``, the cell's),
     and each model minus the first on the episodes both executed (paired cluster bootstrap,
@@ -203,6 +177,7 @@ def _by_bin(rows: list[dict]) -> dict[str, Counter]:
 
 
 def main(argv=None) -> None:
+    from clients.replay.label import label_picks
     from clients.replay.report import load_logs
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -223,7 +198,7 @@ def main(argv=None) -> None:
             print(f"  {obj}: top {1e3 * np.nanmedian([r['top_m'] for r in mine]):.0f} mm, "
                   f"{dict(Counter(r['outcome'] for r in mine))}")
     elif a.check == "labels":
-        rows = label_rows(load_logs(a.paths), set(a.outcomes.split(",")))
+        rows = label_picks(load_logs(a.paths), set(a.outcomes.split(",")))
         for r in rows:
             what = "collision" if r["label_collision"] else f"{r['label_successes']}/{r['label_trials']}"
             print(f"{r['episode']} #{r['attempt']}: cell {r['cell']}, teleported {r['teleported']}, label {what}, q {r['q']:.2f}")
@@ -231,7 +206,7 @@ def main(argv=None) -> None:
         spec = [p.split("=", 1) for p in a.paths]
         if any(len(s) != 2 or not s[0] for s in spec):
             ap.error("picks: paths must be NAME=FOLDER")
-        by = {n: label_rows(load_logs([f]), {"all"}) for n, f in spec}
+        by = {n: label_picks(load_logs([f]), {"all"}) for n, f in spec}
         if a.json:  # the labelled picks are the costly part: keep them even if the summary fails
             with open(a.json, "w") as f:
                 json.dump({"check": a.check, "paths": a.paths, "rows": {"picks": by}}, f, indent=1)

@@ -552,13 +552,18 @@ def select(
                                    "--no-viewpoint: as selections before 2026-12-20 were played"),
     settle: str = typer.Option("rest", help="how the suites' scenes are settled (sim.scene.SETTLES): rest (the "
                                "protocol since RESULTS V) or v1 (every selection before 2026-12-24)"),
+    rank: str = typer.Option("cell", help="cell: the finalists' mean GSR decides; picks: their mean pick score "
+                             "(each executed pick's 25-trial label robustness; ~15 min of a core per finalist "
+                             "and round; clients/replay/select.py)"),
+    label_trials: int = typer.Option(25, min=1, help="--rank picks: label trials per pick (the paper's 25)"),
+    label_workers: int = typer.Option(1, min=1, help="--rank picks: labelling processes"),
 ) -> None:
     """Checkpoint selection by the cell (clients/replay/select.py): every candidate plays the same
     seeded validation suite with the default planner; the best GSR wins (val AUROC shown beside)."""
     from clients import GraspClient
     from clients.replay import EpisodeConfig, PlannerConfig
     from clients.replay.episode import TABLE_PLANE
-    from clients.replay.select import SelectionSuite, candidate_checkpoints, select_checkpoint
+    from clients.replay.select import RANKS, SelectionSuite, candidate_checkpoints, labelled_picks, select_checkpoint
     from clients.replay.server import local_server
     from clients.replay.suite import run_suite, skipped_marker
 
@@ -573,6 +578,13 @@ def select(
     if finalists and final_seed == seed:
         raise typer.BadParameter(f"must differ from --seed ({seed}): the finalists would replay the same episodes",
                                  param_hint="--final-seed")
+    if rank not in RANKS:
+        raise typer.BadParameter(f"expected one of {', '.join(RANKS)}, got {rank!r}", param_hint="--rank")
+    # the labelling's progress (episodes, attempts/s, ETA) and each candidate's score as it lands
+    import logging
+
+    logging.basicConfig(format="%(asctime)s %(message)s")
+    logging.getLogger("equigq.replay").setLevel(logging.INFO)
     if not candidate and every > 1:
         cands = cands[::-1][::every][::-1]  # keeps the last one
     out = out or run / "selection"
@@ -596,12 +608,17 @@ def select(
 
     typer.echo(f"selection: {len(cands)} candidates x {len(suite.episodes())} episodes ({objects}/{split}, seed {seed})")
     res = select_checkpoint(cands, suite, out, play, run=run, copy_to=(run / "selected.pt") if copy else None,
-                            finalists=finalists, final_suite=final_suite)
+                            finalists=finalists, final_suite=final_suite, rank=rank,
+                            label=lambda logs, folder: labelled_picks(logs, folder, label_trials, label_workers))
     for r in res["candidates"]:
         auroc = f"{100 * r['val_auroc']:.1f}" if r.get("val_auroc") is not None else "-"
         counts = ", ".join(f"{k} {v['successes']}/{v['attempts']}" for k, v in r["by_setting"].items())
         fin = (f"  final {100 * r['final_score']:5.1f} %, mean {100 * r['combined_score']:5.1f} %"
                if "final_score" in r else "")
+        if "pick_score" in r:
+            fin += f"  picks {100 * r.get('combined_pick_score', r['pick_score']):5.1f} %"
+        if "pick_minus_selected" in r:
+            fin += f" ({100 * r['pick_minus_selected']:+.1f} ± {100 * r['pick_minus_selected_se']:.1f} pp)"
         typer.echo(f"  {Path(r['checkpoint']).name:<22} cell {100 * r['score']:5.1f} % ({counts})  val AUROC {auroc}{fin}")
     typer.echo(f"selected {res['selected']} ({res['selected_by'].replace('_', ' ')} {100 * res['selected_score']:.1f} %); "
                f"{out / 'selection.json'}")

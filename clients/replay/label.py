@@ -17,7 +17,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-__all__ = ["label_attempts", "grasped_label", "label_summary", "label_markdown"]
+__all__ = ["label_attempts", "label_picks", "grasped_label", "label_summary", "label_markdown"]
 
 
 def _nearest_body(scene, t: np.ndarray) -> tuple[int, float]:
@@ -76,6 +76,30 @@ def label_attempts(log: dict[str, Any], *, protocol: str = "fast", n_trials: int
                           protocol=PROTOCOLS[protocol])
         rows.append({**row, "label_q": 0.0 if lab.collision else lab.successes / max(lab.trials, 1),
                      "label_collision": bool(lab.collision), "trials": int(lab.trials), "successes": int(lab.successes)})
+    return rows
+
+
+def label_picks(logs, outcomes: set[str], n_trials: int = 25) -> list[dict]:
+    """Executed attempts with an outcome in ``outcomes`` (``"all"``: every one), isolated or
+    cluttered, labelled by ``label_attempts`` in the scene as the attempt saw it: the full protocol
+    (as val and the labeller's own checks), the object between the pads, seed 0, plus one nominal
+    trial. ``cluster``: the cell's bootstrap cluster (isolated: the object; cluttered: the scene).
+    The picks of a selection suite and of ``bench.shared_failures picks`` are labelled by this."""
+    rows = []
+    for log in logs:
+        if log["kind"] not in ("isolated", "cluttered"):
+            continue
+        if not ("all" in outcomes or any(a["outcome"] in outcomes for a in log["attempts"])):
+            continue
+        for r in label_attempts(log, protocol="full", n_trials=n_trials, target="between_pads", nominal=True):
+            if not ("all" in outcomes or r["outcome"] in outcomes):
+                continue
+            rows.append({"episode": r["episode"], "kind": log["kind"], "attempt": r["attempt"], "cell": r["outcome"],
+                         "cluster": log["spec"]["objects"][0]["object_id"] if log["kind"] == "isolated" else log["episode"],
+                         "object": None if r["target"] is None else log["spec"]["objects"][r["target"]]["object_id"],
+                         "q": float(r["net_q"]), "teleported": r["nominal"], "label_collision": int(r["label_collision"]),
+                         "label_successes": r["successes"], "label_trials": r["trials"] or n_trials,
+                         "label_robustness": r["label_q"]})
     return rows
 
 

@@ -230,6 +230,29 @@ def test_label_the_cells_picks_with_the_dataset_protocol(episode, tmp_path):
         label_attempts(log, target="closest")
 
 
+def test_selection_labels_the_picks_once_and_in_parallel_the_same(episode, tmp_path, monkeypatch):
+    """``labelled_picks`` (rank picks): the real labeller on the episode's executed picks, cached
+    per episode (a second call labels nothing), two spawned workers label exactly as one process,
+    and the pick score is the labels' sum over the episode-attempts."""
+    import clients.replay.select as sel
+
+    log, _ = episode
+    executed = [a for a in log["attempts"] if a["grasp"] is not None]
+    rows = sel.labelled_picks([log], tmp_path / "one", n_trials=2)
+    assert [r["attempt"] for r in rows] == [int(a["index"]) for a in executed] and rows
+    assert all(0.0 <= r["label_robustness"] <= 1.0 and r["kind"] == "cluttered" for r in rows)
+    assert sel.pick_score([log], rows)["score"] == pytest.approx(
+        sum(r["label_robustness"] for r in rows) / max(int(log["n_attempts"]), 1))
+    monkeypatch.setattr(sel, "_label_one", lambda *a: pytest.fail("relabelled a cached episode"))
+    assert sel.labelled_picks([log], tmp_path / "one", n_trials=2) == rows
+    monkeypatch.undo()
+    assert sel.labelled_picks([log], tmp_path / "two", n_trials=2, workers=2) == rows
+    with pytest.raises(ValueError, match="n_trials"):
+        sel.labelled_picks([log], tmp_path / "one", n_trials=3)  # the cache holds 2-trial labels
+    with pytest.raises(ValueError, match="workers"):
+        sel.labelled_picks([log], tmp_path / "three", workers=0)
+
+
 def test_replay_cli_job_budget_reaches_the_server_and_the_client(tmp_path):
     """--job-budget sets the local server's EQUIGQ_JOB_TIME_BUDGET_S (a 1 s budget stops the
     re-encoding early-fusion plan, which the default 120 s would let run) and outlasts it on the

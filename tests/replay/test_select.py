@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from clients.replay.select import SelectionSuite, candidate_checkpoints, cell_score
+from clients.replay.select import SelectionSuite, candidate_checkpoints, cell_score, pick_difference, pick_score
 from tests.service.helpers import ROOT
 
 SHIPPED = ROOT / "model" / "weights" / "pointnetgpd_light.pt"
@@ -50,6 +50,17 @@ def test_cell_suite_picks_the_better_of_two_known_checkpoints(tmp_path):
     r2 = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r2.returncode == 0 and json.loads((tmp_path / "sel" / "selection.json").read_text())["candidates"] == \
         res["candidates"]
+    # ranked by the picks' labels instead, on the same logs (no server): the negated network's picks
+    # are not more robust than the shipped ones, and every finalist's rounds are labelled
+    r3 = subprocess.run(cmd + ["--rank", "picks", "--label-trials", "3", "--no-copy"], cwd=ROOT, capture_output=True,
+                        text=True, timeout=300)
+    assert r3.returncode == 0, r3.stdout + r3.stderr
+    res3 = json.loads((tmp_path / "sel" / "selection.json").read_text())
+    picks = {c["checkpoint"]: c["combined_pick_score"] for c in res3["candidates"]}
+    assert res3["selected_by"] == "combined_pick_score" and res3["selected"] == str(SHIPPED), picks
+    assert picks[str(SHIPPED)] >= picks[str(bad)] and (tmp_path / "sel" / "final-seed1" / "negated" / "pick-labels.json").exists()
+    bad_flag = subprocess.run(cmd + ["--rank", "auroc"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert bad_flag.returncode == 2 and "--rank" in bad_flag.stdout + bad_flag.stderr
 
 
 def test_suite_refuses_test_objects_and_candidates_come_in_step_order(tmp_path):
@@ -111,3 +122,71 @@ def test_finalists_play_a_second_suite_and_the_best_mean_wins(tmp_path):
         select_checkpoint(cands, suite, tmp_path / "x", play, finalists=2, final_suite=suite)
     with pytest.raises(ValueError, match="finalists"):
         select_checkpoint(cands, suite, tmp_path / "x", play, finalists=-1, final_suite=final)
+
+
+def _pick_logs(kind: str, n: int, attempts: int = 1) -> list[dict]:
+    return [{"kind": kind, "episode": f"{kind}-{i}", "n_attempts": attempts,
+             "spec": {"objects": [{"object_id": f"o{i // 2}"}]}} for i in range(n)]
+
+
+def _picks(logs: list[dict], rho: list[float]) -> list[dict]:
+    return [{"episode": lg["episode"], "label_robustness": r} for lg, r in zip(logs, rho) if r is not None]
+
+
+def test_pick_score_replaces_each_success_by_its_label_and_still_counts_a_refusal():
+    iso, clu = _pick_logs("isolated", 4), _pick_logs("cluttered", 2, attempts=2)
+    iso[3]["n_attempts"] = 0  # declined: no pick, one failed episode-attempt
+    rows = _picks(iso, [1.0, 0.5, 0.25, None]) + [{"episode": "cluttered-0", "label_robustness": 0.5},
+                                                   {"episode": "cluttered-0", "label_robustness": 1.0},
+                                                   {"episode": "cluttered-1", "label_robustness": 0.0}]
+    s = pick_score(iso + clu, rows)
+    assert s["by_setting"]["isolated"] == {"label_robustness": 1.75, "attempts": 4, "rate": 1.75 / 4}
+    assert s["by_setting"]["cluttered"]["rate"] == 1.5 / 4
+    assert s["score"] == pytest.approx((1.75 / 4 + 1.5 / 4) / 2)
+    with pytest.raises(ValueError, match="rows"):
+        pick_score(iso, rows)  # cluttered labels without their logs
+    # paired: b is a less 0.25 on each of the 3 isolated picks, equal in clutter: a - b = 0.75 / 4 / 2
+    # settings; the objects differ (o0: 0.25 per attempt, o1: 0.125) and clutter adds no variance
+    d, se = pick_difference((iso + clu, rows), (iso + clu, [dict(r, label_robustness=r["label_robustness"] - 0.25)
+                                                           if r["episode"].startswith("isolated") else r for r in rows]))
+    assert d == pytest.approx(0.75 / 4 / 2) and 0.0 < se < 0.1
+    with pytest.raises(ValueError, match="same suite"):
+        pick_difference((iso, _picks(iso, [1, 1, 1, None])), (iso[:2], _picks(iso[:2], [1, 1])))
+
+
+def test_rank_picks_lets_the_finalists_labels_decide_and_pairs_them_with_the_winner(tmp_path):
+    """Both rounds' cell successes favour b (3 + 3 of 4 against c's 2 + 3), but b's successes are
+    fragile picks (label 0.3) and c's robust ones (0.9): by pick score c wins, is paired against
+    b, and the non-finalist a is never labelled."""
+    from clients.replay.select import select_checkpoint
+
+    cell = {"a": [0, 0, 0, 0], "b": [1, 1, 1, 0], "c": [1, 1, 0, 0]}
+    rho = {"a": 0.0, "b": 0.3, "c": 0.9}
+    labelled = []
+
+    def play(ck, episodes, folder):
+        logs = _pick_logs("isolated", 4)
+        for lg, s in zip(logs, cell[ck.stem]):
+            lg["successes"] = s
+        if "final-seed" in str(folder) and ck.stem == "c":
+            logs[2]["successes"] = 1
+        return logs
+
+    def label(logs, folder):
+        labelled.append(folder.name)
+        return _picks(logs, [rho[folder.name]] * len(logs))
+
+    suite, final = SelectionSuite(n_objects=2, poses=2, scenes=0), SelectionSuite(n_objects=2, poses=2, scenes=0, seed=1)
+    cands = [tmp_path / f"{n}.pt" for n in "abc"]
+    res = select_checkpoint(cands, suite, tmp_path / "sel", play, finalists=2, final_suite=final, rank="picks",
+                            label=label)
+    rows = {Path(r["checkpoint"]).stem: r for r in res["candidates"]}
+    assert rows["b"]["combined_score"] > rows["c"]["combined_score"]  # the cell alone would keep b
+    assert res["selected"] == str(cands[2]) and res["selected_by"] == "combined_pick_score" and res["rank"] == "picks"
+    assert rows["c"]["combined_pick_score"] == pytest.approx(0.9) and rows["b"]["combined_pick_score"] == pytest.approx(0.3)
+    assert rows["b"]["pick_minus_selected"] == pytest.approx(-0.6) and "pick_minus_selected" not in rows["c"]
+    assert sorted(labelled) == ["b", "b", "c", "c"] and "pick_score" not in rows["a"]
+    with pytest.raises(ValueError, match="label"):
+        select_checkpoint(cands, suite, tmp_path / "x", play, rank="picks")
+    with pytest.raises(ValueError, match="rank"):
+        select_checkpoint(cands, suite, tmp_path / "x", play, rank="auroc", label=label)
