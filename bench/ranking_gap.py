@@ -46,7 +46,7 @@ def score_rows(data, weights: list[str], max_grasps: int | None = None, seed: in
     ``features``: also each checkpoint's pooled feature (``h<i>``, the input of its head)."""
     from model.evaluator import GraspEvaluator
     from bench.shared_failures import object_family
-    from sim.trainset import TABLE_PLANE, GraspTrainSet
+    from sim.trainset import GraspTrainSet, score_objects
 
     if not weights:
         raise ValueError("weights: expected at least one checkpoint")
@@ -56,28 +56,30 @@ def score_rows(data, weights: list[str], max_grasps: int | None = None, seed: in
                         max_grasps=max_grasps, seed=seed)
     cols: dict[str, list] = {k: [] for k in ("object", "family", "collision", "robustness",
                                               *(f"q{i}" for i in range(len(evs))), *BOXES)}
-    for oi, o in enumerate(src.objects):
-        pts, ctr = src.object_cloud(oi)
-        g = o.grasps
-        encs = [ev.encode(pts, ctr[None], plane=TABLE_PLANE) for ev in evs]
-        for i, (ev, enc) in enumerate(zip(evs, encs)):
-            seen: list[np.ndarray] = []
-            hook = ev.net.head.register_forward_hook(
-                lambda _m, inp, _o: seen.append(inp[0].detach().float().numpy().copy())) if features else None
-            try:
-                cols[f"q{i}"].append(np.asarray(ev.score(enc, src.R[g], src.t[g], crop=0).quality, np.float64))
-            finally:
-                if hook is not None:
-                    hook.remove()
-            if features:
-                cols.setdefault(f"h{i}", []).append(np.concatenate(seen))
-        t_rel = src.t[g] - encs[0].centers[0]
-        for name, box in BOXES.items():
-            cols[name].append(inside_fraction(encs[0].points[0], src.R[g], t_rel, box))
-        cols["object"].append(np.full(len(g), oi))
-        cols["family"].append(np.full(len(g), object_family(src, o)))
-        cols["collision"].append(src.c[g].astype(np.float64))
-        cols["robustness"].append(src.q[g].astype(np.float64))
+    for i, ev in enumerate(evs):
+        seen: list[np.ndarray] = []
+        hook = ev.net.head.register_forward_hook(
+            lambda _m, inp, _o: seen.append(inp[0].detach().float().numpy().copy())) if features else None
+        try:
+            for oi, enc, res in score_objects(ev, src):
+                cols[f"q{i}"].append(np.asarray(res.quality, np.float64))
+                if features:
+                    cols.setdefault(f"h{i}", []).append(np.concatenate(seen))
+                    seen.clear()
+                if i:
+                    continue
+                o = src.objects[oi]
+                g = o.grasps
+                t_rel = src.t[g] - enc.centers[0]  # the boxes in the first checkpoint's crop
+                for name, box in BOXES.items():
+                    cols[name].append(inside_fraction(enc.points[0], src.R[g], t_rel, box))
+                cols["object"].append(np.full(len(g), oi))
+                cols["family"].append(np.full(len(g), object_family(src, o)))
+                cols["collision"].append(src.c[g].astype(np.float64))
+                cols["robustness"].append(src.q[g].astype(np.float64))
+        finally:
+            if hook is not None:
+                hook.remove()
     out = {k: np.concatenate(v) for k, v in cols.items()}
     out["weights_id"] = np.array([ev.weights_id for ev in evs])
     return out

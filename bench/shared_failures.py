@@ -138,18 +138,17 @@ def calibration_rows(weights, data, bins=TOP_BINS) -> list[dict]:
     the planner's table test."""
     from model.evaluator import GraspEvaluator
     from model.metrics import binarize, roc_auc
-    from sim.trainset import TABLE_PLANE, GraspTrainSet, table_admissible_mask
+    from sim.trainset import GraspTrainSet, score_objects, table_admissible_mask
 
     ev = GraspEvaluator.from_checkpoint(weights)
     src = GraspTrainSet(data, ev.n_points, ev.crop_radius, augment=False, grasps_per_crop=1 << 30)
     groups: dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
-    for oi, o in enumerate(src.objects):
+    for oi, _enc, res in score_objects(ev, src):
+        o = src.objects[oi]
         pts, lab = src.clouds[o.scene]
         top = float(pts[lab == o.instance, 2].max())
         family = object_family(src, o)
         rows = o.grasps
-        cloud, ctr = src.object_cloud(oi)
-        res = ev.score(ev.encode(cloud, ctr[None], plane=TABLE_PLANE), src.R[rows], src.t[rows], crop=0)
         q, c = np.asarray(res.quality, np.float64), np.asarray(res.collision, np.float64)
         y = np.where(src.c[rows] < 0.5, src.q[rows], 0.0).astype(np.float64)
         free = src.c[rows] < 0.5

@@ -34,26 +34,17 @@ def evaluate_checkpoint(weights: Path, data: Path, device: str = "cpu", progress
     ``EQUIGQ_PRECISION`` does: the validation half of a bf16 check (model/weights/precision_checks.json)."""
     from model.evaluator import GraspEvaluator
     from model.metrics import table_iii
-    from sim.trainset import TABLE_PLANE, GraspTrainSet, table_admissible_mask
+    from sim.trainset import GraspTrainSet, score_objects, table_admissible_mask
 
     ev = GraspEvaluator.from_checkpoint(weights, device=device, precision=precision)
     src = GraspTrainSet(data, ev.n_points, ev.crop_radius, augment=False, grasps_per_crop=1 << 30,
                         progress=progress)
     q, c, qg, cg, adm = [], [], [], [], []
-    it = range(len(src.objects))
-    if progress:
-        from tqdm import tqdm
-
-        it = tqdm(it, desc=f"eval {ev.name}", unit="object", leave=False)
     import time
 
     t0 = time.perf_counter()
-    for oi in it:
+    for oi, _enc, res in score_objects(ev, src, without_table=without_table, progress=progress):
         rows = src.objects[oi].grasps
-        pts, ctr = src.object_cloud(oi)
-        if without_table:
-            pts = pts[src.clouds[src.objects[oi].scene][1] >= 0]
-        res = ev.score(ev.encode(pts, ctr[None], plane=TABLE_PLANE), src.R[rows], src.t[rows], crop=0)
         q.append(res.quality)
         c.append(res.collision)
         qg.append(src.q[rows])

@@ -31,7 +31,7 @@ from model.crop import make_crops
 from model.pose import quat_to_matrix
 from model.train import GraspBatch
 
-__all__ = ["GraspTrainSet", "scene_cloud", "DEFAULT_CACHE", "TABLE_PLANE", "table_admissible_mask"]
+__all__ = ["GraspTrainSet", "scene_cloud", "score_objects", "DEFAULT_CACHE", "TABLE_PLANE", "table_admissible_mask"]
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +66,26 @@ def table_admissible_mask(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     from planners.admissibility import table_mask
 
     return ~table_mask(R, t, TABLE_PLANE)
+
+
+def score_objects(ev, src: "GraspTrainSet", without_table: bool = False, progress: bool = False):
+    """Yield ``(oi, encoding, result)`` per object of ``src``: its scene cloud cropped at its centroid
+    and encoded once by ``ev`` (a ``model.evaluator.GraspEvaluator``) with the table plane, then all
+    of its grasps (``src.objects[oi].grasps``) scored against that encoding. How ``equigq eval``
+    scores a dataset, and every diagnostic that must agree with it. ``without_table``: the objects'
+    points only (label >= 0), the clouds as rendered before camera v2."""
+    it = range(len(src.objects))
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc=f"eval {ev.name}", unit="object", leave=False)
+    for oi in it:
+        rows = src.objects[oi].grasps
+        pts, ctr = src.object_cloud(oi)
+        if without_table:
+            pts = pts[src.clouds[src.objects[oi].scene][1] >= 0]
+        enc = ev.encode(pts, ctr[None], plane=TABLE_PLANE)
+        yield oi, enc, ev.score(enc, src.R[rows], src.t[rows], crop=0)
 
 
 def scene_cloud(spec_json: str, cache_dir: str | os.PathLike | None = DEFAULT_CACHE, world=None,

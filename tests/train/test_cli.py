@@ -33,6 +33,17 @@ def test_train_then_eval_table_and_map(toy_data, cache_dir, tmp_path, monkeypatc
     assert abs(row["auroc"] - hist["auroc"]) < 1e-6 and abs(row["acc"] - hist["acc"]) < 1e-6
     # the planner-admissible subset: the grasps whose swept hand clears the table
     assert 0 < row["adm_n"] <= row["n"] and 0.0 <= row["adm_auroc"] <= 1.0
+    # the diagnostics score the grasps as `equigq eval` does (sim.trainset.score_objects): the
+    # same collision-free AUROC, every collision-free grasp once
+    from bench.ranking_gap import score_rows
+    from bench.shared_failures import calibration_rows
+    from model.metrics import binarize, roc_auc
+
+    sr = score_rows(toy_data, [str(run / "final.pt")] * 2)
+    free = sr["collision"] < 0.5
+    assert len(sr["q0"]) == row["n"] and np.array_equal(sr["q0"], sr["q1"]) and free.sum() == row["n_free"]
+    assert roc_auc(binarize(sr["robustness"][free]), sr["q0"][free]) == pytest.approx(row["auroc_free"], abs=1e-9)
+    assert sum(r["grasps"] for r in calibration_rows(run / "final.pt", toy_data)) == row["n_free"]
     # without the table the crops, hence the scores, change (the toy clouds hold a table)
     r = CliRunner().invoke(app, ["eval", "--weights", str(run / "final.pt"), "--data", str(toy_data), "--without-table",
                                  "--json", str(tmp_path / "nt.json")])
