@@ -11,6 +11,8 @@
 #   model/weights/train_v2.sh c_eval              early fusion (c)'s reduced evaluation (RESULTS O): val-loss pick,
 #                                                  Table III, isolated test + household cells (resumable;
 #                                                  persist keeps them)
+#   model/weights/train_v2.sh select_x            RESULTS X plan part 4: the shipped weights and the from-scratch
+#                                                  pair's checkpoints, one rest selection ranked by pick score
 #   model/weights/train_v2.sh keep [MINUTES]       loop: persist every run and commit PERSIST and the verified
 #                                                  TRAIN folder by path (never -a), every MINUTES (60), while
 #                                                  the diffs since KEEP_BASE stay under KEEP_MAX_MIB (120);
@@ -247,6 +249,39 @@ print(sys.argv[1] + '/candidates/step-%07d.pt' % r['step'])" "$RUNS/$m")
     $EQ replay paired "equigqnet=$RUNS/cell/$objs-iso/shipped" "early_fusion_c=$RUNS/$m/cell/$objs" \
       --json "$RUNS/$m/cell/${pre}paired.json" | tee "$RUNS/$m/cell/${pre}paired.md"
   done
+  exit 0
+fi
+if [ "${STEPS[0]}" = select_x ]; then
+  # clients/replay/RESULTS.md X, plan part 4: the shipped weights and the from-scratch pair's
+  # checkpoints nearest 400k, 600k, 800k, 1.0M and 1.2M samples plus each run's end, in one rest
+  # selection whose 4 finalists are ranked by pick score. The candidates are linked under names
+  # that say their run (the two runs' step numbers coincide). The shipped weights' logs and pick
+  # labels are equigqnet_k64w's persisted selection (same suite, seeds and weights). Resumable: the
+  # logs and labels are copied to PERSIST/x_select after the selection and on any exit.
+  X=$RUNS/x_select P=$PERSIST/x_select
+  mkdir -p "$X/candidates" "$X/selection/final-seed1"
+  [ -d "$P/selection" ] && cp -rn "$P/selection/." "$X/selection/"
+  cp -rn "$PERSIST/equigqnet_k64w/selection/equigqnet" "$X/selection/"
+  cp -rn "$PERSIST/equigqnet_k64w/selection/final-seed1/equigqnet" "$X/selection/final-seed1/"
+  persist_x() { mkdir -p "$P/selection"; cp -ru "$X/selection/." "$P/selection/"; rm -rf "$P/selection/server-logs"
+                rm -rf "$P/selection/equigqnet" "$P/selection/final-seed1/equigqnet"; }  # those live in k64w's
+  trap persist_x EXIT
+  C=(--candidate model/weights/equigqnet.pt)
+  for m in equigqnet_s64 equigqnet_s64rich; do
+    restore "$m"
+    [ -f "$RUNS/$m/final.pt" ] || { echo "$m has not finished training (no $RUNS/$m/final.pt)"; exit 1; }
+    for ck in $($PY -c "
+import json, sys
+rows = [json.loads(l) for l in open(sys.argv[1] + '/metrics.jsonl') if l.strip()]
+pick = {min(rows, key=lambda r: abs(r['seen_grasps'] - n))['step'] for n in (400e3, 600e3, 800e3, 1.0e6, 1.2e6)}
+pick.add(rows[-1]['step'])
+print(' '.join(sys.argv[1] + '/candidates/step-%07d.pt' % s for s in sorted(pick)))" "$RUNS/$m"); do
+      ln -sfn "$(realpath "$ck")" "$X/candidates/$m-${ck##*/}"
+      C+=(--candidate "$X/candidates/$m-${ck##*/}")
+    done
+  done
+  nice -n 10 $EQ replay select "$X" "${C[@]}" --finalists 4 --rank picks --label-workers "${LABEL_WORKERS:-2}" \
+    --torch-threads 1 --settle rest --out "$X/selection" --no-copy | tee "$X/select.txt"
   exit 0
 fi
 if want select; then
