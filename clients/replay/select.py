@@ -192,21 +192,17 @@ def labelled_picks(logs: list[dict], folder: Path, n_trials: int = 25, workers: 
             log.info("labelled picks of %s: %d/%d episodes, %d/%d attempts, %.2f attempts/s, ETA %.0f s",
                      folder.name, k, len(todo), done_att, n_att, rate, (n_att - done_att) / rate if rate > 0 else float("nan"))
 
-        done = 0
-        if workers == 1:
-            for k, lg in enumerate(todo, 1):
-                rows = _label_one(lg, n_trials)
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+        from contextlib import nullcontext
+
+        # spawn: the parent holds a PyBullet client of its own (the suite it just played)
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) if workers > 1 else nullcontext() as ex:
+            labels = (ex.map if ex else map)(_label_one, todo, [n_trials] * len(todo))
+            done = 0
+            for k, (lg, rows) in enumerate(zip(todo, labels), 1):
                 done += int(lg["n_attempts"])
                 store(lg, rows, k, done)
-        else:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor
-
-            # spawn: the parent holds a PyBullet client of its own (the suite it just played)
-            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
-                for k, (lg, rows) in enumerate(zip(todo, ex.map(_label_one, todo, [n_trials] * len(todo))), 1):
-                    done += int(lg["n_attempts"])
-                    store(lg, rows, k, done)
     return [r for lg in logs for r in cache["episodes"][lg["episode"]]]
 
 
