@@ -12,6 +12,9 @@ def train(
     data: list[Path] = typer.Option(..., help="training dataset folder (equigq data generate / onpolicy); repeat "
                                     "to train on several folders concatenated (e.g. --data data/v2/train --data "
                                     "data/v2/onpolicy), each verified"),
+    repeat: list[int] | None = typer.Option(None, help="times each --data folder's grasps appear per epoch, one "
+                                            "per --data in order (default 1 each): e.g. --data data/v2/train "
+                                            "--repeat 1 --data <onpolicy> --repeat 5 oversamples the picks"),
     out: Path = typer.Option(..., help="run folder: last.pt (resumable), final.pt, log.jsonl, metrics.jsonl"),
     val: Path | None = typer.Option(None, help="validation dataset folder, evaluated at every epoch end"),
     epochs: float = typer.Option(5.0, help="passes over the data (paper 5); fractions allowed"),
@@ -85,13 +88,13 @@ def train(
         src = GraspTrainSet(data[0] if len(data) == 1 else data, cfg.n_points, cfg.crop_radius,
                             grasps_per_crop=grasps_per_crop, crops_per_batch=crops_per_batch, augment=True, seed=seed,
                             max_grasps=max_grasps, progress=progress, support_band=cfg.support_band,
-                            table_admissible=table_admissible)
+                            table_admissible=table_admissible, repeat=repeat or None)
     except ValueError as e:  # ShardCorrupt, a missing manifest, mixed splits, a folder given twice
-        raise typer.BadParameter(str(e), param_hint="--data") from e
+        raise typer.BadParameter(str(e), param_hint="--repeat" if str(e).startswith("repeat") else "--data") from e
     if budget_grasps is not None:
         if budget_grasps < 1:
             raise typer.BadParameter(f"expected >= 1, got {budget_grasps}", param_hint="--budget-grasps")
-        epochs = budget_grasps / src.n_grasps
+        epochs = budget_grasps / src.epoch_grasps
     try:
         tc = TrainConfig(epochs=epochs, lr=lr, precision=precision, seed=seed, threads=threads,
                          lr_decay_every=lr_decay_every if lr_decay_every is not None else epochs / 25,
@@ -104,6 +107,8 @@ def train(
                              augment=False, seed=seed, progress=progress, support_band=cfg.support_band)
     typer.echo(f"model {cfg.name} ({cfg.description}); train {src.n_grasps} grasps / {len(src.objects)} objects"
                + (f" from {len(data)} folders" if len(data) > 1 else "")
+               + (f" ({src.epoch_grasps} an epoch with --repeat {src.repeat})" if src.epoch_grasps != src.n_grasps
+                  else "")
                + (f", val {vsrc.n_grasps} grasps" if vsrc else "") + f"; out {out}")
     trainer = Trainer(cfg, tc, src, out, val_src=vsrc, device=device, progress=progress)
     if init is not None and not (resume and (out / "last.pt").exists()):

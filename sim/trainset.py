@@ -165,13 +165,18 @@ class GraspTrainSet:
     can ask the network about; the others it drops before scoring.
     ``sensor`` (a ``sim.world.CameraSpec``): re-render every stored scene with this camera from its
     stored pose (None: each spec's own camera).
+    ``repeat``: one integer >= 1 per folder, how many times each of its objects' grasps appear in an
+    epoch (training only; default 1 each). An on-policy folder holds a few picks per object, so
+    concatenated once it is ~1 % of the grasp samples; repeating it raises that share without
+    repeating the generator's data. ``epoch_grasps`` counts the repeats, ``n_grasps`` does not.
     """
 
     def __init__(self, data_dir: str | os.PathLike | list[str | os.PathLike], n_points: int = 1024, crop_radius: float = 0.1, *,
                  grasps_per_crop: int = 32, crops_per_batch: int = 8, augment: bool = True, seed: int = 0,
                  center_noise: float = 0.02, translation_sigma: float = 0.005, max_grasps: int | None = None,
                  cache_dir: str | os.PathLike | None = DEFAULT_CACHE, progress: bool = False, sensor=None,
-                 support_band: float = 0.0, table_admissible: bool = False) -> None:
+                 support_band: float = 0.0, table_admissible: bool = False,
+                 repeat: list[int] | None = None) -> None:
         from sim.dataset import load_dataset
 
         if grasps_per_crop < 1 or crops_per_batch < 1:
@@ -179,6 +184,16 @@ class GraspTrainSet:
         dirs = [data_dir] if isinstance(data_dir, (str, os.PathLike)) else list(data_dir)
         if not dirs:
             raise ValueError("data_dir: expected at least one dataset folder, got none")
+        if repeat is None:
+            repeat = [1] * len(dirs)
+        repeat = list(repeat)
+        if len(repeat) != len(dirs):
+            raise ValueError(f"repeat: expected one count per folder ({len(dirs)}), got {len(repeat)}: {repeat}")
+        if any(isinstance(r, bool) or not isinstance(r, (int, np.integer)) or r < 1 for r in repeat):
+            raise ValueError(f"repeat: expected integers >= 1, got {repeat}")
+        if not augment and any(r != 1 for r in repeat):
+            raise ValueError(f"repeat: evaluation batches (augment=False) read every grasp once, got {repeat}")
+        self.repeat = [int(r) for r in repeat]
         self.data_dirs = [Path(p) for p in dirs]
         if len({p.resolve() for p in self.data_dirs}) != len(self.data_dirs):
             raise ValueError(f"data_dir: a folder is given twice in {[str(p) for p in self.data_dirs]}")
@@ -242,7 +257,13 @@ class GraspTrainSet:
                 total += len(self.objects[i].grasps)
             self.objects = sorted(kept, key=lambda o: (o.scene, o.instance))
         self.n_grasps = int(sum(len(o.grasps) for o in self.objects))
+        self.epoch_grasps = int(sum(len(o.grasps) * self._repeat_of(o) for o in self.objects))
         self._plans: dict[int, list[list[tuple[int, np.ndarray]]]] = {}
+
+    def _repeat_of(self, o: _Object) -> int:
+        """The repeat count of the folder that object ``o``'s scene came from."""
+        folder = int(np.searchsorted(self.scene_offsets, o.scene, side="right")) - 1
+        return self.repeat[folder]
 
     # -- BatchSource --------------------------------------------------------------------------------
     def _groups_fixed(self) -> list[tuple[int, np.ndarray]]:
@@ -260,8 +281,9 @@ class GraspTrainSet:
                 rng = np.random.default_rng([self.seed, key])
                 groups = []
                 for oi, o in enumerate(self.objects):
-                    g = rng.permutation(o.grasps)
-                    groups += [(oi, g[s : s + self.grasps_per_crop]) for s in range(0, len(g), self.grasps_per_crop)]
+                    for _ in range(self._repeat_of(o)):
+                        g = rng.permutation(o.grasps)
+                        groups += [(oi, g[s : s + self.grasps_per_crop]) for s in range(0, len(g), self.grasps_per_crop)]
                 groups = [groups[i] for i in rng.permutation(len(groups))]
             else:
                 groups = self._groups_fixed()
@@ -314,6 +336,8 @@ class GraspTrainSet:
                 **many, "split": self.manifest["config"]["split"],
                 "generation": self.manifest["config"], "code": self.manifest.get("code"),
                 "n_scenes": len(self.clouds), "n_objects": len(self.objects), "n_grasps": self.n_grasps,
+                **({"repeat": self.repeat, "epoch_grasps": self.epoch_grasps} if any(r != 1 for r in self.repeat)
+                   else {}),
                 "n_grasps_in_folder": int(tot.get("n_grasps", len(self.q))), "dropped_occluded": int(self.dropped),
                 "positive_rate@0.5": float((self.q[np.concatenate([o.grasps for o in self.objects])] >= 0.5).mean())
                 if self.objects else None,

@@ -13,6 +13,8 @@
 #                                                  persist keeps them)
 #   model/weights/train_v2.sh select_x            RESULTS X plan part 4: the shipped weights and the from-scratch
 #                                                  pair's checkpoints, one rest selection ranked by pick score
+#   model/weights/train_v2.sh select_y            RESULTS Y: the shipped weights and equigqnet_k64op (trained with
+#                                                  the shipped weights' own labelled picks), ranked by pick score
 #   model/weights/train_v2.sh keep [MINUTES]       loop: persist every run and commit PERSIST and the verified
 #                                                  TRAIN folder by path (never -a), every MINUTES (60), while
 #                                                  the diffs since KEEP_BASE stay under KEEP_MAX_MIB (120);
@@ -46,12 +48,12 @@ THREADS=${THREADS:-1}
 PERSIST=${PERSIST:-model/weights/v2_progress}
 PY=${PY:-.venv/bin/python} EQ=${EQ:-.venv/bin/equigq}
 MODELS=(equigqnet pointnetgpd_published pointnetgpd_light graspgen early_fusion_c equigqnet_long equigqnet_full
-        equigqnet_k64 equigqnet_k128 equigqnet_k64b equigqnet_k64c equigqnet_k64v3a equigqnet_k64r equigqnet_k64w equigqnet_k64d equigqnet_s64 equigqnet_s64rich)
+        equigqnet_k64 equigqnet_k128 equigqnet_k64b equigqnet_k64c equigqnet_k64v3a equigqnet_k64r equigqnet_k64w equigqnet_k64d equigqnet_s64 equigqnet_s64rich equigqnet_k64op)
 declare -A LABEL=([equigqnet]=equigqnet [pointnetgpd_published]=pointnetgpd_published
                   [pointnetgpd_light]=pointnetgpd_light [graspgen]=late_fusion [early_fusion_c]=early_fusion_c
                   [equigqnet_long]=equigqnet [equigqnet_full]=equigqnet [equigqnet_k64]=equigqnet
                   [equigqnet_k128]=equigqnet [equigqnet_k64b]=equigqnet [equigqnet_k64c]=equigqnet
-                  [equigqnet_k64v3a]=equigqnet [equigqnet_k64r]=equigqnet [equigqnet_k64w]=equigqnet [equigqnet_k64d]=equigqnet [equigqnet_s64]=equigqnet [equigqnet_s64rich]=equigqnet)
+                  [equigqnet_k64v3a]=equigqnet [equigqnet_k64r]=equigqnet [equigqnet_k64w]=equigqnet [equigqnet_k64d]=equigqnet [equigqnet_s64]=equigqnet [equigqnet_s64rich]=equigqnet [equigqnet_k64op]=equigqnet)
 # equigqnet_long: the v2 EquiGQNet run continued (its validation loss was still falling at the end
 # of BUDGET): the paper's schedule restarted from its final checkpoint for another BUDGET samples,
 # seed 1 (new batch order and augmentation), same data; 2 x BUDGET in all, within the ~8 h cap.
@@ -80,6 +82,10 @@ BUDGET_FULL=${BUDGET_FULL:-500000}
 # shipped architecture, and the same with a richer per-point path (4 retained channels per level and
 # the point-wise layer), to see whether capacity a fine-tune cannot reach helps when trained in from
 # the start (RESULTS X, plan part 3). Several sessions of one core each; they resume from last.pt.
+# equigqnet_k64op: the shipped weights' recipe (_k64c: _k64b's end, seed 5, BUDGET_LOCAL, data v2 train)
+# plus the shipped weights' own CEM picks on fresh train scenes, labelled (OP, equigq data onpolicy),
+# each shown OP_REPEAT times per epoch (RESULTS Y): the shipped weights are its control.
+OP=${OP:-data/v2/onpolicy-8d4b} OP_REPEAT=${OP_REPEAT:-4}
 V3A=${V3A:-data/v3a/train} V2R=${V2R:-data/v2r/train}
 BUDGET_LOCAL=${BUDGET_LOCAL:-300000}
 # The published PointNetGPD hit the ~8 h cap first: 14-15 grasps/s alone on a core of the 2-core
@@ -90,7 +96,7 @@ BUDGET_LOCAL=${BUDGET_LOCAL:-300000}
 STOP_PUB=${STOP_PUB:-400000}
 declare -A CONFIG=([equigqnet_long]=equigqnet [equigqnet_full]=equigqnet [equigqnet_k64]=equigqnet
                    [equigqnet_k128]=equigqnet [equigqnet_k64b]=equigqnet [equigqnet_k64c]=equigqnet
-                   [equigqnet_k64v3a]=equigqnet [equigqnet_k64r]=equigqnet [equigqnet_k64w]=equigqnet [equigqnet_k64d]=equigqnet [equigqnet_s64]=equigqnet [equigqnet_s64rich]=equigqnet)
+                   [equigqnet_k64v3a]=equigqnet [equigqnet_k64r]=equigqnet [equigqnet_k64w]=equigqnet [equigqnet_k64d]=equigqnet [equigqnet_s64]=equigqnet [equigqnet_s64rich]=equigqnet [equigqnet_k64op]=equigqnet)
 declare -A EXTRA=([equigqnet_long]="--init $RUNS/equigqnet/final.pt --seed 1"
                   [equigqnet_full]="--init $PERSIST/equigqnet_long/candidates/step-0002497.pt --seed 2"  # = equigqnet.pt 3d53c10d4ba8, pinned
                   [equigqnet_k64]="--init $PERSIST/equigqnet_long/candidates/step-0002497.pt --seed 3 --pool-k 64"
@@ -102,8 +108,9 @@ declare -A EXTRA=([equigqnet_long]="--init $RUNS/equigqnet/final.pt --seed 1"
                   [equigqnet_k64w]="--init $PERSIST/equigqnet_k64b/final.pt --seed 5 --pool-k 64 --equiv-widths 4,4,4,4"
                   [equigqnet_k64d]="--init $PERSIST/equigqnet_k64b/final.pt --seed 5 --pool-k 64 --point-hidden 128"
                   [equigqnet_s64]="--seed 8 --pool-k 64"
-                  [equigqnet_s64rich]="--seed 8 --pool-k 64 --equiv-widths 4,4,4,4 --point-hidden 128")
-declare -A DATA=([equigqnet_full]=$TRAIN [equigqnet_k64]=$TRAIN [equigqnet_k128]=$TRAIN [equigqnet_k64b]=$TRAIN [equigqnet_k64c]=$TRAIN [equigqnet_k64v3a]=$V3A [equigqnet_k64r]=$V2R [equigqnet_k64w]=$TRAIN [equigqnet_k64d]=$TRAIN [equigqnet_s64]=$TRAIN [equigqnet_s64rich]=$TRAIN)  # the others: the frozen snapshot RUNS/data/train
+                  [equigqnet_s64rich]="--seed 8 --pool-k 64 --equiv-widths 4,4,4,4 --point-hidden 128"
+                  [equigqnet_k64op]="--init $PERSIST/equigqnet_k64b/final.pt --seed 5 --pool-k 64 --repeat 1 --data $OP --repeat $OP_REPEAT")
+declare -A DATA=([equigqnet_full]=$TRAIN [equigqnet_k64]=$TRAIN [equigqnet_k128]=$TRAIN [equigqnet_k64b]=$TRAIN [equigqnet_k64c]=$TRAIN [equigqnet_k64v3a]=$V3A [equigqnet_k64r]=$V2R [equigqnet_k64w]=$TRAIN [equigqnet_k64d]=$TRAIN [equigqnet_s64]=$TRAIN [equigqnet_s64rich]=$TRAIN [equigqnet_k64op]=$TRAIN)  # the others: the frozen snapshot RUNS/data/train
 STEPS=("$@"); [ ${#STEPS[@]} -eq 0 ] && STEPS=(freeze train select table map cell)
 want() { local s; for s in "${STEPS[@]}"; do [ "$s" = "$1" ] && return 0; done; return 1; }
 mkdir -p "$RUNS"
@@ -203,7 +210,7 @@ fi
 declare -A BUDGETS=([equigqnet]=$BUDGET [pointnetgpd_published]=$BUDGET_PUB [pointnetgpd_light]=$BUDGET
                     [graspgen]=$BUDGET [early_fusion_c]=$BUDGET_C [equigqnet_long]=$BUDGET
                     [equigqnet_full]=$BUDGET_FULL [equigqnet_k64]=$BUDGET_LOCAL [equigqnet_k128]=$BUDGET_LOCAL
-                    [equigqnet_k64b]=$BUDGET_LOCAL [equigqnet_k64c]=$BUDGET_LOCAL [equigqnet_k64v3a]=$BUDGET_LOCAL [equigqnet_k64r]=$BUDGET_LOCAL [equigqnet_k64w]=$BUDGET_LOCAL [equigqnet_k64d]=$BUDGET_LOCAL [equigqnet_s64]=$BUDGET [equigqnet_s64rich]=$BUDGET)
+                    [equigqnet_k64b]=$BUDGET_LOCAL [equigqnet_k64c]=$BUDGET_LOCAL [equigqnet_k64v3a]=$BUDGET_LOCAL [equigqnet_k64r]=$BUDGET_LOCAL [equigqnet_k64w]=$BUDGET_LOCAL [equigqnet_k64d]=$BUDGET_LOCAL [equigqnet_s64]=$BUDGET [equigqnet_s64rich]=$BUDGET [equigqnet_k64op]=$BUDGET_LOCAL)
 if [ "${STEPS[0]}" = train ] && [ ${#STEPS[@]} -gt 1 ]; then  # train MODEL...: those runs only, in order
   freeze "$TRAIN" "$RUNS/data/train"
   for m in "${STEPS[@]:1}"; do train "$m" "${BUDGETS[$m]}"; [ "$m" = equigqnet ] && { select_one equigqnet || true; }; done
@@ -282,6 +289,34 @@ print(' '.join(sys.argv[1] + '/candidates/step-%07d.pt' % s for s in sorted(pick
   done
   nice -n 10 $EQ replay select "$X" "${C[@]}" --finalists 4 --rank picks --label-workers "${LABEL_WORKERS:-2}" \
     --torch-threads 1 --settle rest --out "$X/selection" --no-copy | tee "$X/select.txt"
+  exit 0
+fi
+if [ "${STEPS[0]}" = select_y ]; then
+  # clients/replay/RESULTS.md Y, plan item 3.2: the shipped weights and equigqnet_k64op's checkpoints
+  # nearest 200k samples and its end, both rounds of the rest selection, ranked by pick score. The
+  # shipped weights' logs and pick labels are equigqnet_k64w's persisted selection (same suite, seeds
+  # and weights). Resumable: the logs and labels are copied to PERSIST/y_select after it and on any exit.
+  m=equigqnet_k64op Y=$RUNS/y_select P=$PERSIST/y_select
+  restore "$m"
+  [ -f "$RUNS/$m/final.pt" ] || { echo "$m has not finished training (no $RUNS/$m/final.pt)"; exit 1; }
+  mkdir -p "$Y/candidates" "$Y/selection/final-seed1"
+  [ -d "$P/selection" ] && cp -rn "$P/selection/." "$Y/selection/"
+  cp -rn "$PERSIST/equigqnet_k64w/selection/equigqnet" "$Y/selection/"
+  cp -rn "$PERSIST/equigqnet_k64w/selection/final-seed1/equigqnet" "$Y/selection/final-seed1/"
+  persist_y() { mkdir -p "$P/selection"; cp -ru "$Y/selection/." "$P/selection/"; rm -rf "$P/selection/server-logs"
+                rm -rf "$P/selection/equigqnet" "$P/selection/final-seed1/equigqnet"; }  # those live in k64w's
+  trap persist_y EXIT
+  C=(--candidate model/weights/equigqnet.pt)
+  for ck in $($PY -c "
+import json, sys
+rows = [json.loads(l) for l in open(sys.argv[1] + '/metrics.jsonl') if l.strip()]
+pick = {min(rows, key=lambda r: abs(r['seen_grasps'] - 200e3))['step'], rows[-1]['step']}
+print(' '.join(sys.argv[1] + '/candidates/step-%07d.pt' % s for s in sorted(pick)))" "$RUNS/$m"); do
+    ln -sfn "$(realpath "$ck")" "$Y/candidates/$m-${ck##*/}"
+    C+=(--candidate "$Y/candidates/$m-${ck##*/}")
+  done
+  nice -n 10 $EQ replay select "$Y" "${C[@]}" --finalists 3 --rank picks --label-workers "${LABEL_WORKERS:-2}" \
+    --torch-threads 1 --settle rest --out "$Y/selection" --no-copy | tee "$Y/select.txt"
   exit 0
 fi
 if want select; then

@@ -158,6 +158,16 @@ def test_train_on_two_folders_sees_both_and_records_both(toy_data, cache_dir, tm
     bad = CliRunner().invoke(app, ["train", "--data", str(toy_data), "--data", str(tmp_path / "missing"), "--out",
                                    str(tmp_path / "bad"), *common])
     assert bad.exit_code == 2 and "--data" in bad.output
+    # --repeat: a budget in grasp samples counts the repeated folder's grasps as often as they are seen
+    r = CliRunner().invoke(app, ["train", "--data", str(toy_data), "--repeat", "1", "--data", str(other), "--repeat",
+                                 "3", "--out", str(tmp_path / "rep"), *common])
+    assert r.exit_code == 0, r.output
+    meta = torch.load(tmp_path / "rep" / "final.pt", weights_only=True)["meta"]
+    assert meta["data"]["repeat"] == [1, 3] and meta["data"]["epoch_grasps"] == n_a + 3 * n_b
+    assert f"({n_a + 3 * n_b} an epoch with --repeat [1, 3])" in r.output
+    bad = CliRunner().invoke(app, ["train", "--data", str(toy_data), "--data", str(other), "--repeat", "2", "--out",
+                                   str(tmp_path / "bad"), *common])
+    assert bad.exit_code == 2 and "--repeat" in bad.output and "one count per folder" in bad.output
 
 
 def test_init_starts_from_another_runs_weights_with_a_fresh_schedule(toy_data, cache_dir, tmp_path, monkeypatch):

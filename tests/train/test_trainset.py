@@ -119,6 +119,40 @@ def test_several_folders_concatenate_with_their_scenes_kept_apart(toy_data, cach
         GraspTrainSet([toy_data, val], 64, cache_dir=cache_dir)
 
 
+def test_a_repeated_folder_appears_that_many_times_per_epoch_and_repeat_one_changes_nothing(toy_data, cache_dir,
+                                                                                             tmp_path):
+    from collections import Counter
+
+    import pytest
+
+    from tests.train.conftest import make_toy_dataset
+
+    other = tmp_path / "other"
+    other.mkdir()
+    make_toy_dataset(other, cache_dir, seeds=(13,))
+    kw = {"grasps_per_crop": 16, "crops_per_batch": 4, "cache_dir": cache_dir, "seed": 3}
+    plain = GraspTrainSet([toy_data, other], 64, 0.1, **kw)
+    ones = GraspTrainSet([toy_data, other], 64, 0.1, repeat=[1, 1], **kw)
+    assert ones.n_batches() == plain.n_batches() and ones.epoch_grasps == plain.n_grasps
+    for i in range(plain.n_batches()):  # bit for bit the batches of the code before
+        np.testing.assert_array_equal(ones.batch(1, i).grasp_id, plain.batch(1, i).grasp_id)
+        np.testing.assert_array_equal(ones.batch(1, i).points, plain.batch(1, i).points)
+    rep = GraspTrainSet([toy_data, other], 64, 0.1, repeat=[1, 3], **kw)
+    n_toy = int((rep.scene_of < rep.scene_offsets[1]).sum())
+    assert rep.n_grasps == plain.n_grasps and rep.epoch_grasps == n_toy + 3 * (rep.n_grasps - n_toy)
+    for epoch in (0, 1):
+        seen = Counter(np.concatenate([rep.batch(epoch, i).grasp_id for i in range(rep.n_batches())]).tolist())
+        assert sum(seen.values()) == rep.epoch_grasps
+        assert {seen[g] for g in range(n_toy)} == {1} and {seen[g] for g in range(n_toy, rep.n_grasps)} == {3}
+    assert rep.describe()["repeat"] == [1, 3] and "repeat" not in plain.describe()
+    with pytest.raises(ValueError, match="^repeat: expected one count per folder"):
+        GraspTrainSet([toy_data, other], 64, 0.1, repeat=[2], **kw)
+    with pytest.raises(ValueError, match="^repeat: expected integers >= 1"):
+        GraspTrainSet([toy_data, other], 64, 0.1, repeat=[1, 0], **kw)
+    with pytest.raises(ValueError, match="^repeat: evaluation batches"):
+        GraspTrainSet([toy_data, other], 64, 0.1, repeat=[1, 2], augment=False, **kw)
+
+
 def test_table_admissible_keeps_the_grasps_whose_hand_clears_the_table(toy_data, cache_dir):
     from planners import hand
     from sim.trainset import table_admissible_mask
