@@ -13,8 +13,9 @@
 #                                                  persist keeps them)
 #   model/weights/train_v2.sh select_x            RESULTS X plan part 4: the shipped weights and the from-scratch
 #                                                  pair's checkpoints, one rest selection ranked by pick score
-#   model/weights/train_v2.sh select_y            RESULTS Y: the shipped weights and equigqnet_k64op (trained with
-#                                                  the shipped weights' own labelled picks), ranked by pick score
+#   model/weights/train_v2.sh select_y            RESULTS Y: the shipped weights, equigqnet_k64c (continued) and
+#                                                  equigqnet_k64op (continued with the shipped weights' own
+#                                                  labelled picks), ranked by pick score
 #   model/weights/train_v2.sh keep [MINUTES]       loop: persist every run and commit PERSIST and the verified
 #                                                  TRAIN folder by path (never -a), every MINUTES (60), while
 #                                                  the diffs since KEEP_BASE stay under KEEP_MAX_MIB (120);
@@ -82,9 +83,9 @@ BUDGET_FULL=${BUDGET_FULL:-500000}
 # shipped architecture, and the same with a richer per-point path (4 retained channels per level and
 # the point-wise layer), to see whether capacity a fine-tune cannot reach helps when trained in from
 # the start (RESULTS X, plan part 3). Several sessions of one core each; they resume from last.pt.
-# equigqnet_k64op: the shipped weights' recipe (_k64c: _k64b's end, seed 5, BUDGET_LOCAL, data v2 train)
-# plus the shipped weights' own CEM picks on fresh train scenes, labelled (OP, equigq data onpolicy),
-# each shown OP_REPEAT times per epoch (RESULTS Y): the shipped weights are its control.
+# equigqnet_k64op: _k64c's recipe (the shipped weights, _k64b's end, continued: seed 5, BUDGET_LOCAL, data
+# v2 train) plus the shipped weights' own CEM picks on fresh train scenes, labelled (OP, equigq data
+# onpolicy), each shown OP_REPEAT times per epoch (RESULTS Y): _k64c is its control.
 OP=${OP:-data/v2/onpolicy-8d4b} OP_REPEAT=${OP_REPEAT:-4}
 V3A=${V3A:-data/v3a/train} V2R=${V2R:-data/v2r/train}
 BUDGET_LOCAL=${BUDGET_LOCAL:-300000}
@@ -292,13 +293,14 @@ print(' '.join(sys.argv[1] + '/candidates/step-%07d.pt' % s for s in sorted(pick
   exit 0
 fi
 if [ "${STEPS[0]}" = select_y ]; then
-  # clients/replay/RESULTS.md Y, plan item 3.2: the shipped weights and equigqnet_k64op's checkpoints
-  # nearest 200k samples and its end, both rounds of the rest selection, ranked by pick score. The
-  # shipped weights' logs and pick labels are equigqnet_k64w's persisted selection (same suite, seeds
-  # and weights). Resumable: the logs and labels are copied to PERSIST/y_select after it and on any exit.
-  m=equigqnet_k64op Y=$RUNS/y_select P=$PERSIST/y_select
-  restore "$m"
-  [ -f "$RUNS/$m/final.pt" ] || { echo "$m has not finished training (no $RUNS/$m/final.pt)"; exit 1; }
+  # clients/replay/RESULTS.md Y, plan item 3.2: the shipped weights and the checkpoints nearest 200k
+  # samples and the ends of equigqnet_k64c (the plain continuation, the control) and equigqnet_k64op
+  # (the same plus the labelled picks), all playing both rounds of the rest selection, ranked by pick
+  # score. A run that has not finished is left out (said), so the control can play while _k64op
+  # trains; a rerun reuses every log and label. The shipped weights' logs and labels are
+  # equigqnet_k64w's persisted selection (same suite, seeds and weights). Resumable: the logs and
+  # labels are copied to PERSIST/y_select after it and on any exit.
+  Y=$RUNS/y_select P=$PERSIST/y_select
   mkdir -p "$Y/candidates" "$Y/selection/final-seed1"
   [ -d "$P/selection" ] && cp -rn "$P/selection/." "$Y/selection/"
   cp -rn "$PERSIST/equigqnet_k64w/selection/equigqnet" "$Y/selection/"
@@ -307,15 +309,19 @@ if [ "${STEPS[0]}" = select_y ]; then
                 rm -rf "$P/selection/equigqnet" "$P/selection/final-seed1/equigqnet"; }  # those live in k64w's
   trap persist_y EXIT
   C=(--candidate model/weights/equigqnet.pt)
-  for ck in $($PY -c "
+  for m in equigqnet_k64c equigqnet_k64op; do
+    restore "$m"
+    [ -f "$RUNS/$m/final.pt" ] || { echo "$m has not finished training (no $RUNS/$m/final.pt): left out"; continue; }
+    for ck in $($PY -c "
 import json, sys
 rows = [json.loads(l) for l in open(sys.argv[1] + '/metrics.jsonl') if l.strip()]
 pick = {min(rows, key=lambda r: abs(r['seen_grasps'] - 200e3))['step'], rows[-1]['step']}
 print(' '.join(sys.argv[1] + '/candidates/step-%07d.pt' % s for s in sorted(pick)))" "$RUNS/$m"); do
-    ln -sfn "$(realpath "$ck")" "$Y/candidates/$m-${ck##*/}"
-    C+=(--candidate "$Y/candidates/$m-${ck##*/}")
+      ln -sfn "$(realpath "$ck")" "$Y/candidates/$m-${ck##*/}"
+      C+=(--candidate "$Y/candidates/$m-${ck##*/}")
+    done
   done
-  nice -n 10 $EQ replay select "$Y" "${C[@]}" --finalists 3 --rank picks --label-workers "${LABEL_WORKERS:-2}" \
+  nice -n 10 $EQ replay select "$Y" "${C[@]}" --finalists 5 --rank picks --label-workers "${LABEL_WORKERS:-2}" \
     --torch-threads 1 --settle rest --out "$Y/selection" --no-copy | tee "$Y/select.txt"
   exit 0
 fi
