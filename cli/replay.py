@@ -241,6 +241,46 @@ def _labelled_logs(item: str) -> tuple[str, list]:
     return label, load_logs([Path(folder)])
 
 
+def _paired_picks(ref: str, others: list[str], json_out: Optional[Path], n_trials: int, workers: int) -> None:
+    import json
+
+    from clients.replay.report import load_logs
+    from clients.replay.select import labelled_picks, pick_difference_rounds, pick_score
+
+    def rounds(item: str) -> tuple[str, list[tuple[list, list]]]:
+        if "=" not in item:
+            raise typer.BadParameter(f"expected LABEL=FOLDER[+FOLDER...], got {item!r}", param_hint="RUNS")
+        label, folders = item.split("=", 1)
+        out = []
+        for f in folders.split("+"):
+            if not Path(f).is_dir():
+                raise typer.BadParameter(f"{f} is not a folder", param_hint="RUNS")
+            logs = load_logs([Path(f)])
+            if not logs:
+                raise typer.BadParameter(f"{f} holds no episode logs", param_hint="RUNS")
+            out.append((logs, labelled_picks(logs, Path(f), n_trials, workers)))
+        return label, out
+
+    ref_label, ref_rounds = rounds(ref)
+    rows, lines = {}, ["| A − B | rounds | pick score % A (B) | A − B ± paired SE (pp) | A not below B by > 1 SE |",
+                       "|---|---|---|---|---|"]
+    score = lambda rs: sum(pick_score(*r)["score"] for r in rs) / len(rs)  # noqa: E731
+    for item in others:
+        label, other_rounds = rounds(item)
+        try:
+            d, se = pick_difference_rounds(ref_rounds, other_rounds)
+        except ValueError as e:  # another number of rounds, or rounds of different suites
+            raise typer.BadParameter(f"{label}: {e}", param_hint="RUNS") from e
+        rows[label] = {"reference": ref_label, "rounds": len(ref_rounds), "pick_score": score(ref_rounds),
+                       "other_pick_score": score(other_rounds), "diff": d, "se": se, "not_below": d >= -se}
+        lines.append(f"| {ref_label} − {label} | {len(ref_rounds)} | {100 * score(ref_rounds):.1f} "
+                     f"({100 * score(other_rounds):.1f}) | {100 * d:+.1f} ± {100 * se:.1f} | "
+                     f"{'yes' if d >= -se else 'no'} |")
+    typer.echo("\n".join(lines))
+    if json_out is not None:
+        json_out.write_text(json.dumps(rows, indent=1) + "\n")
+
+
 @app.command("compare")
 def compare(runs: list[str] = typer.Argument(..., help="LABEL=FOLDER pairs, one per run (e.g. one planner change each)")) -> None:
     """One table line per run folder: isolated and cluttered GSR, DR, outcome breakdown, planning time."""
@@ -257,15 +297,26 @@ def compare(runs: list[str] = typer.Argument(..., help="LABEL=FOLDER pairs, one 
 
 
 @app.command("paired")
-def paired(ref: str = typer.Argument(..., help="LABEL=FOLDER of the reference evaluator (e.g. equigqnet)"),
-           others: list[str] = typer.Argument(..., help="LABEL=FOLDER of each evaluator compared with it"),
-           json_out: Optional[Path] = typer.Option(None, "--json", help="also write the rows here")) -> None:
+def paired(ref: str = typer.Argument(..., help="LABEL=FOLDER of the reference evaluator (e.g. equigqnet); with "
+                                     "--picks, LABEL=FOLDER+FOLDER... for several rounds (independent suites)"),
+           others: list[str] = typer.Argument(..., help="LABEL=FOLDER of each evaluator compared with it (the same "
+                                              "rounds in the same order with --picks)"),
+           json_out: Optional[Path] = typer.Option(None, "--json", help="also write the rows here"),
+           picks: bool = typer.Option(False, "--picks", help="compare pick scores instead of cell outcomes: each "
+                                      "executed pick's label robustness (clients.replay.select.pick_score), "
+                                      "labelled where FOLDER/pick-labels.json lacks it"),
+           label_trials: int = typer.Option(25, min=1, help="--picks: physics trials per labelled pick (paper 25)"),
+           label_workers: int = typer.Option(1, min=1, help="--picks: labelling processes")) -> None:
     """Paired comparison on the same scenes: each evaluator's GSR (and DR) minus the reference's,
-    with the paired cluster-bootstrap SE, and whether the reference is within one SE of it."""
+    with the paired cluster-bootstrap SE, and whether the reference is within one SE of it.
+    --picks: the reference's pick score minus each other's, over its rounds, the same way."""
     import json
 
     from clients.replay.report import paired_markdown, paired_rows
 
+    if picks:
+        _paired_picks(ref, others, json_out, label_trials, label_workers)
+        return
     ref_label, ref_logs = _labelled_logs(ref)
     # rows are "reference minus other": the issue asks whether the reference is below another
     labelled = [(lab, paired_rows(logs, ref_logs)) for lab, logs in map(_labelled_logs, others)]

@@ -157,6 +157,16 @@ def pick_difference(a: tuple[list[dict], list[dict]], b: tuple[list[dict], list[
     return sum(diffs) / len(diffs), math.sqrt(sum(se * se for se in ses)) / len(ses)
 
 
+def pick_difference_rounds(a: list[tuple[list[dict], list[dict]]],
+                           b: list[tuple[list[dict], list[dict]]]) -> tuple[float, float]:
+    """``pick_difference`` over several rounds (independent suites, the same ones for a and b, in
+    the same order): the mean of the rounds' differences and its SE sqrt(sum SE_r^2) / n_rounds."""
+    if not a or len(a) != len(b):
+        raise ValueError(f"a, b: expected the same number (>= 1) of rounds, got {len(a)} and {len(b)}")
+    d = [pick_difference(x, y) for x, y in zip(a, b)]
+    return sum(x for x, _ in d) / len(d), math.sqrt(sum(e * e for _, e in d)) / len(d)
+
+
 def _label_one(log: dict, n_trials: int) -> list[dict]:
     from clients.replay.label import label_picks
 
@@ -285,10 +295,9 @@ def select_checkpoint(candidates: list[Path], suite: SelectionSuite, out: Path,
         key = "combined_pick_score" if finalists else "pick_score"
         best = max(pool, key=lambda i: (rows[i][key], i))
         for i in pool:
-            if i != best:  # rounds are independent suites: their mean's SE from the two SEs
-                d = [pick_difference(a, b) for a, b in zip(labelled[i], labelled[best])]
-                rows[i].update(pick_minus_selected=sum(x for x, _ in d) / len(d),
-                               pick_minus_selected_se=math.sqrt(sum(e * e for _, e in d)) / len(d))
+            if i != best:
+                d, se = pick_difference_rounds(labelled[i], labelled[best])
+                rows[i].update(pick_minus_selected=d, pick_minus_selected_se=se)
     result.update(rank=rank)
     result.update(selected=rows[best]["checkpoint"], selected_score=rows[best][key], selected_by=key)
     if copy_to is not None:

@@ -59,6 +59,22 @@ def test_cell_suite_picks_the_better_of_two_known_checkpoints(tmp_path):
     picks = {c["checkpoint"]: c["combined_pick_score"] for c in res3["candidates"]}
     assert res3["selected_by"] == "combined_pick_score" and res3["selected"] == str(SHIPPED), picks
     assert picks[str(SHIPPED)] >= picks[str(bad)] and (tmp_path / "sel" / "final-seed1" / "negated" / "pick-labels.json").exists()
+    # `replay paired --picks` over the same labelled folders and both rounds (labels cached, none made):
+    # the shipped minus the negated network, the negative of the selection's negated-minus-selected
+    sel = tmp_path / "sel"
+    rounds = lambda n: f"{n}={sel / n}+{sel / 'final-seed1' / n}"  # noqa: E731
+    pcmd = [sys.executable, "-c", "from cli import app; app()", "replay", "paired", "--picks", "--label-trials", "3",
+            rounds("pointnetgpd_light"), rounds("negated"), "--json", str(tmp_path / "pp.json")]
+    r4 = subprocess.run(pcmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r4.returncode == 0, r4.stdout + r4.stderr
+    neg = next(c for c in res3["candidates"] if c["checkpoint"] == str(bad))
+    pp = json.loads((tmp_path / "pp.json").read_text())["negated"]
+    assert pp["rounds"] == 2 and pp["diff"] == pytest.approx(-neg["pick_minus_selected"])
+    assert pp["se"] == pytest.approx(neg["pick_minus_selected_se"], rel=0.2) and pp["not_below"]
+    assert pp["pick_score"] == pytest.approx(picks[str(SHIPPED)]) and pp["other_pick_score"] == pytest.approx(picks[str(bad)])
+    one_round = subprocess.run(pcmd[:-3] + [f"negated={sel / 'negated'}"], cwd=ROOT, capture_output=True, text=True,
+                               timeout=120)
+    assert one_round.returncode == 2 and "rounds" in one_round.stdout + one_round.stderr
     bad_flag = subprocess.run(cmd + ["--rank", "auroc"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert bad_flag.returncode == 2 and "--rank" in bad_flag.stdout + bad_flag.stderr
 
