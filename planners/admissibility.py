@@ -361,6 +361,22 @@ def _closing_counts(scene, keep: float | None, R: np.ndarray, t: np.ndarray, clo
     return close_n, second
 
 
+def reason_text(reason: str, *, max_approach_deg: float, crop_radius: float,
+                params: AdmissibilityParams = AdmissibilityParams()) -> str:
+    """What a pose dropped for ``reason`` (a member of ``REASONS``) failed, for a plan's ``reason``
+    string: "N of M candidate(s) <this> dropped"."""
+    texts = {"tilt": f"over the {max_approach_deg:g} deg tilt limit",
+             "outside_crop": f"farther than r_c={crop_radius:g} m from their crop centre",
+             "table": f"closer than {params.clearance:g} m to the support plane",
+             "collision_points": "with observed points inside the hand or its approach",
+             "unseen": "with a finger where the camera could not see",
+             "empty": "with nothing (deep enough) between the fingers",
+             "two_objects": "closing on two objects at once"}
+    if reason not in texts:
+        raise ValueError(f"reason: expected one of {REASONS}, got {reason!r}")
+    return texts[reason]
+
+
 def count_reasons(masks: dict[str, np.ndarray]) -> dict[str, int]:
     """{reason: (M,) bool failing} -> {reason: poses whose FIRST failing test it is} (REASONS order)."""
     counts: dict[str, int] = {}

@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 from model.pose import check_rotations, check_translations
-from planners.admissibility import AdmissibilityParams, count_reasons, pose_masks
+from planners.admissibility import AdmissibilityParams, count_reasons, pose_masks, reason_text
 from planners.cem import _check_common, _check_seed, draw_admissible_seeds, estimate_widths, top_per_crop
 from planners.result import PlanResult, grasps_from_arrays
 from planners.seeds import SAMPLERS
@@ -133,14 +133,9 @@ def rank_candidates(
     timings["admissibility"] = time.perf_counter() - t0
     ok = m["ok"]
     dropped = {k: v for k, v in count_reasons(m).items() if v}
-    what = {"tilt": f"over the {max_approach_deg:g} deg tilt limit",
-            "outside_crop": f"farther than r_c={ev.crop_radius:g} m from their crop centre",
-            "table": f"closer than {admissibility.clearance:g} m to the support plane",
-            "collision_points": "with observed points inside the hand or its approach",
-            "empty": "with nothing (deep enough) between the fingers",
-            "two_objects": "closing on two objects at once"}
     for r, v in dropped.items():
-        reasons.append(f"{v} of {M} candidate(s) {what[r]} dropped")
+        what = reason_text(r, max_approach_deg=max_approach_deg, crop_radius=ev.crop_radius, params=admissibility)
+        reasons.append(f"{v} of {M} candidate(s) {what} dropped")
     keep = np.flatnonzero(ok)
     if keep.size == 0:
         timings["total"] = time.perf_counter() - t_start

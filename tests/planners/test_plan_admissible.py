@@ -50,3 +50,26 @@ def test_ranking_drops_inadmissible_candidates_with_reasons(ev, enc, scene):
     assert res.dropped == {"table": 1, "empty": 1}
     off = rank_candidates(ev, enc, R, t, scene=sc, crop=0, admissibility=OFF)
     assert len(off.grasps) >= 2 and "table" not in off.dropped
+
+
+def test_every_drop_reason_has_a_text_and_ranking_names_an_unseen_drop(ev):
+    """A /plan with method rank once answered 500 (KeyError 'unseen') when the unseen test dropped a
+    candidate: its reason texts missed one of REASONS. Now one function has them all."""
+    import pytest
+
+    from planners.admissibility import REASONS, reason_text
+    from planners.scene import observe_scene
+    from tests.planners.test_admissibility import LOW_EYE, TABLE, box_points, grasp, seen_from
+
+    texts = {r: reason_text(r, max_approach_deg=45, crop_radius=0.1) for r in REASONS}
+    assert len(set(texts.values())) == len(REASONS) and "45 deg" in texts["tilt"] and "0.1 m" in texts["outside_crop"]
+    with pytest.raises(ValueError, match="^reason"):
+        reason_text("wet", max_approach_deg=45, crop_radius=0.1)
+    p, lab = seen_from(*box_points(), LOW_EYE)
+    sc = observe_scene(p, lab, plane=TABLE, viewpoint=LOW_EYE)
+    enc = ev.encode(p, np.array([[0.0, 0.0, 0.025]], np.float32))
+    # closing along x puts a finger behind the -x face the camera could not see; along y is seen
+    (Rx, t), (Ry, _) = grasp((1, 0, 0), (0, 0, 0.03)), grasp((0, 1, 0), (0, 0, 0.03))
+    res = rank_candidates(ev, enc, np.concatenate([Rx, Ry]), np.concatenate([t, t]), scene=sc, crop=0)
+    assert res.dropped == {"unseen": 1} and [g.index for g in res.grasps] == [1]
+    assert "1 of 2 candidate(s) with a finger where the camera could not see dropped" in res.reason
