@@ -259,70 +259,54 @@ print(sys.argv[1] + '/candidates/step-%07d.pt' % r['step'])" "$RUNS/$m")
   done
   exit 0
 fi
-if [ "${STEPS[0]}" = select_x ]; then
-  # clients/replay/RESULTS.md X, plan part 4: the shipped weights and the from-scratch pair's
-  # checkpoints nearest 400k, 600k, 800k, 1.0M and 1.2M samples plus each run's end, in one rest
-  # selection whose 4 finalists are ranked by pick score. The candidates are linked under names
-  # that say their run (the two runs' step numbers coincide). The shipped weights' logs and pick
-  # labels are equigqnet_k64w's persisted selection (same suite, seeds and weights). Resumable: the
-  # logs and labels are copied to PERSIST/x_select after the selection and on any exit.
-  X=$RUNS/x_select P=$PERSIST/x_select
-  mkdir -p "$X/candidates" "$X/selection/final-seed1"
-  [ -d "$P/selection" ] && cp -rn "$P/selection/." "$X/selection/"
-  cp -rn "$PERSIST/equigqnet_k64w/selection/equigqnet" "$X/selection/"
-  cp -rn "$PERSIST/equigqnet_k64w/selection/final-seed1/equigqnet" "$X/selection/final-seed1/"
-  persist_x() { mkdir -p "$P/selection"; cp -ru "$X/selection/." "$P/selection/"; rm -rf "$P/selection/server-logs"
-                rm -rf "$P/selection/equigqnet" "$P/selection/final-seed1/equigqnet"; }  # those live in k64w's
-  trap persist_x EXIT
-  C=(--candidate model/weights/equigqnet.pt)
-  for m in equigqnet_s64 equigqnet_s64rich; do
+rest_selection() {  # rest_selection NAME FINALISTS MISSING SAMPLES RUN...
+  # The shipped weights and each RUN's checkpoints nearest SAMPLES (a space-separated list of grasp
+  # samples) plus its end, in one rest selection in RUNS/NAME whose FINALISTS are ranked by pick
+  # score. A RUN that has not finished: MISSING=fail stops, MISSING=skip leaves it out (said), so a
+  # control can play while another run trains. Candidates are linked under names that say their
+  # run (two runs' step numbers may coincide). The shipped weights' logs and pick labels are
+  # equigqnet_k64w's persisted selection (same suite, seeds and weights). Resumable: the logs and
+  # labels are copied to PERSIST/NAME after the selection and on any exit.
+  local name=$1 fin=$2 missing=$3 samples=$4 m ck; shift 4
+  SEL=$RUNS/$name SEL_P=$PERSIST/$name
+  mkdir -p "$SEL/candidates" "$SEL/selection/final-seed1"
+  [ -d "$SEL_P/selection" ] && cp -rn "$SEL_P/selection/." "$SEL/selection/"
+  cp -rn "$PERSIST/equigqnet_k64w/selection/equigqnet" "$SEL/selection/"
+  cp -rn "$PERSIST/equigqnet_k64w/selection/final-seed1/equigqnet" "$SEL/selection/final-seed1/"
+  persist_sel() { mkdir -p "$SEL_P/selection"; cp -ru "$SEL/selection/." "$SEL_P/selection/"
+                  rm -rf "$SEL_P/selection/server-logs" "$SEL_P/selection/equigqnet" "$SEL_P/selection/final-seed1/equigqnet"; }
+  trap persist_sel EXIT  # the shipped weights' logs live in k64w's
+  local C=(--candidate model/weights/equigqnet.pt)
+  for m in "$@"; do
     restore "$m"
-    [ -f "$RUNS/$m/final.pt" ] || { echo "$m has not finished training (no $RUNS/$m/final.pt)"; exit 1; }
+    if [ ! -f "$RUNS/$m/final.pt" ]; then
+      echo "$m has not finished training (no $RUNS/$m/final.pt)$([ "$missing" = skip ] && echo ': left out')"
+      [ "$missing" = skip ] && continue; exit 1
+    fi
     for ck in $($PY -c "
 import json, sys
 rows = [json.loads(l) for l in open(sys.argv[1] + '/metrics.jsonl') if l.strip()]
-pick = {min(rows, key=lambda r: abs(r['seen_grasps'] - n))['step'] for n in (400e3, 600e3, 800e3, 1.0e6, 1.2e6)}
+pick = {min(rows, key=lambda r: abs(r['seen_grasps'] - float(n)))['step'] for n in sys.argv[2].split()}
 pick.add(rows[-1]['step'])
-print(' '.join(sys.argv[1] + '/candidates/step-%07d.pt' % s for s in sorted(pick)))" "$RUNS/$m"); do
-      ln -sfn "$(realpath "$ck")" "$X/candidates/$m-${ck##*/}"
-      C+=(--candidate "$X/candidates/$m-${ck##*/}")
+print(' '.join(sys.argv[1] + '/candidates/step-%07d.pt' % s for s in sorted(pick)))" "$RUNS/$m" "$samples"); do
+      ln -sfn "$(realpath "$ck")" "$SEL/candidates/$m-${ck##*/}"
+      C+=(--candidate "$SEL/candidates/$m-${ck##*/}")
     done
   done
-  nice -n 10 $EQ replay select "$X" "${C[@]}" --finalists 4 --rank picks --label-workers "${LABEL_WORKERS:-2}" \
-    --torch-threads 1 --settle rest --out "$X/selection" --no-copy | tee "$X/select.txt"
+  nice -n 10 $EQ replay select "$SEL" "${C[@]}" --finalists "$fin" --rank picks --label-workers "${LABEL_WORKERS:-2}" \
+    --torch-threads 1 --settle rest --out "$SEL/selection" --no-copy | tee "$SEL/select.txt"
+}
+if [ "${STEPS[0]}" = select_x ]; then
+  # clients/replay/RESULTS.md X, plan part 4: the from-scratch pair's checkpoints nearest 400k, 600k,
+  # 800k, 1.0M and 1.2M samples plus each run's end; 4 finalists.
+  rest_selection x_select 4 fail "400e3 600e3 800e3 1.0e6 1.2e6" equigqnet_s64 equigqnet_s64rich
   exit 0
 fi
 if [ "${STEPS[0]}" = select_y ]; then
-  # clients/replay/RESULTS.md Y, plan item 3.2: the shipped weights and the checkpoints nearest 200k
-  # samples and the ends of equigqnet_k64c (the plain continuation, the control) and equigqnet_k64op
-  # (the same plus the labelled picks), all playing both rounds of the rest selection, ranked by pick
-  # score. A run that has not finished is left out (said), so the control can play while _k64op
-  # trains; a rerun reuses every log and label. The shipped weights' logs and labels are
-  # equigqnet_k64w's persisted selection (same suite, seeds and weights). Resumable: the logs and
-  # labels are copied to PERSIST/y_select after it and on any exit.
-  Y=$RUNS/y_select P=$PERSIST/y_select
-  mkdir -p "$Y/candidates" "$Y/selection/final-seed1"
-  [ -d "$P/selection" ] && cp -rn "$P/selection/." "$Y/selection/"
-  cp -rn "$PERSIST/equigqnet_k64w/selection/equigqnet" "$Y/selection/"
-  cp -rn "$PERSIST/equigqnet_k64w/selection/final-seed1/equigqnet" "$Y/selection/final-seed1/"
-  persist_y() { mkdir -p "$P/selection"; cp -ru "$Y/selection/." "$P/selection/"; rm -rf "$P/selection/server-logs"
-                rm -rf "$P/selection/equigqnet" "$P/selection/final-seed1/equigqnet"; }  # those live in k64w's
-  trap persist_y EXIT
-  C=(--candidate model/weights/equigqnet.pt)
-  for m in equigqnet_k64c equigqnet_k64op; do
-    restore "$m"
-    [ -f "$RUNS/$m/final.pt" ] || { echo "$m has not finished training (no $RUNS/$m/final.pt): left out"; continue; }
-    for ck in $($PY -c "
-import json, sys
-rows = [json.loads(l) for l in open(sys.argv[1] + '/metrics.jsonl') if l.strip()]
-pick = {min(rows, key=lambda r: abs(r['seen_grasps'] - 200e3))['step'], rows[-1]['step']}
-print(' '.join(sys.argv[1] + '/candidates/step-%07d.pt' % s for s in sorted(pick)))" "$RUNS/$m"); do
-      ln -sfn "$(realpath "$ck")" "$Y/candidates/$m-${ck##*/}"
-      C+=(--candidate "$Y/candidates/$m-${ck##*/}")
-    done
-  done
-  nice -n 10 $EQ replay select "$Y" "${C[@]}" --finalists 5 --rank picks --label-workers "${LABEL_WORKERS:-2}" \
-    --torch-threads 1 --settle rest --out "$Y/selection" --no-copy | tee "$Y/select.txt"
+  # clients/replay/RESULTS.md Y, plan item 3.2: the checkpoints nearest 200k samples and the ends of
+  # equigqnet_k64c (the plain continuation, the control) and equigqnet_k64op (the same plus the
+  # labelled picks); all of them play both rounds.
+  rest_selection y_select 5 skip "200e3" equigqnet_k64c equigqnet_k64op
   exit 0
 fi
 if want select; then
