@@ -120,8 +120,15 @@ def test_a_viewpoint_keeps_the_fingers_out_of_what_the_camera_did_not_see(client
         plan = client.post("/plan", json={"session_id": sid, "method": "cem", "seed": 0, "top_k": 3,
                                           "cem": {"iterations": 2, "samples": 32, "seeds_per_crop": 64}}).json()
         flags[name + "_plan"] = plan
+        # ranking the given candidates once answered 500 when the unseen test dropped one (RESULTS Y)
+        r = client.post("/plan", json={"session_id": sid, "method": "rank", "candidates": poses.tolist()})
+        assert r.status_code == 200, r.text
+        flags[name + "_rank"] = r.json()
     # the x-closing finger behind the -x face is in space the camera could not see; along y it is not
     assert flags["with"] == ["unseen", None] and flags["without"] == [None, None]
+    assert flags["with_rank"]["dropped"] == {"unseen": 1} and [g["index"] for g in flags["with_rank"]["grasps"]] == [1]
+    assert "where the camera could not see" in flags["with_rank"]["reason"]
+    assert len(flags["without_rank"]["grasps"]) == 2
     assert flags["with_plan"]["dropped"]["unseen"] > 0 and flags["with_plan"]["grasps"]
     assert flags["without_plan"]["dropped"].get("unseen", 0) == 0
 
