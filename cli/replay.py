@@ -231,20 +231,24 @@ def report(out: Path = typer.Argument(Path("runs/replay"), help="folder of logs 
 
 def _labelled_logs(item: str) -> tuple[str, list]:
     """``LABEL=FOLDER`` -> (label, the logs below the folder)."""
-    from clients.replay.report import load_logs
-
     if "=" not in item:
         raise typer.BadParameter(f"expected LABEL=FOLDER, got {item!r}", param_hint="RUNS")
     label, folder = item.split("=", 1)
+    return label, _folder_logs(folder)
+
+
+def _folder_logs(folder: str) -> list:
+    """The logs below ``folder`` (a RUNS argument's FOLDER), or a 2 naming it."""
+    from clients.replay.report import load_logs
+
     if not Path(folder).is_dir():
         raise typer.BadParameter(f"{folder} is not a folder", param_hint="RUNS")
-    return label, load_logs([Path(folder)])
+    return load_logs([Path(folder)])
 
 
 def _paired_picks(ref: str, others: list[str], json_out: Optional[Path], n_trials: int, workers: int) -> None:
     import json
 
-    from clients.replay.report import load_logs
     from clients.replay.select import labelled_picks, pick_difference_rounds, pick_score
 
     def rounds(item: str) -> tuple[str, list[tuple[list, list]]]:
@@ -253,29 +257,30 @@ def _paired_picks(ref: str, others: list[str], json_out: Optional[Path], n_trial
         label, folders = item.split("=", 1)
         out = []
         for f in folders.split("+"):
-            if not Path(f).is_dir():
-                raise typer.BadParameter(f"{f} is not a folder", param_hint="RUNS")
-            logs = load_logs([Path(f)])
+            logs = _folder_logs(f)
             if not logs:
                 raise typer.BadParameter(f"{f} holds no episode logs", param_hint="RUNS")
             out.append((logs, labelled_picks(logs, Path(f), n_trials, workers)))
         return label, out
 
+    def score(rs: list[tuple[list, list]]) -> float:  # the mean of the rounds' pick scores
+        return sum(pick_score(*r)["score"] for r in rs) / len(rs)
+
     ref_label, ref_rounds = rounds(ref)
+    ref_score = score(ref_rounds)
     rows, lines = {}, ["| A − B | rounds | pick score % A (B) | A − B ± paired SE (pp) | A not below B by > 1 SE |",
                        "|---|---|---|---|---|"]
-    score = lambda rs: sum(pick_score(*r)["score"] for r in rs) / len(rs)  # noqa: E731
     for item in others:
         label, other_rounds = rounds(item)
         try:
             d, se = pick_difference_rounds(ref_rounds, other_rounds)
         except ValueError as e:  # another number of rounds, or rounds of different suites
             raise typer.BadParameter(f"{label}: {e}", param_hint="RUNS") from e
-        rows[label] = {"reference": ref_label, "rounds": len(ref_rounds), "pick_score": score(ref_rounds),
-                       "other_pick_score": score(other_rounds), "diff": d, "se": se, "not_below": d >= -se}
-        lines.append(f"| {ref_label} − {label} | {len(ref_rounds)} | {100 * score(ref_rounds):.1f} "
-                     f"({100 * score(other_rounds):.1f}) | {100 * d:+.1f} ± {100 * se:.1f} | "
-                     f"{'yes' if d >= -se else 'no'} |")
+        r = rows[label] = {"reference": ref_label, "rounds": len(ref_rounds), "pick_score": ref_score,
+                           "other_pick_score": score(other_rounds), "diff": d, "se": se, "not_below": d >= -se}
+        lines.append(f"| {ref_label} − {label} | {len(ref_rounds)} | {100 * ref_score:.1f} "
+                     f"({100 * r['other_pick_score']:.1f}) | {100 * d:+.1f} ± {100 * se:.1f} | "
+                     f"{'yes' if r['not_below'] else 'no'} |")
     typer.echo("\n".join(lines))
     if json_out is not None:
         json_out.write_text(json.dumps(rows, indent=1) + "\n")
