@@ -31,13 +31,19 @@ BOXES = {"light_box": (0.055, 0.025, -0.07, 0.01),  # ModelConfig.gpd_region
          "closing_region": (0.04, 0.0105, -0.05, 0.0)}  # CONVENTIONS.md: |x| <= 0.04, |y| <= 0.0105, z in [-0.05, 0]
 
 
+def inside_box(points: np.ndarray, R: np.ndarray, t_rel: np.ndarray, box) -> np.ndarray:
+    """(M, N) bool: which centred crop points (N, 3), or each grasp's own (M, N, 3), lie inside
+    ``box`` = (h_x, h_y, z_0, z_1) in the frame of each grasp (R (M, 3, 3), t_rel (M, 3) from the
+    crop centre)."""
+    hx, hy, z0, z1 = box
+    p = np.einsum("mnj,mjk->mnk", points - t_rel[:, None], R)  # R^T (p - t) per grasp
+    return (np.abs(p[..., 0]) <= hx) & (np.abs(p[..., 1]) <= hy) & (p[..., 2] >= z0) & (p[..., 2] <= z1)
+
+
 def inside_fraction(crop: np.ndarray, R: np.ndarray, t_rel: np.ndarray, box) -> np.ndarray:
     """Fraction of the (N, 3) centred crop points inside ``box`` of each grasp (R (M, 3, 3), t_rel
     (M, 3) from the crop centre), counted as the light model counts them (resampled repeats too)."""
-    hx, hy, z0, z1 = box
-    p = np.einsum("mnj,mjk->mnk", crop[None] - t_rel[:, None], R)  # R^T (p - t) per grasp
-    ins = (np.abs(p[..., 0]) <= hx) & (np.abs(p[..., 1]) <= hy) & (p[..., 2] >= z0) & (p[..., 2] <= z1)
-    return ins.mean(1)
+    return inside_box(crop[None], R, t_rel, box).mean(1)
 
 
 def score_rows(data, weights: list[str], max_grasps: int | None = None, seed: int = 0,
@@ -133,6 +139,24 @@ def probe_auroc(train: dict[str, np.ndarray], test: dict[str, np.ndarray], i: in
             "model_auroc": float(roc_auc(yv, test[f"q{i}"][fv]))}
 
 
+def within_object_auroc(y: np.ndarray, s: np.ndarray, objects: np.ndarray) -> float:
+    """Pairs ranked right within one object: P(s_pos > s_neg) over every (positive, negative) pair of
+    the same object, ties counted half -- each object's AUROC weighted by its pairs. A planner ranks
+    one object's grasps against each other, so this is the ranking it uses; the pooled AUROC also
+    credits ranking one object above another."""
+    from model.metrics import roc_auc
+
+    right, pairs = 0.0, 0
+    for o in np.unique(objects):
+        m = objects == o
+        n_pos = int((y[m] > 0.5).sum())
+        n = n_pos * (int(m.sum()) - n_pos)
+        if n:
+            right += roc_auc(y[m], s[m]) * n
+            pairs += n
+    return float(right / pairs) if pairs else float("nan")
+
+
 def summarise(rows: dict[str, np.ndarray]) -> list[dict]:
     """Per family (and all): collision-free grasps, positive rate, each score's AUROC, and the 2-fold
     AUROC of the first checkpoint's logit plus each box fraction and plus the second checkpoint's."""
@@ -148,6 +172,8 @@ def summarise(rows: dict[str, np.ndarray]) -> list[dict]:
         r = {"family": fam, "grasps": int(m.sum()), "positive_rate": float(y.mean())}
         for i in range(n_models):
             r[f"auroc_q{i}"] = float(roc_auc(y, rows[f"q{i}"][m]))
+        for i in range(n_models):
+            r[f"auroc_within_q{i}"] = within_object_auroc(y, rows[f"q{i}"][m], rows["object"][m])
         for name in BOXES:
             r[f"auroc_{name}"] = float(roc_auc(y, rows[name][m]))
         base = _logit(rows["q0"][m])[:, None]

@@ -30,6 +30,9 @@ def train(
     n_points: int | None = typer.Option(None, help="points per crop (paper 1024); lower only for a budget, say why"),
     pool_k: int | None = typer.Option(None, min=0, help="MAF pools each grasp over the K crop points nearest its "
                                       "closing region (ModelConfig.pool_k; 0: all points, the paper)"),
+    pool_metric: str | None = typer.Option(None, help="which K points --pool-k keeps: sphere (nearest the "
+                                           "closing-region centre) or hand (nearest in the grasp frame scaled to "
+                                           "the light model's box: the open fingers included; ModelConfig.pool_metric)"),
     equiv_widths: str | None = typer.Option(None, help="retained vector channels per encoder level, comma-separated "
                                             "(ModelConfig.equiv_widths; paper 1,1,1,1); with --init from a "
                                             "narrower checkpoint, model.widen keeps its function at the start"),
@@ -62,7 +65,8 @@ def train(
 
     overrides = {**({"n_points": n_points} if n_points else {}), **({"pool_k": pool_k} if pool_k is not None else {}),
                  **({"support_band": support_band} if support_band is not None else {}),
-                 **({"point_hidden": point_hidden} if point_hidden is not None else {})}
+                 **({"point_hidden": point_hidden} if point_hidden is not None else {}),
+                 **({"pool_metric": pool_metric} if pool_metric is not None else {})}
     if equiv_widths is not None:
         try:
             overrides["equiv_widths"] = tuple(int(w) for w in equiv_widths.split(","))
@@ -76,7 +80,7 @@ def train(
     except ValueError as e:  # e.g. pool_k above n_points, or on a model that does not pool per grasp
         # a level count that does not match the config's other widths is --equiv-widths' error too
         widths = equiv_widths is not None and "widths" in str(e)
-        hint = ("--pool-k" if "pool_k" in str(e) else "--point-hidden" if "point_hidden" in str(e)
+        hint = ("--pool-metric" if "pool_metric" in str(e) else "--pool-k" if "pool_k" in str(e) else "--point-hidden" if "point_hidden" in str(e)
                 else "--equiv-widths" if widths else "--config")
         raise typer.BadParameter(str(e), param_hint=hint) from e
     try:

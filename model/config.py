@@ -53,6 +53,12 @@ class ModelConfig:
     #: is 97 % of the per-grasp FLOPs, so K = N/4 cuts scoring ~4x; a deviation (issue 17), and
     #: the planner's admissibility tests already see the whole hand against the whole cloud.
     pool_k: int = 0
+    #: which K points ``pool_k`` keeps: "sphere", the K nearest the closing-region centre by
+    #: Euclidean distance; "hand", the K nearest by distance in the grasp frame scaled by
+    #: ``gpd_region``'s half-extents, the box the light PointNetGPD reads (fingers included). At
+    #: K = 64 of 512 on v2 val's collision-free grasps: 66 % ("sphere") and 75 % ("hand") of the 64
+    #: lie in that box (clients/replay/RESULTS.md Z; "hand" trained did not pick better).
+    pool_metric: str = "sphere"
     #: hidden units of a residual point-wise layer after MixConv, ``x + W_2 LeakyReLU(W_1 x)``
     #: (model/fusion.py); 0: none, the paper. MixConv is one block-diagonal layer per level, so
     #: without it each point's feature is a one-layer function of its levels taken apart
@@ -92,6 +98,10 @@ class ModelConfig:
             raise ValueError(f"pool_k: expected 0 (all points) to n_points={self.n_points}, got {self.pool_k!r}")
         if self.pool_k and not (self.kind == "gq" and self.trans_fusion == "maf"):
             raise ValueError("pool_k: only MAF pools per grasp (kind 'gq' with trans_fusion 'maf')")
+        if self.pool_metric not in ("sphere", "hand"):
+            raise ValueError(f"pool_metric: expected 'sphere' or 'hand', got {self.pool_metric!r}")
+        if self.pool_metric != "sphere" and not self.pool_k:
+            raise ValueError("pool_metric: 'hand' chooses pool_k's points; it needs pool_k > 0")
         if self.point_hidden < 0 or (self.point_hidden and self.kind != "gq"):
             raise ValueError(f"point_hidden: expected 0 or, on an EquiGQNet-family model (kind 'gq'), "
                              f"a positive width; got {self.point_hidden!r} for kind {self.kind!r}")
@@ -117,7 +127,7 @@ class ModelConfig:
 
     #: fields that change what the weights compute but not which weights there are: a checkpoint
     #: of one can start (fine-tune) a run of the other
-    WEIGHT_NEUTRAL = ("name", "description", "pool_k")
+    WEIGHT_NEUTRAL = ("name", "description", "pool_k", "pool_metric")
 
     def same_parameters(self, other: "ModelConfig") -> bool:
         """True when ``other`` builds the same parameter tensors with the same meaning at start."""

@@ -40,15 +40,26 @@ def pose9d(R: torch.Tensor, t_rel: torch.Tensor) -> torch.Tensor:
     return torch.cat([t_rel, R[:, :, 0], R[:, :, 1]], dim=-1)
 
 
-def closing_neighbours(points: torch.Tensor, R: torch.Tensor, t_rel: torch.Tensor, k: int) -> torch.Tensor:
+def closing_neighbours(points: torch.Tensor, R: torch.Tensor, t_rel: torch.Tensor, k: int,
+                       box: tuple[float, float, float, float] | None = None) -> torch.Tensor:
     """Indices (M, k) of the k crop points nearest each grasp's closing-region centre
-    ``t_j - c_i + z_c R_j e_z`` (z_c = CLOSING_CENTRE_Z), by Euclidean distance.
+    ``t_j - c_i + z_c R_j e_z`` (z_c = CLOSING_CENTRE_Z), by Euclidean distance; with ``box``
+    ``(h_x, h_y, z_0, z_1)`` (the grasp-frame box of ``ModelConfig.gpd_region``), by the distance
+    ``|D^-1 (R_j^T (p - t_j) - b)|`` with b the box centre and D its half-extents, so that the
+    K points spread over the box (the open fingers) instead of a ball around its centre.
 
     points (M, N, 3) centred crop points per grasp, R (M, 3, 3), t_rel (M, 3), metres. Not an
-    equation of the paper: ``ModelConfig.pool_k`` restricts MAF's pooling to these points. The
-    ranking runs in fp32 whatever the scoring precision (bf16 positions would tie)."""
-    centre = (t_rel + CLOSING_CENTRE_Z * R[:, :, 2]).float()
-    d = (points.float() - centre.unsqueeze(1)).square().sum(-1)  # (M, N)
+    equation of the paper: ``ModelConfig.pool_k`` restricts MAF's pooling to these points. Both
+    distances are rotation-invariant, so equivariance holds. The ranking runs in fp32 whatever
+    the scoring precision (bf16 positions would tie)."""
+    if box is None:
+        centre = (t_rel + CLOSING_CENTRE_Z * R[:, :, 2]).float()
+        d = (points.float() - centre.unsqueeze(1)).square().sum(-1)  # (M, N)
+    else:
+        hx, hy, z0, z1 = box
+        local = torch.bmm(points.float() - t_rel.float().unsqueeze(1), R.float())  # rows R^T (p - t)
+        b = local.new_tensor([0.0, 0.0, 0.5 * (z0 + z1)])
+        d = ((local - b) / local.new_tensor([hx, hy, 0.5 * (z1 - z0)])).square().sum(-1)
     return torch.topk(d, k, dim=1, largest=False, sorted=False).indices
 
 

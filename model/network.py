@@ -76,7 +76,8 @@ class GraspQualityNet(nn.Module):
             if points is None:
                 raise RuntimeError("pool_k: the crop points must come with the features (encode's cache)")
             # before alignment and MixConv: every later per-grasp step runs on k points, not N
-            idx = closing_neighbours(points, R, t_rel, cfg.pool_k)
+            idx = closing_neighbours(points, R, t_rel, cfg.pool_k,
+                                     box=cfg.gpd_region if cfg.pool_metric == "hand" else None)
             feats = torch.take_along_dim(feats, idx.view(*idx.shape, *(1,) * (feats.dim() - 2)), dim=1)
         if cfg.rot_fusion == "canon" and not canonical:
             if not cfg.equivariant:

@@ -165,3 +165,60 @@ def test_closing_centre_matches_the_hand_geometry():
 
     lo, hi = closing_region()
     assert CLOSING_CENTRE_Z == pytest.approx(0.5 * (lo[2] + hi[2])) and lo[0] == pytest.approx(-hi[0])
+
+
+def test_pool_metric_hand_picks_the_k_points_nearest_in_the_scaled_grasp_frame():
+    """'hand': the k crop points nearest by |D^-1 (R^T (p - t) - b)| (numpy argsort), so a point
+    under an open finger (x = 40 mm) wins over one 20 mm off the centre along y."""
+    from model.config import get_config
+    from model.fusion import closing_neighbours
+
+    box = get_config("equigqnet").gpd_region  # (h_x, h_y, z_0, z_1)
+    rng = np.random.default_rng(17)
+    pts = rng.normal(scale=0.04, size=(3, 200, 3)).astype(np.float32)
+    R = random_rotations(3, rng).astype(np.float32)
+    t = rng.normal(scale=0.02, size=(3, 3)).astype(np.float32)
+    got = closing_neighbours(torch.from_numpy(pts), torch.from_numpy(R), torch.from_numpy(t), 17, box=box).numpy()
+    hx, hy, z0, z1 = box
+    for m in range(3):
+        local = (pts[m] - t[m]) @ R[m]
+        d = (((local - [0, 0, (z0 + z1) / 2]) / [hx, hy, (z1 - z0) / 2]) ** 2).sum(1)
+        assert set(got[m]) == set(np.argsort(d)[:17])
+    # identity grasp at the origin: a finger point against an off-axis point nearer the centre
+    finger, side = [0.04, 0.0, -0.03], [0.0, 0.02, -0.03]
+    p = torch.tensor([[finger, side]], dtype=torch.float32)
+    eye, zero = torch.eye(3)[None], torch.zeros(1, 3)
+    assert closing_neighbours(p, eye, zero, 1, box=box).tolist() == [[0]]
+    assert closing_neighbours(p, eye, zero, 1).tolist() == [[1]]  # 'sphere' keeps the nearer one
+
+
+def test_pool_metric_hand_keeps_equivariance_and_the_shared_path(cloud):
+    """With 'hand' the shared path still equals re-encoding, scores are invariant under a rigid
+    motion, and they differ from 'sphere' with the same weights (another set of points)."""
+    rng = np.random.default_rng(18)
+    centers = np.array([[0.0, 0.0, 0.0], [0.02, -0.01, 0.03]], np.float32)
+    R, t, crop = random_rotations(6, rng), rng.normal(scale=0.03, size=(6, 3)), np.array([0, 1, 0, 1, 1, 0])
+    torch.manual_seed(0)
+    sphere = _pooled(32)
+    cfg = replace(sphere.config, pool_metric="hand")
+    hand = GraspEvaluator(build_network(cfg), cfg, "hand")
+    hand.net.load_state_dict(sphere.net.state_dict())
+    hand.net.eval()
+    fast = hand.score(hand.encode(cloud, centers), R, t, crop)
+    ref = hand.score_reencode(cloud, centers, R, t, crop)
+    assert np.abs(fast.logits - ref.logits).max() / np.abs(ref.logits).max() < 1e-4
+    other = sphere.score(sphere.encode(cloud, centers), R, t, crop)
+    assert np.abs(fast.logits - other.logits).max() > 0.005 * np.abs(other.logits).max()  # float noise: 1e-6
+    R0, t0 = random_rotations(1, rng)[0], np.array([0.4, -0.2, 0.7])
+    moved = hand.score(hand.encode(cloud @ R0.T + t0, centers @ R0.T + t0), R0 @ R, t @ R0.T + t0, crop)
+    assert np.abs(moved.logits - fast.logits).max() / np.abs(fast.logits).max() < 1e-4
+
+
+def test_pool_metric_is_validated():
+    from model.config import get_config
+
+    with pytest.raises(ValueError, match="pool_metric"):
+        get_config("equigqnet", pool_k=64, pool_metric="cube")
+    with pytest.raises(ValueError, match="pool_metric"):
+        get_config("equigqnet", pool_metric="hand")  # pool_k 0: nothing to choose
+    assert get_config("equigqnet", pool_k=64, pool_metric="hand").same_parameters(get_config("equigqnet", pool_k=64))

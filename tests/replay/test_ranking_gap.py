@@ -71,3 +71,28 @@ def test_a_linear_probe_finds_what_a_pooled_feature_holds_and_the_model_missed()
     assert r["features"] == 16 and r["train_grasps"] > 2000
     assert r["probe_auroc"] > 0.85 and abs(r["model_auroc"] - 0.5) < 0.05
     assert abs(r["probe_train_auroc"] - r["probe_auroc"]) < 0.03  # 16 features on 2,400 grasps: no overfit
+
+
+def test_within_object_auroc_ignores_ranking_one_object_above_another():
+    from bench.ranking_gap import within_object_auroc
+
+    # object 0's grasps all score high, object 1's all low: pooled, that looks like skill (object 0
+    # has more positives); within each object the score is backwards
+    y = np.array([1, 1, 1, 0, 1, 0, 0, 0], float)
+    s = np.array([0.80, 0.81, 0.82, 0.90, 0.10, 0.20, 0.21, 0.22])
+    objects = np.array([0, 0, 0, 0, 1, 1, 1, 1])
+    assert roc_auc(y, s) == pytest.approx(9 / 16)  # the 0.8s over the 0.2s
+    assert within_object_auroc(y, s, objects) == 0.0
+    # equal to the pair-weighted mean of per-object AUROCs, ties half; single-class objects skipped
+    rng = np.random.default_rng(3)
+    objects = np.repeat(np.arange(5), 30)
+    y = (rng.uniform(size=150) < 0.5).astype(float)
+    y[objects == 4] = 1.0
+    s = np.round(y + rng.standard_normal(150), 1)  # rounded: some ties
+    num = den = 0.0
+    for o in range(4):
+        m = objects == o
+        pos, neg = s[m][y[m] > 0.5], s[m][y[m] < 0.5]
+        num += (pos[:, None] > neg[None]).sum() + 0.5 * (pos[:, None] == neg[None]).sum()
+        den += len(pos) * len(neg)
+    assert within_object_auroc(y, s, objects) == pytest.approx(num / den)

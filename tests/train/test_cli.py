@@ -235,6 +235,13 @@ def test_pool_k_run_starts_from_a_full_pool_checkpoint(toy_data, cache_dir, tmp_
     assert torch.load(src, weights_only=False)["config"]["pool_k"] == 0
     r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "c"), "--pool-k", "100"])
     assert r.exit_code == 2 and "--pool-k" in r.output and "n_points=64" in r.output
+    # --pool-metric: the same weights again, the choice recorded; an unknown one named
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "d"), "--init", str(src), "--pool-k", "16",
+                                        "--pool-metric", "hand"])
+    assert r.exit_code == 0, r.output
+    assert torch.load(tmp_path / "d" / "final.pt", weights_only=False)["config"]["pool_metric"] == "hand"
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "e"), "--pool-k", "16", "--pool-metric", "cube"])
+    assert r.exit_code == 2 and "--pool-metric" in r.output and "'cube'" in r.output
 
 
 def test_equiv_widths_run_widens_a_narrow_checkpoint(toy_data, cache_dir, tmp_path, monkeypatch):
