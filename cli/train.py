@@ -39,6 +39,9 @@ def train(
     point_hidden: int | None = typer.Option(None, min=0, help="hidden units of a residual point-wise layer after "
                                             "MixConv (ModelConfig.point_hidden; 0: none, the paper); with --init "
                                             "from a checkpoint without it, it starts as a no-op"),
+    point_local: bool | None = typer.Option(None, "--point-local/--no-point-local", help="MAF also reads each "
+                                            "pooled point's grasp-frame coordinates (ModelConfig.point_local; needs "
+                                            "--pool-k); with --init from a checkpoint without them, they start unused"),
     support_band: float | None = typer.Option(None, min=0.0, max=0.05, help="leave points within this many metres "
                                               "of the table out of the crops (ModelConfig.support_band; 0: paper)"),
     grasps_per_crop: int = typer.Option(32, help="grasps sharing one crop encoding"),
@@ -66,7 +69,8 @@ def train(
     overrides = {**({"n_points": n_points} if n_points else {}), **({"pool_k": pool_k} if pool_k is not None else {}),
                  **({"support_band": support_band} if support_band is not None else {}),
                  **({"point_hidden": point_hidden} if point_hidden is not None else {}),
-                 **({"pool_metric": pool_metric} if pool_metric is not None else {})}
+                 **({"pool_metric": pool_metric} if pool_metric is not None else {}),
+                 **({"point_local": point_local} if point_local is not None else {})}
     if equiv_widths is not None:
         try:
             overrides["equiv_widths"] = tuple(int(w) for w in equiv_widths.split(","))
@@ -80,7 +84,7 @@ def train(
     except ValueError as e:  # e.g. pool_k above n_points, or on a model that does not pool per grasp
         # a level count that does not match the config's other widths is --equiv-widths' error too
         widths = equiv_widths is not None and "widths" in str(e)
-        hint = ("--pool-metric" if "pool_metric" in str(e) else "--pool-k" if "pool_k" in str(e) else "--point-hidden" if "point_hidden" in str(e)
+        hint = ("--point-local" if "point_local" in str(e) else "--pool-metric" if "pool_metric" in str(e) else "--pool-k" if "pool_k" in str(e) else "--point-hidden" if "point_hidden" in str(e)
                 else "--equiv-widths" if widths else "--config")
         raise typer.BadParameter(str(e), param_hint=hint) from e
     try:

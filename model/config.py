@@ -64,6 +64,13 @@ class ModelConfig:
     #: without it each point's feature is a one-layer function of its levels taken apart
     #: (clients/replay/RESULTS.md X); a deviation that costs 2 x hidden x sum(maf_widths) MACs per point.
     point_hidden: int = 0
+    #: MAF also reads each pooled point's coordinates in the grasp frame, ``R_j^T (p - t_j) / r_c``
+    #: (model/fusion.py ``grasp_frame_points``), through one more block of MixConv's matrix that
+    #: starts at zero. Without it a point's position relative to the fingers reaches MAF only
+    #: through its GVN features plus the per-grasp ``a_ij``; the light PointNetGPD reads exactly
+    #: these coordinates (clients/replay/RESULTS.md Z). A deviation; needs ``pool_k`` (the cache
+    #: then holds the crop points). 3 x sum(maf_widths) MACs per point.
+    point_local: bool = False
     #: MLP head widths (paper 512-256), followed by the 2 logits (q, c).
     head_widths: tuple[int, ...] = (512, 256)
     #: negative slope of the scalar LeakyReLUs (DGCNN's choice).
@@ -105,6 +112,10 @@ class ModelConfig:
         if self.point_hidden < 0 or (self.point_hidden and self.kind != "gq"):
             raise ValueError(f"point_hidden: expected 0 or, on an EquiGQNet-family model (kind 'gq'), "
                              f"a positive width; got {self.point_hidden!r} for kind {self.kind!r}")
+        if self.point_local and not (self.kind == "gq" and self.pool_k):
+            raise ValueError("point_local: MAF reads the pooled points' grasp-frame coordinates; it needs an "
+                             f"EquiGQNet-family model (kind 'gq') with pool_k > 0, got kind {self.kind!r}, "
+                             f"pool_k={self.pool_k}")
         if self.k > self.n_points:
             raise ValueError(f"k: {self.k} neighbours need at least as many points (n_points={self.n_points})")
 

@@ -7,7 +7,8 @@ from torch import nn
 
 from model.layers import MixConv
 
-__all__ = ["align_features", "aligned_translation", "pose9d", "max_projection", "closing_neighbours", "CLOSING_CENTRE_Z",
+__all__ = ["align_features", "aligned_translation", "pose9d", "max_projection", "closing_neighbours", "grasp_frame_points",
+           "CLOSING_CENTRE_Z",
            "MidLevelActionFusion", "QualityHead"]
 
 #: metres along the approach axis from the TCP to the centre of the closing region
@@ -61,6 +62,16 @@ def closing_neighbours(points: torch.Tensor, R: torch.Tensor, t_rel: torch.Tenso
         b = local.new_tensor([0.0, 0.0, 0.5 * (z0 + z1)])
         d = ((local - b) / local.new_tensor([hx, hy, 0.5 * (z1 - z0)])).square().sum(-1)
     return torch.topk(d, k, dim=1, largest=False, sorted=False).indices
+
+
+def grasp_frame_points(points: torch.Tensor, R: torch.Tensor, t_rel: torch.Tensor) -> torch.Tensor:
+    """``R_j^T (p_n - (t_j - c_i))``: each crop point in grasp j's frame (rows), metres.
+
+    points (M, N, 3) centred crop points per grasp, R (M, 3, 3), t_rel = t_j - c_i (M, 3) ->
+    (M, N, 3). Not an equation of the paper (``ModelConfig.point_local``): the coordinates the
+    light PointNetGPD reads. A rigid motion of the scene moves p, t and R together, so they are
+    invariant and EquiGQNet stays equivariant."""
+    return torch.bmm(points - t_rel.unsqueeze(1), R)
 
 
 #: grasps per chunk of the max-pooled projection in training: 8 x 512 points x 512 channels of
@@ -118,14 +129,14 @@ class MidLevelActionFusion(nn.Module):
     ``H_ij = Linear([F_ij^(l)]_l)``, ``h_ij = [max_n H_ij,n ; mean_n H_ij,n]``.
 
     feats (M, N, sum_l d_l): every level's aligned features, flattened and concatenated
-    (d_l = 3 C_equiv^(l)); action (M, d_a) broadcast over the N points, or None.
-    Returns (M, 2 * proj_dim).
+    (d_l = 3 C_equiv^(l)), then ``d_point`` per-point inputs (``ModelConfig.point_local``);
+    action (M, d_a) broadcast over the N points, or None. Returns (M, 2 * proj_dim).
     """
 
     def __init__(self, dims_in: list[int], d_action: int, widths: tuple[int, ...], proj_dim: int,
-                 negative_slope: float = 0.2, point_hidden: int = 0) -> None:
+                 negative_slope: float = 0.2, point_hidden: int = 0, d_point: int = 0) -> None:
         super().__init__()
-        self.mix = MixConv(dims_in, d_action, widths, negative_slope)
+        self.mix = MixConv(dims_in, d_action, widths, negative_slope, d_point=d_point)
         d = sum(widths)
         # ModelConfig.point_hidden: not in the paper. The output layer starts at zero, so a network
         # built with it computes what it did without it until training moves it (model/widen.py).

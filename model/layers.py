@@ -128,15 +128,21 @@ class MixConv(nn.Module):
     ``W_a a`` instead of being materialised N times. In eval mode BatchNorm is folded into the
     matrix, leaving one small GEMM + LeakyReLU per chunk.
 
-    x (M, N, sum d_l) levels' aligned features, action (M, d_a) or None -> (M, N, sum w_l).
+    ``d_point`` > 0 (``ModelConfig.point_local``): x ends with d_point more per-point numbers
+    that every level reads, through ``W_p`` (sum w_l, d_point) beside the block diagonal; W_p
+    starts at zero, so such a network computes what it would without them until it is trained.
+
+    x (M, N, sum d_l + d_point) levels' aligned features, action (M, d_a) or None -> (M, N, sum w_l).
     """
 
-    def __init__(self, dims: list[int], d_action: int, widths: tuple[int, ...], negative_slope: float = 0.2) -> None:
+    def __init__(self, dims: list[int], d_action: int, widths: tuple[int, ...], negative_slope: float = 0.2,
+                 d_point: int = 0) -> None:
         super().__init__()
-        self.dims, self.widths, self.d_action = list(dims), tuple(widths), d_action
+        self.dims, self.widths, self.d_action, self.d_point = list(dims), tuple(widths), d_action, d_point
         full = [_init_weight(w, d + d_action).detach() for d, w in zip(dims, widths)]  # nn.Linear's init
         self.W_x = nn.ParameterList(nn.Parameter(f[:, :d].contiguous()) for f, d in zip(full, dims))
         self.W_a = nn.ParameterList(nn.Parameter(f[:, d:].contiguous()) for f, d in zip(full, dims)) if d_action else None
+        self.W_p = nn.Parameter(torch.zeros(sum(widths), d_point)) if d_point else None
         fan = [d + d_action for d in dims]
         self.bias = nn.Parameter(torch.cat([torch.empty(w).uniform_(-f ** -0.5, f ** -0.5) for f, w in zip(fan, widths)]))
         self.bn = nn.BatchNorm1d(sum(widths))  # per-channel, so identical to one BN per level
@@ -144,6 +150,8 @@ class MixConv(nn.Module):
 
     def _weights(self) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
         W = torch.block_diag(*self.W_x)  # (sum w, sum d)
+        if self.W_p is not None:  # the per-point inputs: one GEMM with the levels, not a second pass
+            W = torch.cat([W, self.W_p], dim=1)
         Wa = torch.cat(list(self.W_a)) if self.W_a is not None else None  # (sum w, d_a)
         b = self.bias
         if not self.training:  # fold BN: y = (Wx + b - mu) * s + beta

@@ -18,7 +18,7 @@ from torch import nn
 from model.config import ModelConfig
 from model.encoder import build_encoder
 from model.fusion import (MidLevelActionFusion, QualityHead, align_features, aligned_translation, closing_neighbours,
-                          pose9d)
+                          grasp_frame_points, pose9d)
 
 __all__ = ["GraspQualityNet", "PointNetGPDNet", "GraspGenNet", "PointNet", "build_network"]
 
@@ -34,7 +34,7 @@ class GraspQualityNet(nn.Module):
         mid, late = self._pose_inputs(torch.eye(3)[None], torch.zeros(1, 3))  # widths follow the config
         self.d_action, self.d_late = mid.shape[-1], late.shape[-1]
         self.maf = MidLevelActionFusion(dims, self.d_action, cfg.maf_widths, cfg.proj_dim, cfg.leaky_slope,
-                                        point_hidden=cfg.point_hidden)
+                                        point_hidden=cfg.point_hidden, d_point=3 if cfg.point_local else 0)
         self.head = QualityHead(2 * cfg.proj_dim + self.d_late, cfg.head_widths, cfg.leaky_slope)
         #: the largest activation per grasp on the shared path (the N x proj projection): sizes chunks
         self.floats_per_grasp = (cfg.pool_k or cfg.n_points) * cfg.proj_dim
@@ -79,12 +79,20 @@ class GraspQualityNet(nn.Module):
             idx = closing_neighbours(points, R, t_rel, cfg.pool_k,
                                      box=cfg.gpd_region if cfg.pool_metric == "hand" else None)
             feats = torch.take_along_dim(feats, idx.view(*idx.shape, *(1,) * (feats.dim() - 2)), dim=1)
+            if cfg.point_local:
+                points = torch.take_along_dim(points, idx.unsqueeze(-1), dim=1)
         if cfg.rot_fusion == "canon" and not canonical:
             if not cfg.equivariant:
                 raise RuntimeError("aligning cached features to the grasp frame needs an equivariant encoder")
             feats = align_features(feats, R)
         mid, late = self._pose_inputs(R, t_rel / cfg.crop_radius)
-        h = self.maf(feats.flatten(2), mid if self.d_action else None)  # (M, 2 proj)
+        x = feats.flatten(2)
+        if cfg.point_local:
+            if points is None:
+                raise RuntimeError("point_local: the crop points must come with the features (encode's cache)")
+            local = grasp_frame_points(points.float(), R.float(), t_rel.float()) / cfg.crop_radius
+            x = torch.cat([x, local.to(x.dtype)], dim=-1)
+        h = self.maf(x, mid if self.d_action else None)  # (M, 2 proj)
         if self.d_late:
             h = torch.cat([h, late], dim=-1)
         return self.head(h)

@@ -305,7 +305,8 @@ class Trainer:
         optimizer, schedule, step count and RNG start fresh. The checkpoint must hold the same
         parameters (this config, points per crop included, but for ``ModelConfig.WEIGHT_NEUTRAL``
         fields such as ``pool_k``), so that its weights mean the same thing here -- or be this
-        config with fewer retained equivariant channels or without its point-wise layer, which
+        config with fewer retained equivariant channels or without its point-wise layer or
+        ``point_local``, which
         ``model.widen`` grows without changing what the network computes (recorded as
         ``widened_from``)."""
         from model.widen import can_widen, widen_state
@@ -317,7 +318,8 @@ class Trainer:
             if not can_widen(cfg, self.cfg):
                 raise ValueError(f"init: {path} holds model {cfg.name!r} with another config than {self.cfg.name!r}")
             state = widen_state(state, cfg, self.cfg, seed=self.tc.seed)
-            widened = {"equiv_widths": list(cfg.equiv_widths), "point_hidden": cfg.point_hidden}
+            widened = {"equiv_widths": list(cfg.equiv_widths), "point_hidden": cfg.point_hidden,
+                       "point_local": cfg.point_local}
         self.net.load_state_dict(state)
         self.init_from = {"path": str(path), "weights_id": wid, "seen_grasps": int(meta.get("seen_grasps", 0) or 0)}
         if widened is not None:

@@ -1,6 +1,7 @@
 """Function-preserving growth of EquiGQNet (Net2Net-style: Chen, Goodfellow & Shlens 2016,
 "Net2Net: Accelerating Learning via Knowledge Transfer"): wider retained equivariant channels, and
-a residual point-wise layer after MixConv (``ModelConfig.point_hidden``).
+a residual point-wise layer after MixConv (``ModelConfig.point_hidden``), and MixConv's grasp-frame
+point block (``ModelConfig.point_local``, which starts at zero like the layer's output).
 
 The paper keeps one vector channel per encoder level (``ModelConfig.equiv_widths`` (1, 1, 1, 1)),
 so MixConv sees 3 numbers per point and level. A checkpoint trained that way starts a run with more
@@ -22,14 +23,15 @@ __all__ = ["can_widen", "widen_state"]
 
 def can_widen(old: ModelConfig, new: ModelConfig) -> bool:
     """True when ``new`` differs from ``old`` only by wider (>=) ``equiv_widths`` and/or a point-wise
-    layer ``old`` lacks (``point_hidden`` 0 -> > 0), and fields that carry no weights
+    layer ``old`` lacks (``point_hidden`` 0 -> > 0), ``point_local`` added, and fields that carry no weights
     (``ModelConfig.WEIGHT_NEUTRAL``), on the GVN encoder."""
     a, b = old.to_dict(), new.to_dict()
-    others = all(a[k] == b[k] for k in a if k not in old.WEIGHT_NEUTRAL + ("equiv_widths", "point_hidden"))
+    others = all(a[k] == b[k] for k in a if k not in old.WEIGHT_NEUTRAL + ("equiv_widths", "point_hidden", "point_local"))
     widths = len(old.equiv_widths) == len(new.equiv_widths) and all(
         n >= o for o, n in zip(old.equiv_widths, new.equiv_widths))
     layer = old.point_hidden == new.point_hidden or old.point_hidden == 0
-    return others and widths and layer and old.kind == "gq" and old.encoder == "gvn"
+    local = old.point_local == new.point_local or not old.point_local
+    return others and widths and layer and local and old.kind == "gq" and old.encoder == "gvn"
 
 
 def _channel_map(c_equiv: int, c_equiv_new: int, c_prop: int) -> torch.Tensor:
@@ -48,12 +50,15 @@ def widen_state(state: dict[str, torch.Tensor], old: ModelConfig, new: ModelConf
     differ otherwise."""
     if not can_widen(old, new):
         raise ValueError(f"new: equiv_widths {new.equiv_widths} must widen {old.equiv_widths} level by level "
-                         f"and point_hidden {new.point_hidden} may only be added to {old.point_hidden}, every other "
+                         f"and point_hidden {new.point_hidden} may only be added to {old.point_hidden} (point_local "
+                         f"{new.point_local} likewise to {old.point_local}), every other "
                          "weight-bearing field equal, on a GVN EquiGQNet")
     with torch.random.fork_rng():
         torch.manual_seed(seed)
         out = {k: v.clone() for k, v in build_network(new).state_dict().items()}
     added = {k for k in out if k.startswith("maf.point_mlp.")} if old.point_hidden != new.point_hidden else set()
+    if new.point_local and not old.point_local:  # MixConv's grasp-frame block: build_network's zeros
+        added.add("maf.mix.W_p")
     if set(out) - added != set(state):
         raise ValueError(f"new: the widened network's parameters do not match the checkpoint's "
                          f"({sorted((set(out) - added) ^ set(state))[:4]})")

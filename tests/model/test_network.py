@@ -222,3 +222,37 @@ def test_pool_metric_is_validated():
     with pytest.raises(ValueError, match="pool_metric"):
         get_config("equigqnet", pool_metric="hand")  # pool_k 0: nothing to choose
     assert get_config("equigqnet", pool_k=64, pool_metric="hand").same_parameters(get_config("equigqnet", pool_k=64))
+
+
+def test_point_local_keeps_equivariance_and_the_shared_path(cloud):
+    """With the grasp-frame coordinates in MAF (trained-looking, non-zero W_p) the shared path
+    still equals re-encoding, the scores are invariant under a rigid motion of the scene, and
+    W_p changes them (the coordinates are read)."""
+    rng = np.random.default_rng(19)
+    centers = np.array([[0.0, 0.0, 0.0], [0.02, -0.01, 0.03]], np.float32)
+    R, t, crop = random_rotations(6, rng), rng.normal(scale=0.03, size=(6, 3)), np.array([0, 1, 0, 1, 1, 0])
+    torch.manual_seed(0)
+    plain = _pooled(32)
+    cfg = replace(plain.config, point_local=True)
+    ev = GraspEvaluator(build_network(cfg), cfg, "local")
+    ev.net.load_state_dict({**plain.net.state_dict(), "maf.mix.W_p": 0.5 * torch.randn(sum(cfg.maf_widths), 3)})
+    ev.net.eval()
+    fast = ev.score(ev.encode(cloud, centers), R, t, crop)
+    ref = ev.score_reencode(cloud, centers, R, t, crop)
+    assert np.abs(fast.logits - ref.logits).max() / np.abs(ref.logits).max() < 1e-4
+    other = plain.score(plain.encode(cloud, centers), R, t, crop)
+    assert np.abs(fast.logits - other.logits).max() > 0.005 * np.abs(other.logits).max()
+    R0, t0 = random_rotations(1, rng)[0], np.array([0.4, -0.2, 0.7])
+    moved = ev.score(ev.encode(cloud @ R0.T + t0, centers @ R0.T + t0), R0 @ R, t @ R0.T + t0, crop)
+    assert np.abs(moved.logits - fast.logits).max() / np.abs(fast.logits).max() < 1e-4
+
+
+def test_grasp_frame_points_are_the_points_in_the_grasp_frame():
+    from model.fusion import grasp_frame_points
+
+    rng = np.random.default_rng(20)
+    pts = rng.normal(scale=0.04, size=(2, 5, 3))
+    R, t = random_rotations(2, rng), rng.normal(scale=0.02, size=(2, 3))
+    got = grasp_frame_points(torch.from_numpy(pts), torch.from_numpy(R), torch.from_numpy(t)).numpy()
+    for m in range(2):  # p = t + R local
+        assert np.allclose(t[m] + got[m] @ R[m].T, pts[m], atol=1e-12)

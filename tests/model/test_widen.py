@@ -18,7 +18,8 @@ def _poses(m: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 @pytest.mark.parametrize("pool_k,grow", [(0, {"equiv_widths": (3, 2, 4, 2)}), (16, {"equiv_widths": (3, 2, 4, 2)}),
-                                         (16, {"point_hidden": 8}), (0, {"equiv_widths": (1, 1, 4, 1), "point_hidden": 8})])
+                                         (16, {"point_hidden": 8}), (0, {"equiv_widths": (1, 1, 4, 1), "point_hidden": 8}),
+                                         (16, {"point_local": True, "equiv_widths": (1, 1, 4, 1)})])
 def test_widened_network_scores_exactly_as_the_narrow_one(pool_k, grow):
     """The grown state (wider retained channels, an added point-wise layer, or both) computes the
     same logits (cached path and re-encoding path) on random crops and poses, and carries the
@@ -52,6 +53,8 @@ def test_widened_network_scores_exactly_as_the_narrow_one(pool_k, grow):
     assert not W_new[:, 3:].any()
     if new.point_hidden:  # the added layer: a fresh hidden layer, its output at zero
         assert wide.maf.point_mlp[0].weight.abs().sum() > 0 and not wide.maf.point_mlp[2].weight.any()
+    if new.point_local:  # the grasp-frame block: every level's outputs read 3 more inputs, at zero
+        assert wide.maf.mix.W_p.shape == (sum(new.maf_widths), 3) and not wide.maf.mix.W_p.any()
 
 
 def test_widened_channels_learn():
@@ -84,16 +87,39 @@ def test_widened_channels_learn():
     {"encoder": "vn"},                    # VN's layers are not GVN's
     {"point_hidden": 4},                  # a point-wise layer resized (the checkpoint has 8)
     {"point_hidden": 0},                  # ... or taken away
+    {"point_local": False},               # the grasp-frame block taken away (the checkpoint has it)
 ])
 def test_widening_refuses_anything_but_wider_retained_channels(change):
     old = get_config("equigqnet", n_points=32)
     narrow = replace(old, equiv_widths=(2, 2, 2, 2)) if change.get("equiv_widths") == (2, 1, 2, 2) else \
-        replace(old, point_hidden=8) if "point_hidden" in change else old
+        replace(old, point_hidden=8) if "point_hidden" in change else \
+        replace(old, pool_k=16, point_local=True) if "point_local" in change else old
     new = replace(narrow, **change)
     assert not can_widen(narrow, new)
     with pytest.raises(ValueError, match="new"):
         widen_state(build_network(narrow).state_dict(), narrow, new)
     assert can_widen(old, replace(old, equiv_widths=(1, 2, 1, 3), pool_k=8))  # pool_k carries no weights
+
+
+def test_point_local_learns_and_is_refused_without_pool_k():
+    """The grasp-frame block starts at zero, gets a gradient, and one SGD step moves the scores;
+    without pool_k (no points in the cache) or off the EquiGQNet family it is refused by name."""
+    cfg = get_config("equigqnet", n_points=32, pool_k=16, point_local=True)
+    net = build_network(cfg)
+    net.train()
+    g = torch.Generator().manual_seed(4)
+    pts = 0.04 * torch.randn(4, 32, 3, generator=g)
+    R, t = _poses(4, seed=4)
+    before = net.forward_points(pts, R, t).detach()
+    net.forward_points(pts, R, t)[:, 0].sum().backward()
+    assert net.maf.mix.W_p.grad.abs().sum() > 1e-6
+    with torch.no_grad():
+        net.maf.mix.W_p -= 0.5 * net.maf.mix.W_p.grad
+    assert (net.forward_points(pts, R, t) - before).abs().max() > 1e-4
+    with pytest.raises(ValueError, match="point_local.*pool_k=0"):
+        get_config("equigqnet", point_local=True)
+    with pytest.raises(ValueError, match="point_local"):
+        get_config("pointnetgpd_light", point_local=True)
 
 
 def test_point_hidden_is_refused_off_the_equigqnet_family_or_negative():
