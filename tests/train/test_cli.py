@@ -242,6 +242,14 @@ def test_pool_k_run_starts_from_a_full_pool_checkpoint(toy_data, cache_dir, tmp_
     assert torch.load(tmp_path / "d" / "final.pt", weights_only=False)["config"]["pool_metric"] == "hand"
     r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "e"), "--pool-k", "16", "--pool-metric", "cube"])
     assert r.exit_code == 2 and "--pool-metric" in r.output and "'cube'" in r.output
+    # --point-local: grown from the same weights (recorded as widened), refused by name without --pool-k
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "f"), "--init", str(src), "--pool-k", "16",
+                                        "--point-local"])
+    assert r.exit_code == 0, r.output
+    ck = torch.load(tmp_path / "f" / "final.pt", weights_only=False)
+    assert ck["config"]["point_local"] and ck["state_dict"]["maf.mix.W_p"].shape[1] == 3
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "g"), "--point-local"])
+    assert r.exit_code == 2 and "--point-local" in r.output and "pool_k=0" in r.output
 
 
 def test_equiv_widths_run_widens_a_narrow_checkpoint(toy_data, cache_dir, tmp_path, monkeypatch):
@@ -254,7 +262,7 @@ def test_equiv_widths_run_widens_a_narrow_checkpoint(toy_data, cache_dir, tmp_pa
     assert r.exit_code == 0, r.output
     a, b = (torch.load(tmp_path / n / "final.pt", weights_only=False) for n in "ab")
     assert tuple(b["config"]["equiv_widths"]) == (2, 2, 3, 2) and tuple(a["config"]["equiv_widths"]) == (1, 1, 1, 1)
-    assert b["meta"]["init_from"]["widened_from"] == {"equiv_widths": [1, 1, 1, 1], "point_hidden": 0}
+    assert b["meta"]["init_from"]["widened_from"] == {"equiv_widths": [1, 1, 1, 1], "point_hidden": 0, "point_local": False}
     assert b["state_dict"]["maf.mix.W_x.2"].shape == (63, 9)
     for bad in ("2,x,2,2", "2,0,2,2", "2,2"):
         r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "bad"), "--equiv-widths", bad])
