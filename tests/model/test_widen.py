@@ -57,6 +57,18 @@ def test_widened_network_scores_exactly_as_the_narrow_one(pool_k, grow):
         assert wide.maf.mix.W_p.shape == (sum(new.maf_widths), 3) and not wide.maf.mix.W_p.any()
 
 
+def _backward_once(net, seed: int):
+    """One training-mode forward/backward of score 0 on 4 random grasps of a 32-point crop;
+    returns the inputs and the scores before any step."""
+    net.train()
+    g = torch.Generator().manual_seed(seed)
+    pts = 0.04 * torch.randn(4, 32, 3, generator=g)
+    R, t = _poses(4, seed=seed)
+    before = net.forward_points(pts, R, t).detach()
+    net.forward_points(pts, R, t)[:, 0].sum().backward()
+    return pts, R, t, before
+
+
 def test_widened_channels_learn():
     """The new channels are not dead: one backward pass gives MixConv's zero columns and the added
     layer's zero output a gradient, and one SGD step then changes the grown network's output."""
@@ -64,12 +76,7 @@ def test_widened_channels_learn():
     new = replace(old, equiv_widths=(2, 2, 2, 2), point_hidden=8)
     wide = build_network(new)
     wide.load_state_dict(widen_state(build_network(old).state_dict(), old, new))
-    wide.train()
-    g = torch.Generator().manual_seed(2)
-    pts = 0.04 * torch.randn(4, 32, 3, generator=g)
-    R, t = _poses(4, seed=2)
-    before = wide.forward_points(pts, R, t).detach()
-    wide.forward_points(pts, R, t)[:, 0].sum().backward()
+    pts, R, t, before = _backward_once(wide, seed=2)
     grad = wide.maf.mix.W_x[3].grad
     assert grad is not None and grad[:, 3:].abs().sum() > 1e-6
     assert wide.maf.point_mlp[2].weight.grad.abs().sum() > 1e-6
@@ -106,12 +113,7 @@ def test_point_local_learns_and_is_refused_without_pool_k():
     without pool_k (no points in the cache) or off the EquiGQNet family it is refused by name."""
     cfg = get_config("equigqnet", n_points=32, pool_k=16, point_local=True)
     net = build_network(cfg)
-    net.train()
-    g = torch.Generator().manual_seed(4)
-    pts = 0.04 * torch.randn(4, 32, 3, generator=g)
-    R, t = _poses(4, seed=4)
-    before = net.forward_points(pts, R, t).detach()
-    net.forward_points(pts, R, t)[:, 0].sum().backward()
+    pts, R, t, before = _backward_once(net, seed=4)
     assert net.maf.mix.W_p.grad.abs().sum() > 1e-6
     with torch.no_grad():
         net.maf.mix.W_p -= 0.5 * net.maf.mix.W_p.grad
