@@ -36,3 +36,29 @@ def test_a_folder_without_labels_is_named(tmp_path):
         pick_outcomes([tmp_path / "bare"])
     with pytest.raises(SystemExit):
         main([f"x={tmp_path / 'bare'}"])
+
+
+def test_the_collision_head_on_collided_and_other_picks(tmp_path, capsys):
+    """With the episode logs beside the labels, the executed grasp's predicted collision is averaged
+    over the picks the cell ended in a collision and over the others; a pick without a log is left out."""
+    from clients.replay.episode import FORMAT, save_log
+
+    d = tmp_path / "run"
+    d.mkdir()
+    picks = [("cluttered-0000", 0, "collision", 0.30), ("cluttered-0000", 1, "success", 0.02),
+             ("cluttered-0001", 0, "collision", 0.10), ("cluttered-0001", 1, "slipped", 0.04)]
+    eps = {}
+    for ep, att, cell, _ in picks + [("cluttered-0002", 0, "success", None)]:  # the last has no log
+        eps.setdefault(ep, []).append({"episode": ep, "attempt": att, "cell": cell, "label_collision": 0,
+                                       "label_robustness": 1.0, "q": 0.8})
+    (d / "pick-labels.json").write_text(json.dumps({"n_trials": 25, "episodes": eps}))
+    for ep in ("cluttered-0000", "cluttered-0001"):
+        atts = [{"plan": {"response": {"grasps": [{"collision": c, "quality": 0.8}]}}}
+                for e, _, _, c in picks if e == ep]
+        save_log({"format": FORMAT, "episode": ep, "attempts": atts}, d / f"{ep}.msgpack")
+    r = pick_outcomes([d])
+    assert r["picks"] == 5
+    assert r["predicted_collision_collided"] == pytest.approx(0.20)
+    assert r["predicted_collision_other"] == pytest.approx(0.03)
+    main([f"x={d}"])
+    assert "| 0.200 / 0.030 |" in capsys.readouterr().out
