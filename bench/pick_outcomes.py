@@ -30,9 +30,9 @@ def pick_outcomes(folders: list[str | Path]) -> dict:
             raise ValueError(f"folders: {f} has no pick-labels.json (label it with `equigq replay paired --picks`)")
         picks = [r for ep in json.loads(path.read_text())["episodes"].values() for r in ep]
         rows += picks
-        executed = {(log["episode"], i): att["plan"]["response"]["grasps"][0]
-                    for log in load_logs([f]) for i, att in enumerate(log["attempts"])
-                    if att["plan"]["response"].get("grasps")}
+        # keyed as the labeller keys its rows (clients.replay.label.label_attempts)
+        executed = {(log["episode"], int(att["index"])): att["plan"]["response"]["grasps"][0]
+                    for log in load_logs([f]) for att in log["attempts"] if att["plan"]["response"].get("grasps")}
         predicted += [(r["cell"] == "collision", executed[r["episode"], r["attempt"]]["collision"])
                       for r in picks if (r.get("episode"), r.get("attempt")) in executed]
     n = len(rows)

@@ -53,8 +53,8 @@ def test_the_collision_head_on_collided_and_other_picks(tmp_path, capsys):
                                        "label_robustness": 1.0, "q": 0.8})
     (d / "pick-labels.json").write_text(json.dumps({"n_trials": 25, "episodes": eps}))
     for ep in ("cluttered-0000", "cluttered-0001"):
-        atts = [{"plan": {"response": {"grasps": [{"collision": c, "quality": 0.8}]}}}
-                for e, _, _, c in picks if e == ep]
+        atts = [{"index": att, "plan": {"response": {"grasps": [{"collision": c, "quality": 0.8}]}}}
+                for e, att, _, c in picks if e == ep]
         save_log({"format": FORMAT, "episode": ep, "attempts": atts}, d / f"{ep}.msgpack")
     r = pick_outcomes([d])
     assert r["picks"] == 5
