@@ -6,10 +6,13 @@ seeds.
 
     python -m bench.seed_pool report  runs/u/pb/equigqnet/report.json runs/u1/pb/equigqnet/report.json
     python -m bench.seed_pool paired  results/u-pb-s0-paired.json results/u-pb-s1-paired.json
+    python -m bench.seed_pool gap     TEST_S0.json TEST_S1.json -- HOUSEHOLD_S0.json HOUSEHOLD_S1.json
 
 ``report``: per (evaluator, setting), GSR and DR (% ± SE). ``paired``: per (reference, setting), the
 paired GSR and DR differences of ``equigq replay paired --json`` (pp ± SE) and whether the first
-model is below the reference by more than one SE.
+model is below the reference by more than one SE. ``gap``: per (evaluator, setting) in both pools,
+the second pool's GSR and DR minus the first's (issue 13's household − test objects), SE
+sqrt(SE_a^2 + SE_b^2): the two pools play different objects, so nothing pairs them.
 """
 from __future__ import annotations
 
@@ -64,13 +67,42 @@ def pool_paired(files: list[str]) -> list[dict]:
     return out
 
 
+def pool_gap(files_a: list[str], files_b: list[str]) -> list[dict]:
+    """One row per (evaluator, setting) pooled in both: pool b minus pool a, unpaired."""
+    if not files_a or not files_b:
+        raise ValueError("files_a, files_b: expected at least one report in each pool")
+    pa = {(r["evaluator"], r["setting"]): r for r in pool_reports(files_a)}
+    out = []
+    for r in pool_reports(files_b):
+        a = pa.get((r["evaluator"], r["setting"]))
+        if a is None:
+            continue
+        row = {"evaluator": r["evaluator"], "setting": r["setting"], "objects": f"{r['object_set']} - {a['object_set']}",
+               "suites": (a["suites"], r["suites"]), "gsr_diff": r["gsr"] - a["gsr"],
+               "gsr_diff_se": math.hypot(r["gsr_se"], a["gsr_se"])}
+        if "dr" in r and "dr" in a:
+            row.update(dr_diff=r["dr"] - a["dr"], dr_diff_se=math.hypot(r["dr_se"], a["dr_se"]))
+        out.append(row)
+    return out
+
+
 def _pct(v: float, se: float, sign: bool = False) -> str:
     return f"{100 * v:{'+' if sign else ''}.1f} ± {100 * se:.1f}"
 
 
 def main(argv: list[str]) -> str:
-    if len(argv) < 2 or argv[0] not in ("report", "paired"):
+    if len(argv) < 2 or argv[0] not in ("report", "paired", "gap"):
         raise SystemExit(__doc__)
+    if argv[0] == "gap":
+        if "--" not in argv:
+            raise SystemExit("gap: expected FIRST_POOL... -- SECOND_POOL...")
+        k = argv.index("--")
+        lines = ["| evaluator | setting | objects | suites | GSR diff pp | DR diff pp |", "|---|---|---|---|---|---|"]
+        for r in pool_gap(argv[1:k], argv[k + 1:]):
+            dr = _pct(r["dr_diff"], r["dr_diff_se"], True) if "dr_diff" in r else "–"
+            lines.append(f"| {r['evaluator']} | {r['setting']} | {r['objects']} | {r['suites'][0]} + {r['suites'][1]} "
+                         f"| {_pct(r['gsr_diff'], r['gsr_diff_se'], True)} | {dr} |")
+        return "\n".join(lines)
     lines = []
     if argv[0] == "report":
         lines += ["| evaluator | objects | setting | suites | attempts | GSR % | DR % |", "|---|---|---|---|---|---|---|"]

@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from bench.seed_pool import main, pool_paired, pool_reports
+from bench.seed_pool import main, pool_gap, pool_paired, pool_reports
 
 
 def _write(path, obj):
@@ -37,3 +37,22 @@ def test_pooled_reports_and_paired_differences(tmp_path):
     assert "| light | cluttered | 2 | -2.7 ± 1.9 | -2.7 ± 1.9 | no / no |" in main(["paired", x, y])
     with pytest.raises(SystemExit):
         main(["pooled", x])
+
+
+def test_gap_between_two_pools_is_unpaired(tmp_path):
+    row = lambda objs, gsr, se, **kw: {"evaluator": "equigqnet", "object_set": objs, "setting": "cluttered",
+                                       "attempts": 100, "gsr": gsr, "gsr_se": se, **kw}
+    t0 = _write(tmp_path / "t0.json", {"rows": [row("pybullet", 0.94, 0.03, dr=0.93, dr_se=0.026)]})
+    t1 = _write(tmp_path / "t1.json", {"rows": [row("pybullet", 0.89, 0.04, dr=0.83, dr_se=0.05)]})
+    h0 = _write(tmp_path / "h0.json", {"rows": [row("household", 0.86, 0.035, dr=0.95, dr_se=0.03),
+                                                {**row("household", 0.9, 0.03), "setting": "isolated"}]})
+    (g,) = pool_gap([t0, t1], [h0])  # isolated is in one pool only
+    assert g["gsr_diff"] == pytest.approx(0.86 - 0.915)
+    assert g["gsr_diff_se"] == pytest.approx(math.hypot(0.035, math.hypot(0.03, 0.04) / 2))
+    assert g["dr_diff"] == pytest.approx(0.95 - 0.88) and g["suites"] == (2, 1)
+    assert "| equigqnet | cluttered | household - pybullet | 2 + 1 | -5.5 ± 4.3 | +7.0 ± 4.1 |" in \
+        main(["gap", t0, t1, "--", h0])
+    with pytest.raises(SystemExit):
+        main(["gap", t0, h0])
+    with pytest.raises(ValueError, match="files_a"):
+        pool_gap([], [h0])
