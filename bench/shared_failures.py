@@ -179,6 +179,9 @@ def main(argv=None) -> None:
     from clients.replay.label import label_picks
     from clients.replay.report import load_logs
 
+    import logging
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")  # the labeller's progress
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("check", choices=["cell", "labels", "picks", "calibration"])
     ap.add_argument("paths", nargs="+", help="cell, labels: replay log folders; picks: NAME=FOLDER per model "

@@ -85,12 +85,14 @@ def label_picks(logs, outcomes: set[str], n_trials: int = 25) -> list[dict]:
     (as val and the labeller's own checks), the object between the pads, seed 0, plus one nominal
     trial. ``cluster``: the cell's bootstrap cluster (isolated: the object; cluttered: the scene).
     The picks of a selection suite and of ``bench.shared_failures picks`` are labelled by this."""
-    rows = []
-    for log in logs:
-        if log["kind"] not in ("isolated", "cluttered"):
-            continue
-        if not ("all" in outcomes or any(a["outcome"] in outcomes for a in log["attempts"])):
-            continue
+    import logging
+    import time
+
+    todo = [lg for lg in logs if lg["kind"] in ("isolated", "cluttered")
+            and ("all" in outcomes or any(a["outcome"] in outcomes for a in lg["attempts"]))]
+    n_att = sum(len(lg["attempts"]) for lg in todo)
+    rows, done_att, t0 = [], 0, time.monotonic()
+    for k, log in enumerate(todo, 1):
         for r in label_attempts(log, protocol="full", n_trials=n_trials, target="between_pads", nominal=True):
             if not ("all" in outcomes or r["outcome"] in outcomes):
                 continue
@@ -100,6 +102,10 @@ def label_picks(logs, outcomes: set[str], n_trials: int = 25) -> list[dict]:
                          "q": float(r["net_q"]), "teleported": r["nominal"], "label_collision": int(r["label_collision"]),
                          "label_successes": r["successes"], "label_trials": r["trials"] or n_trials,
                          "label_robustness": r["label_q"]})
+        done_att += len(log["attempts"])
+        rate = done_att / max(time.monotonic() - t0, 1e-9)
+        logging.getLogger(__name__).info("labelled %d/%d episodes, %d/%d attempts, %.2f attempts/s, ETA %.0f s",
+                                         k, len(todo), done_att, n_att, rate, (n_att - done_att) / rate)
     return rows
 
 

@@ -59,3 +59,29 @@ def test_pick_summary_pools_label_robustness_by_cluster_and_pairs_on_shared_epis
     assert rc["minus_first"] == pytest.approx((1.0 + 0.8 + 0.6) / 3 - (1.0 + 0.6 + 0.2) / 3)
     with pytest.raises(ValueError, match="rows_by_model"):
         pick_summary({})
+
+
+def test_label_picks_keeps_the_asked_outcomes_and_logs_progress(monkeypatch, caplog):
+    import logging
+
+    import clients.replay.label as L
+
+    def fake_label_attempts(log, **kw):  # the physics is tested in test_episode; here the bookkeeping
+        return [{"episode": log["episode"], "attempt": i, "outcome": a["outcome"], "target": 0, "net_q": 0.8,
+                 "nominal": True, "label_collision": False, "successes": 20, "trials": 25, "label_q": 0.8}
+                for i, a in enumerate(log["attempts"])]
+
+    monkeypatch.setattr(L, "label_attempts", fake_label_attempts)
+    spec = {"objects": [{"object_id": "mug"}, {"object_id": "can"}]}
+    logs = [{"kind": "cluttered", "episode": "c0", "spec": spec, "attempts": [{"outcome": "success"}, {"outcome": "slipped"}]},
+            {"kind": "isolated", "episode": "i0", "spec": spec, "attempts": [{"outcome": "success"}]},
+            {"kind": "selection", "episode": "s0", "spec": spec, "attempts": [{"outcome": "slipped"}]}]
+    with caplog.at_level(logging.INFO, logger="clients.replay.label"):
+        rows = L.label_picks(logs, {"slipped"})
+    assert [(r["episode"], r["attempt"], r["cell"]) for r in rows] == [("c0", 1, "slipped")]
+    assert rows[0]["cluster"] == "c0" and rows[0]["object"] == "mug" and rows[0]["label_robustness"] == 0.8
+    assert len(caplog.records) == 1 and "1/1 episodes, 2/2 attempts" in caplog.records[0].getMessage()
+    assert "ETA 0 s" in caplog.records[0].getMessage()
+    rows = L.label_picks(logs, {"all"})
+    assert [(r["episode"], r["kind"]) for r in rows] == [("c0", "cluttered"), ("c0", "cluttered"), ("i0", "isolated")]
+    assert rows[2]["cluster"] == "mug"
