@@ -13,9 +13,13 @@ next settle differs slightly, and the following attempts would no longer see the
 """
 from __future__ import annotations
 
+import logging
+import time
 from typing import Any, Iterable
 
 import numpy as np
+
+_logger = logging.getLogger(__name__)
 
 __all__ = ["label_attempts", "label_picks", "grasped_label", "label_summary", "label_markdown"]
 
@@ -85,9 +89,6 @@ def label_picks(logs, outcomes: set[str], n_trials: int = 25) -> list[dict]:
     (as val and the labeller's own checks), the object between the pads, seed 0, plus one nominal
     trial. ``cluster``: the cell's bootstrap cluster (isolated: the object; cluttered: the scene).
     The picks of a selection suite and of ``bench.shared_failures picks`` are labelled by this."""
-    import logging
-    import time
-
     todo = [lg for lg in logs if lg["kind"] in ("isolated", "cluttered")
             and ("all" in outcomes or any(a["outcome"] in outcomes for a in lg["attempts"]))]
     n_att = sum(len(lg["attempts"]) for lg in todo)
@@ -104,7 +105,7 @@ def label_picks(logs, outcomes: set[str], n_trials: int = 25) -> list[dict]:
                          "label_robustness": r["label_q"]})
         done_att += len(log["attempts"])
         rate = done_att / max(time.monotonic() - t0, 1e-9)
-        logging.getLogger(__name__).info("labelled %d/%d episodes, %d/%d attempts, %.2f attempts/s, ETA %.0f s",
+        _logger.info("labelled %d/%d episodes, %d/%d attempts, %.2f attempts/s, ETA %.0f s",
                                          k, len(todo), done_att, n_att, rate, (n_att - done_att) / rate)
     return rows
 
