@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 from collections import Counter, defaultdict
 
 import numpy as np
@@ -178,8 +179,6 @@ def _by_bin(rows: list[dict]) -> dict[str, Counter]:
 def main(argv=None) -> None:
     from clients.replay.label import label_picks
     from clients.replay.report import load_logs
-
-    import logging
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")  # the labeller's progress
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -83,12 +83,14 @@ def label_attempts(log: dict[str, Any], *, protocol: str = "fast", n_trials: int
     return rows
 
 
-def label_picks(logs, outcomes: set[str], n_trials: int = 25) -> list[dict]:
+def label_picks(logs, outcomes: set[str], n_trials: int = 25, progress: bool = True) -> list[dict]:
     """Executed attempts with an outcome in ``outcomes`` (``"all"``: every one), isolated or
     cluttered, labelled by ``label_attempts`` in the scene as the attempt saw it: the full protocol
     (as val and the labeller's own checks), the object between the pads, seed 0, plus one nominal
     trial. ``cluster``: the cell's bootstrap cluster (isolated: the object; cluttered: the scene).
-    The picks of a selection suite and of ``bench.shared_failures picks`` are labelled by this."""
+    The picks of a selection suite and of ``bench.shared_failures picks`` are labelled by this.
+    ``progress``: log episodes, attempts/s and ETA after each episode (off where the caller logs
+    its own over many calls, as ``select.labelled_picks`` does)."""
     todo = [lg for lg in logs if lg["kind"] in ("isolated", "cluttered")
             and ("all" in outcomes or any(a["outcome"] in outcomes for a in lg["attempts"]))]
     n_att = sum(len(lg["attempts"]) for lg in todo)
@@ -104,9 +106,10 @@ def label_picks(logs, outcomes: set[str], n_trials: int = 25) -> list[dict]:
                          "label_successes": r["successes"], "label_trials": r["trials"] or n_trials,
                          "label_robustness": r["label_q"]})
         done_att += len(log["attempts"])
-        rate = done_att / max(time.monotonic() - t0, 1e-9)
-        _logger.info("labelled %d/%d episodes, %d/%d attempts, %.2f attempts/s, ETA %.0f s",
-                                         k, len(todo), done_att, n_att, rate, (n_att - done_att) / rate)
+        if progress:
+            rate = done_att / max(time.monotonic() - t0, 1e-9)
+            _logger.info("labelled %d/%d episodes, %d/%d attempts, %.2f attempts/s, ETA %.0f s",
+                         k, len(todo), done_att, n_att, rate, (n_att - done_att) / rate)
     return rows
 
 

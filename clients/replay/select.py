@@ -170,7 +170,7 @@ def pick_difference_rounds(a: list[tuple[list[dict], list[dict]]],
 def _label_one(log: dict, n_trials: int) -> list[dict]:
     from clients.replay.label import label_picks
 
-    return label_picks([log], {"all"}, n_trials)
+    return label_picks([log], {"all"}, n_trials, progress=False)  # labelled_picks logs the whole run's progress
 
 
 def labelled_picks(logs: list[dict], folder: Path, n_trials: int = 25, workers: int = 1) -> list[dict]:
