@@ -49,12 +49,12 @@ THREADS=${THREADS:-1}
 PERSIST=${PERSIST:-model/weights/v2_progress}
 PY=${PY:-.venv/bin/python} EQ=${EQ:-.venv/bin/equigq}
 MODELS=(equigqnet pointnetgpd_published pointnetgpd_light graspgen early_fusion_c equigqnet_long equigqnet_full
-        equigqnet_k64 equigqnet_k128 equigqnet_k64b equigqnet_k64c equigqnet_k64v3a equigqnet_k64r equigqnet_k64w equigqnet_k64d equigqnet_s64 equigqnet_s64rich equigqnet_k64op equigqnet_k64h equigqnet_k64p equigqnet_s64p)
+        equigqnet_k64 equigqnet_k128 equigqnet_k64b equigqnet_k64c equigqnet_k64v3a equigqnet_k64r equigqnet_k64w equigqnet_k64d equigqnet_s64 equigqnet_s64rich equigqnet_k64op equigqnet_k64h equigqnet_k64p equigqnet_s64p equigqnet_s64rich_long)
 declare -A LABEL=([equigqnet]=equigqnet [pointnetgpd_published]=pointnetgpd_published
                   [pointnetgpd_light]=pointnetgpd_light [graspgen]=late_fusion [early_fusion_c]=early_fusion_c
                   [equigqnet_long]=equigqnet [equigqnet_full]=equigqnet [equigqnet_k64]=equigqnet
                   [equigqnet_k128]=equigqnet [equigqnet_k64b]=equigqnet [equigqnet_k64c]=equigqnet
-                  [equigqnet_k64v3a]=equigqnet [equigqnet_k64r]=equigqnet [equigqnet_k64w]=equigqnet [equigqnet_k64d]=equigqnet [equigqnet_s64]=equigqnet [equigqnet_s64rich]=equigqnet [equigqnet_k64op]=equigqnet [equigqnet_k64h]=equigqnet [equigqnet_k64p]=equigqnet [equigqnet_s64p]=equigqnet)
+                  [equigqnet_k64v3a]=equigqnet [equigqnet_k64r]=equigqnet [equigqnet_k64w]=equigqnet [equigqnet_k64d]=equigqnet [equigqnet_s64]=equigqnet [equigqnet_s64rich]=equigqnet [equigqnet_k64op]=equigqnet [equigqnet_k64h]=equigqnet [equigqnet_k64p]=equigqnet [equigqnet_s64p]=equigqnet [equigqnet_s64rich_long]=equigqnet)
 # equigqnet_long: the v2 EquiGQNet run continued (its validation loss was still falling at the end
 # of BUDGET): the paper's schedule restarted from its final checkpoint for another BUDGET samples,
 # seed 1 (new batch order and augmentation), same data; 2 x BUDGET in all, within the ~8 h cap.
@@ -95,6 +95,10 @@ BUDGET_FULL=${BUDGET_FULL:-500000}
 # equigqnet_s64p: _s64's recipe (from scratch, seed 8, K = 64, BUDGET) with --point-local: AA found the
 # continued network barely uses the coordinates; trained with them from the start (RESULTS AB).
 # _s64 is its control. ~2.5 h of one core, over sessions; resumes from last.pt.
+# equigqnet_s64rich_long: _s64rich's end continued with the restarted schedule (seed 9) for
+# BUDGET_RICHLONG samples, so that the widened from-scratch network has seen as many grasp samples
+# as the shipped weights' lineage (1,358,550 + 500k + 300k + 300k = 2.46M; RESULTS AD).
+BUDGET_RICHLONG=${BUDGET_RICHLONG:-1100000}
 OP=${OP:-data/v2/onpolicy-8d4b} OP_REPEAT=${OP_REPEAT:-4}
 V3A=${V3A:-data/v3a/train} V2R=${V2R:-data/v2r/train}
 BUDGET_LOCAL=${BUDGET_LOCAL:-300000}
@@ -106,7 +110,7 @@ BUDGET_LOCAL=${BUDGET_LOCAL:-300000}
 STOP_PUB=${STOP_PUB:-400000}
 declare -A CONFIG=([equigqnet_long]=equigqnet [equigqnet_full]=equigqnet [equigqnet_k64]=equigqnet
                    [equigqnet_k128]=equigqnet [equigqnet_k64b]=equigqnet [equigqnet_k64c]=equigqnet
-                   [equigqnet_k64v3a]=equigqnet [equigqnet_k64r]=equigqnet [equigqnet_k64w]=equigqnet [equigqnet_k64d]=equigqnet [equigqnet_s64]=equigqnet [equigqnet_s64rich]=equigqnet [equigqnet_k64op]=equigqnet [equigqnet_k64h]=equigqnet [equigqnet_k64p]=equigqnet [equigqnet_s64p]=equigqnet)
+                   [equigqnet_k64v3a]=equigqnet [equigqnet_k64r]=equigqnet [equigqnet_k64w]=equigqnet [equigqnet_k64d]=equigqnet [equigqnet_s64]=equigqnet [equigqnet_s64rich]=equigqnet [equigqnet_k64op]=equigqnet [equigqnet_k64h]=equigqnet [equigqnet_k64p]=equigqnet [equigqnet_s64p]=equigqnet [equigqnet_s64rich_long]=equigqnet)
 declare -A EXTRA=([equigqnet_long]="--init $RUNS/equigqnet/final.pt --seed 1"
                   [equigqnet_full]="--init $PERSIST/equigqnet_long/candidates/step-0002497.pt --seed 2"  # = equigqnet.pt 3d53c10d4ba8, pinned
                   [equigqnet_k64]="--init $PERSIST/equigqnet_long/candidates/step-0002497.pt --seed 3 --pool-k 64"
@@ -122,8 +126,9 @@ declare -A EXTRA=([equigqnet_long]="--init $RUNS/equigqnet/final.pt --seed 1"
                   [equigqnet_k64op]="--init $PERSIST/equigqnet_k64b/final.pt --seed 5 --pool-k 64 --repeat 1 --data $OP --repeat $OP_REPEAT"
                   [equigqnet_k64h]="--init $PERSIST/equigqnet_k64b/final.pt --seed 5 --pool-k 64 --pool-metric hand"
                   [equigqnet_k64p]="--init $PERSIST/equigqnet_k64b/final.pt --seed 5 --pool-k 64 --point-local"
-                  [equigqnet_s64p]="--seed 8 --pool-k 64 --point-local")
-declare -A DATA=([equigqnet_full]=$TRAIN [equigqnet_k64]=$TRAIN [equigqnet_k128]=$TRAIN [equigqnet_k64b]=$TRAIN [equigqnet_k64c]=$TRAIN [equigqnet_k64v3a]=$V3A [equigqnet_k64r]=$V2R [equigqnet_k64w]=$TRAIN [equigqnet_k64d]=$TRAIN [equigqnet_s64]=$TRAIN [equigqnet_s64rich]=$TRAIN [equigqnet_k64op]=$TRAIN [equigqnet_k64h]=$TRAIN [equigqnet_k64p]=$TRAIN [equigqnet_s64p]=$TRAIN)  # the others: the frozen snapshot RUNS/data/train
+                  [equigqnet_s64p]="--seed 8 --pool-k 64 --point-local"
+                  [equigqnet_s64rich_long]="--init $PERSIST/equigqnet_s64rich/final.pt --seed 9 --pool-k 64 --equiv-widths 4,4,4,4 --point-hidden 128")
+declare -A DATA=([equigqnet_full]=$TRAIN [equigqnet_k64]=$TRAIN [equigqnet_k128]=$TRAIN [equigqnet_k64b]=$TRAIN [equigqnet_k64c]=$TRAIN [equigqnet_k64v3a]=$V3A [equigqnet_k64r]=$V2R [equigqnet_k64w]=$TRAIN [equigqnet_k64d]=$TRAIN [equigqnet_s64]=$TRAIN [equigqnet_s64rich]=$TRAIN [equigqnet_k64op]=$TRAIN [equigqnet_k64h]=$TRAIN [equigqnet_k64p]=$TRAIN [equigqnet_s64p]=$TRAIN [equigqnet_s64rich_long]=$TRAIN)  # the others: the frozen snapshot RUNS/data/train
 STEPS=("$@"); [ ${#STEPS[@]} -eq 0 ] && STEPS=(freeze train select table map cell)
 want() { local s; for s in "${STEPS[@]}"; do [ "$s" = "$1" ] && return 0; done; return 1; }
 mkdir -p "$RUNS"
@@ -223,7 +228,7 @@ fi
 declare -A BUDGETS=([equigqnet]=$BUDGET [pointnetgpd_published]=$BUDGET_PUB [pointnetgpd_light]=$BUDGET
                     [graspgen]=$BUDGET [early_fusion_c]=$BUDGET_C [equigqnet_long]=$BUDGET
                     [equigqnet_full]=$BUDGET_FULL [equigqnet_k64]=$BUDGET_LOCAL [equigqnet_k128]=$BUDGET_LOCAL
-                    [equigqnet_k64b]=$BUDGET_LOCAL [equigqnet_k64c]=$BUDGET_LOCAL [equigqnet_k64v3a]=$BUDGET_LOCAL [equigqnet_k64r]=$BUDGET_LOCAL [equigqnet_k64w]=$BUDGET_LOCAL [equigqnet_k64d]=$BUDGET_LOCAL [equigqnet_s64]=$BUDGET [equigqnet_s64rich]=$BUDGET [equigqnet_k64op]=$BUDGET_LOCAL [equigqnet_k64h]=$BUDGET_LOCAL [equigqnet_k64p]=$BUDGET_LOCAL [equigqnet_s64p]=$BUDGET)
+                    [equigqnet_k64b]=$BUDGET_LOCAL [equigqnet_k64c]=$BUDGET_LOCAL [equigqnet_k64v3a]=$BUDGET_LOCAL [equigqnet_k64r]=$BUDGET_LOCAL [equigqnet_k64w]=$BUDGET_LOCAL [equigqnet_k64d]=$BUDGET_LOCAL [equigqnet_s64]=$BUDGET [equigqnet_s64rich]=$BUDGET [equigqnet_k64op]=$BUDGET_LOCAL [equigqnet_k64h]=$BUDGET_LOCAL [equigqnet_k64p]=$BUDGET_LOCAL [equigqnet_s64p]=$BUDGET [equigqnet_s64rich_long]=$BUDGET_RICHLONG)
 if [ "${STEPS[0]}" = train ] && [ ${#STEPS[@]} -gt 1 ]; then  # train MODEL...: those runs only, in order
   freeze "$TRAIN" "$RUNS/data/train"
   for m in "${STEPS[@]:1}"; do train "$m" "${BUDGETS[$m]}"; [ "$m" = equigqnet ] && { select_one equigqnet || true; }; done
