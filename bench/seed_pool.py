@@ -91,8 +91,11 @@ def _pct(v: float, se: float, sign: bool = False) -> str:
 
 
 def main(argv: list[str]) -> str:
-    if len(argv) < 2 or argv[0] not in ("report", "paired", "gap"):
+    if len(argv) < 2 or argv[0] not in ("report", "paired", "gap") or {"-h", "--help"} & set(argv):
         raise SystemExit(__doc__)
+    missing = [f for f in argv[1:] if f != "--" and not Path(f).is_file()]
+    if missing:  # a usage message naming them, not a traceback from deep in the pooling
+        raise SystemExit(f"{argv[0]}: not a file: {', '.join(missing)}")
     if argv[0] == "gap":
         if "--" not in argv:
             raise SystemExit("gap: expected FIRST_POOL... -- SECOND_POOL...")

@@ -56,3 +56,16 @@ def test_gap_between_two_pools_is_unpaired(tmp_path):
         main(["gap", t0, h0])
     with pytest.raises(ValueError, match="files_a"):
         pool_gap([], [h0])
+
+
+def test_cli_help_and_missing_files_are_usage_messages_not_tracebacks(tmp_path):
+    t0 = _write(tmp_path / "t0.json", {"rows": []})
+    with pytest.raises(SystemExit) as e:
+        main(["paired", "--help"])
+    assert "Pool replay results over suite seeds" in str(e.value.code)
+    with pytest.raises(SystemExit) as e:
+        main(["report", t0, str(tmp_path / "nope.json")])
+    assert e.value.code == f"report: not a file: {tmp_path / 'nope.json'}"
+    with pytest.raises(SystemExit) as e:  # the separator is not a file
+        main(["gap", t0, "--", str(tmp_path / "h.json")])
+    assert "not a file" in str(e.value.code) and "--" not in str(e.value.code).split(": ", 2)[-1]
