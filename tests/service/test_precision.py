@@ -7,7 +7,6 @@ import json
 
 import subprocess
 import sys
-from pathlib import Path
 
 import httpx
 import numpy as np
@@ -36,7 +35,7 @@ from tests.service.helpers import ROOT, box_on_table, top_down_poses, uvicorn_se
 #: moves a checkpoint depends on the poses as much as on the weights. The test is about the bf16
 #: path, so it serves the checkpoint whose figure on these poses is known to be inside the bound.
 SERVER_TOL = MAX_ABS_DELTA
-PINNED_WEIGHTS = Path(__file__).resolve().parents[2] / "model/weights/v2_progress/equigqnet_k64b/final.pt"
+PINNED_WEIGHTS = ROOT / "model/weights/v2_progress/equigqnet_k64b/final.pt"
 
 
 def test_setting_default_env_and_bad_value(monkeypatch):
